@@ -1,0 +1,12 @@
+"""karl: Kalman-filter Assisted Reinforcement Learner for eye-on-hand dynamic grasping.
+
+A CPU-first toolkit: MuJoCo simulation of a UR5e + Robotiq 2F-85 with a wrist RGB-D
+camera, perception, an EKF over the object pose, a PPO controller trained through a
+six-stage curriculum, and the paper's evaluations.  See ``ARCHITECTURE.md``.
+"""
+
+from __future__ import annotations
+
+__version__ = "0.1.0"
+
+__all__ = ["__version__"]

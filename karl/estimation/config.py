@@ -1,0 +1,182 @@
+"""Schema of ``karl/config/ekf.toml``: noise densities, gating, loss handling, adaptivity, grasp guard.
+
+Every field carries its unit.  Angles are given in degrees in the TOML file (``*_deg``) because
+people read them; the filter works in radians and uses the ``*_rad`` properties.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+from karl.config.schema import builtin_path, check_version, from_dict, read_toml
+
+#: Version of ``ekf.toml`` this schema reads.
+EKF_CONFIG_VERSION = 1
+
+LossMode = Literal["last_observation", "predict_only"]
+
+
+def _positive(name: str, value: float) -> None:
+    if not (math.isfinite(value) and value > 0.0):
+        raise ValueError(f"{name} must be a positive finite number (got {value!r})")
+
+
+@dataclass(frozen=True)
+class NoiseConfig:
+    """Process and measurement noise."""
+
+    accel_density: float
+    """Power spectral density of the white linear acceleration, per world axis, m²/s³."""
+    ang_accel_density: float
+    """Power spectral density of the white angular acceleration, per world axis, rad²/s³."""
+    meas_pos_sigma: float
+    """Standard deviation of the measured position, per world axis, m."""
+    meas_rot_sigma_deg: float
+    """Standard deviation of each component of the measured rotation error (world-frame rotation
+    vector ``log(q_meas ⊗ q_true⁻¹)``), deg."""
+
+    def validate(self) -> None:
+        for name in ("accel_density", "ang_accel_density", "meas_pos_sigma", "meas_rot_sigma_deg"):
+            _positive(name, getattr(self, name))
+
+    @property
+    def meas_rot_sigma_rad(self) -> float:
+        """``meas_rot_sigma_deg`` in rad."""
+        return math.radians(self.meas_rot_sigma_deg)
+
+
+@dataclass(frozen=True)
+class InitConfig:
+    """Initial standard deviations when the filter is (re)started from one pose measurement."""
+
+    pos_sigma: float
+    """Position, per world axis, m."""
+    rot_sigma_deg: float
+    """Rotation-vector error, per world axis, deg."""
+    vel_sigma: float
+    """Linear velocity, per world axis, m/s (the initial mean is zero)."""
+    ang_vel_sigma_deg: float
+    """Angular velocity, per world axis, deg/s (the initial mean is zero)."""
+
+    def validate(self) -> None:
+        for name in ("pos_sigma", "rot_sigma_deg", "vel_sigma", "ang_vel_sigma_deg"):
+            _positive(name, getattr(self, name))
+
+
+@dataclass(frozen=True)
+class GatingConfig:
+    """Mahalanobis gating of pose measurements."""
+
+    chi2_level: float
+    """Probability level of the χ²(6) gate on the innovation, e.g. 0.99; a measurement with
+    ``yᵀ S⁻¹ y > chi2.ppf(chi2_level, 6)`` is rejected."""
+    reinit_after_rejections: int
+    """After this many consecutive gated (rejected) measurements the next one re-initialises the
+    filter at the measured pose: a persistent disagreement is a real motion the model missed,
+    not an outlier.  0 disables re-initialisation."""
+
+    def validate(self) -> None:
+        if not 0.0 < self.chi2_level < 1.0:
+            raise ValueError(f"chi2_level must be in (0, 1) (got {self.chi2_level})")
+        if self.reinit_after_rejections < 0:
+            raise ValueError("reinit_after_rejections must be >= 0")
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """Behaviour while the object mask is lost (no fresh measurement)."""
+
+    mode: LossMode
+    """``"predict_only"``: predict, no update (uncertainty grows).  ``"last_observation"``: the
+    KARL paper's variant, update with the last accepted observation every step."""
+    stale_r_scale: float
+    """Multiplier on R when re-using the last observation (``last_observation`` mode), 1."""
+    lost_pos_sigma3: float
+    """The belief counts as lost when the 3σ position radius exceeds this, m."""
+
+    def validate(self) -> None:
+        _positive("stale_r_scale", self.stale_r_scale)
+        _positive("lost_pos_sigma3", self.lost_pos_sigma3)
+
+
+@dataclass(frozen=True)
+class AdaptiveConfig:
+    """Innovation-based process-noise adaptation (beyond KARL).
+
+    After each fresh measurement the normalised innovation ``ν = min(yᵀS⁻¹y, gate) / 6`` (1 on
+    average for a consistent filter) is smoothed, ``e ← (1 − α) e + α ν``, and the process-noise
+    density is scaled by ``clip(e, scale_min, scale_max)``: a manoeuvre that the constant-velocity
+    model misses raises the innovations and with them Q, so the gain (the "update size" the KARL
+    paper could not tune) follows the object's speed changes.
+    """
+
+    enabled: bool
+    """Use the adaptation; False gives the fixed-Q filter."""
+    ema_alpha: float
+    """Smoothing factor α of the innovation average, in (0, 1]."""
+    scale_min: float
+    """Lower bound of the Q scale, 1."""
+    scale_max: float
+    """Upper bound of the Q scale, 1."""
+
+    def validate(self) -> None:
+        if not 0.0 < self.ema_alpha <= 1.0:
+            raise ValueError(f"ema_alpha must be in (0, 1] (got {self.ema_alpha})")
+        _positive("scale_min", self.scale_min)
+        if self.scale_max < self.scale_min:
+            raise ValueError("scale_max must be >= scale_min")
+
+
+@dataclass(frozen=True)
+class GraspGuardConfig:
+    """Premature-grasp guard: when the gripper may close (beyond KARL)."""
+
+    fresh_s: float
+    """A pose accepted at most this long ago counts as freshly observed, s."""
+    max_pos_sigma3: float
+    """Otherwise the 3σ position radius must be below this, m."""
+    max_rot_sigma3_deg: float
+    """... and the 3σ rotation bound below this, deg."""
+    trust_stale_covariance: bool
+    """Whether the uncertainty branch may be used in ``last_observation`` mode, where stale updates
+    shrink the covariance without new information (False: only fresh poses allow a grasp)."""
+
+    def validate(self) -> None:
+        if self.fresh_s < 0.0:
+            raise ValueError("fresh_s must be >= 0")
+        _positive("max_pos_sigma3", self.max_pos_sigma3)
+        _positive("max_rot_sigma3_deg", self.max_rot_sigma3_deg)
+
+    @property
+    def max_rot_sigma3_rad(self) -> float:
+        """``max_rot_sigma3_deg`` in rad."""
+        return math.radians(self.max_rot_sigma3_deg)
+
+
+@dataclass(frozen=True)
+class EKFConfig:
+    """The whole ``ekf.toml``."""
+
+    version: int
+    """Schema version, must equal :data:`EKF_CONFIG_VERSION`."""
+    noise: NoiseConfig
+    init: InitConfig
+    gating: GatingConfig
+    loss: LossConfig
+    adaptive: AdaptiveConfig
+    grasp_guard: GraspGuardConfig
+
+
+def load_ekf_config(path: str | Path | None = None) -> EKFConfig:
+    """Load and validate an EKF config (the built-in ``karl/config/ekf.toml`` when ``path`` is None).
+
+    Raises :class:`~karl.errors.ConfigError` on a missing file, wrong version, unknown or missing
+    keys, or out-of-range values.
+    """
+    p = builtin_path("ekf") if path is None else Path(path)
+    data = read_toml(p)
+    check_version(data, EKF_CONFIG_VERSION, str(p))
+    return from_dict(EKFConfig, data, str(p))

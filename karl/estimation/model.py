@@ -1,0 +1,152 @@
+"""State layout and model matrices shared by the single and the batched filter.
+
+Nominal state (world frame, 13 numbers, array ``x`` of :class:`~karl.estimation.ekf.PoseEKF`)::
+
+    x[0:3]   p_world_obj   object position, m
+    x[3:7]   q_world_obj   object orientation world←obj, unit quaternion (w, x, y, z)
+    x[7:10]  v_world       linear velocity, m/s
+    x[10:13] w_world       angular velocity, rad/s, world frame
+
+Error state (12-D, the space of the covariance ``P``)::
+
+    dx[0:3]  δp   m        p_true = p + δp
+    dx[3:6]  δθ   rad      q_true = exp(δθ) ⊗ q   (left / world-frame rotation vector)
+    dx[6:9]  δv   m/s      v_true = v + δv
+    dx[9:12] δω   rad/s    w_true = w + δω
+
+Process model (constant velocity, step ``dt`` s)::
+
+    p ← p + v dt,   q ← exp(w dt) ⊗ q,   v ← v,   w ← w
+
+Error-state transition ``F`` (12×12), exact to first order in the error::
+
+    δp' = δp + dt δv
+    δθ' = R(w dt) δθ + dt J_l(w dt) δω
+    δv' = δv,  δω' = δω
+
+with ``R(φ)`` the rotation matrix of ``exp(φ)`` and ``J_l(φ)`` the left Jacobian of SO(3)
+(``exp(φ + ε) ≈ exp(J_l(φ) ε) ⊗ exp(φ)``).
+
+Process noise ``Q`` (12×12): white linear acceleration of power spectral density ``q_a`` (m²/s³)
+and white angular acceleration of density ``q_α`` (rad²/s³), per axis, integrated over ``dt``::
+
+    Q[p,p] = q_a dt³/3 I   Q[p,v] = q_a dt²/2 I   Q[v,v] = q_a dt I     (same for θ, ω with q_α)
+
+Measurement: pose ``z = (p_meas, q_meas)`` (``T_world_obj`` from perception); residual
+``y = [p_meas − p, log(q_meas ⊗ q⁻¹)]`` (6,), Jacobian ``H = [I₆ 0]`` (6×12), noise
+``R = diag(σ_p² I₃, σ_θ² I₃)`` (m², rad²).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from filterpy.common import Q_continuous_white_noise
+from numpy.typing import NDArray
+from scipy.stats import chi2
+
+from karl.estimation.config import EKFConfig, InitConfig, NoiseConfig
+
+#: Error-state slices.
+SL_P = slice(0, 3)
+SL_TH = slice(3, 6)
+SL_V = slice(6, 9)
+SL_W = slice(9, 12)
+#: Error-state dimension and measurement dimension.
+DIM_DX = 12
+DIM_Z = 6
+
+# Update status codes (``status`` arrays, ``last_status`` of the single filter).
+STATUS_NONE = 0
+"""No measurement and no stale re-use this step (predict only)."""
+STATUS_ACCEPTED = 1
+"""A fresh measurement passed the gate and was fused."""
+STATUS_GATED = 2
+"""A fresh measurement failed the Mahalanobis gate and was discarded."""
+STATUS_INVALID = 3
+"""The measurement had NaN/inf or a zero quaternion and was discarded (treated as no measurement)."""
+STATUS_STALE = 4
+"""No fresh measurement; the last accepted observation was re-used (``last_observation`` mode)."""
+STATUS_REINIT = 5
+"""The filter was (re)initialised at the measured pose (first pose, or persistent gate failures)."""
+
+STATUS_NAMES = {
+    STATUS_NONE: "none",
+    STATUS_ACCEPTED: "accepted",
+    STATUS_GATED: "gated",
+    STATUS_INVALID: "invalid",
+    STATUS_STALE: "stale",
+    STATUS_REINIT: "reinit",
+}
+
+#: Below this rotation angle (rad) the SO(3) series expansions are used.
+SMALL_ANGLE = 1e-4
+
+
+def process_noise(dt: float, noise: NoiseConfig) -> NDArray[np.float64]:
+    """Discrete process noise ``Q`` (12×12) for a step of ``dt`` s (units m², rad², m²/s², rad²/s²).
+
+    Built with filterpy's ``Q_continuous_white_noise`` (constant-velocity blocks) for the
+    translational ``(δp, δv)`` and rotational ``(δθ, δω)`` pairs.
+    """
+    Q = np.zeros((DIM_DX, DIM_DX))
+    lin = Q_continuous_white_noise(2, dt, noise.accel_density, block_size=3, order_by_dim=False)
+    ang = Q_continuous_white_noise(2, dt, noise.ang_accel_density, block_size=3, order_by_dim=False)
+    ip = np.r_[0:3, 6:9]
+    ia = np.r_[3:6, 9:12]
+    Q[np.ix_(ip, ip)] = lin
+    Q[np.ix_(ia, ia)] = ang
+    return Q
+
+
+def measurement_noise_diag(noise: NoiseConfig) -> NDArray[np.float64]:
+    """Diagonal of ``R`` (6,): position variance m², rotation variance rad²."""
+    return np.r_[np.full(3, noise.meas_pos_sigma**2), np.full(3, noise.meas_rot_sigma_rad**2)]
+
+
+def initial_covariance(init: InitConfig) -> NDArray[np.float64]:
+    """``P0`` (12×12) for a filter started from one pose measurement."""
+    d = np.r_[
+        np.full(3, init.pos_sigma**2),
+        np.full(3, math.radians(init.rot_sigma_deg) ** 2),
+        np.full(3, init.vel_sigma**2),
+        np.full(3, math.radians(init.ang_vel_sigma_deg) ** 2),
+    ]
+    return np.diag(d)
+
+
+def gate_threshold(cfg: EKFConfig) -> float:
+    """χ²(6) quantile at ``cfg.gating.chi2_level``: the largest accepted ``yᵀ S⁻¹ y``."""
+    return float(chi2.ppf(cfg.gating.chi2_level, DIM_Z))
+
+
+def so3_coeffs(theta: NDArray[np.float64] | float):
+    """Coefficients ``A = sin θ/θ``, ``B = (1 − cos θ)/θ²``, ``C = (θ − sin θ)/θ³`` of ``R`` and ``J_l``.
+
+    ``R(φ) = I + A K + B K²`` and ``J_l(φ) = I + B K + C K²`` with ``K = [φ]×``, ``θ = |φ|``.
+    Series expansions below :data:`SMALL_ANGLE`.  Works on floats and arrays.
+    """
+    t = np.asarray(theta, dtype=float)
+    small = t < SMALL_ANGLE
+    ts = np.where(small, 1.0, t)
+    t2 = t * t
+    A = np.where(small, 1.0 - t2 / 6.0, np.sin(ts) / ts)
+    B = np.where(small, 0.5 - t2 / 24.0, (1.0 - np.cos(ts)) / (ts * ts))
+    C = np.where(small, 1.0 / 6.0 - t2 / 120.0, (ts - np.sin(ts)) / (ts * ts * ts))
+    return A, B, C
+
+
+def rot_and_left_jacobian(phi: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """``R(φ)`` and ``J_l(φ)`` for rotation vectors ``φ`` (rad), ``(..., 3) -> (..., 3, 3)`` each."""
+    phi = np.asarray(phi, dtype=float)
+    theta = np.linalg.norm(phi, axis=-1)
+    A, B, C = so3_coeffs(theta)
+    x, y, z = phi[..., 0], phi[..., 1], phi[..., 2]
+    zero = np.zeros_like(x)
+    K = np.stack([zero, -z, y, z, zero, -x, -y, x, zero], -1).reshape(phi.shape[:-1] + (3, 3))
+    K2 = phi[..., :, None] * phi[..., None, :] - (theta**2)[..., None, None] * np.eye(3)
+    eye = np.eye(3)
+    R = eye + A[..., None, None] * K + B[..., None, None] * K2
+    J = eye + B[..., None, None] * K + C[..., None, None] * K2
+    return R, J

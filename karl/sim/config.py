@@ -1,0 +1,250 @@
+"""Typed, validated simulator configuration loaded from ``karl/config/*.toml``.
+
+Units: metres, radians (degrees only where a field name says ``_deg``), seconds.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from karl.config import builtin_path, check_version, from_dict, read_toml
+from karl.errors import ConfigError, UnknownNameError
+
+SUPPORTED_VERSION = 1
+
+
+@dataclass(frozen=True)
+class ArmConfig:
+    """UR5e joint limits (rad, rad/s, rad/s²), home pose (rad) and base position (m, world)."""
+
+    lower: tuple[float, ...]
+    upper: tuple[float, ...]
+    velocity_limit: tuple[float, ...]
+    command_scale: tuple[float, ...]
+    acceleration_limit: tuple[float, ...]
+    home: tuple[float, ...]
+    base_pos: tuple[float, float, float]
+
+    def validate(self) -> None:
+        for name in ("lower", "upper", "velocity_limit", "command_scale", "acceleration_limit", "home"):
+            if len(getattr(self, name)) != 6:
+                raise ConfigError(f"arm.{name} needs 6 values (one per UR5e joint)")
+        if any(lo >= hi for lo, hi in zip(self.lower, self.upper)):
+            raise ConfigError("arm.lower must be below arm.upper for every joint")
+        if any(v <= 0 for v in self.velocity_limit + self.acceleration_limit + self.command_scale):
+            raise ConfigError("arm velocity/acceleration limits and command scales must be positive")
+
+
+@dataclass(frozen=True)
+class GripperConfig:
+    """Robotiq 2F-85: stroke (m), closing speed (m/s), force limit (N), hold threshold (m)."""
+
+    stroke: float
+    speed: float
+    force: float
+    hold_min_opening: float
+
+    def validate(self) -> None:
+        if not 0 < self.stroke <= 0.2 or self.speed <= 0 or self.force <= 0:
+            raise ConfigError("gripper stroke/speed/force must be positive (stroke ≤ 0.2 m)")
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    version: int
+    arm: ArmConfig
+    gripper: GripperConfig
+
+
+@dataclass(frozen=True)
+class DepthNoiseConfig:
+    """Depth noise: σ(z) = base + quad·z² (m); edge pixels dropped with probability ``edge_dropout``."""
+
+    enabled: bool
+    base: float
+    quad: float
+    edge_dropout: float
+    edge_jump: float
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """Wrist camera: image size (px), vertical FoV (deg), depth range (m), rate (Hz), mount."""
+
+    version: int
+    width: int
+    height: int
+    fovy_deg: float
+    near: float
+    far: float
+    rate_hz: float
+    mount_pos: tuple[float, float, float]
+    tilt_deg: float
+    min_visible_fraction: float
+    depth_noise: DepthNoiseConfig
+
+    def validate(self) -> None:
+        if self.width <= 0 or self.height <= 0:
+            raise ConfigError("camera width/height must be positive")
+        if not 0 < self.near < self.far:
+            raise ConfigError("camera needs 0 < near < far")
+        if not 0 < self.fovy_deg < 180:
+            raise ConfigError("camera fovy_deg must be in (0, 180)")
+
+    @property
+    def fy(self) -> float:
+        """Focal length (px) for the vertical FoV."""
+        return 0.5 * self.height / np.tan(np.deg2rad(self.fovy_deg) / 2)
+
+    @property
+    def fx(self) -> float:
+        """Square pixels: fx = fy."""
+        return self.fy
+
+    @property
+    def K(self) -> np.ndarray:
+        """3x3 pinhole intrinsics in the OpenCV convention (x right, y down, z forward)."""
+        return np.array([[self.fx, 0, (self.width - 1) / 2], [0, self.fy, (self.height - 1) / 2], [0, 0, 1.0]])
+
+    @property
+    def fovx_deg(self) -> float:
+        return float(np.rad2deg(2 * np.arctan(0.5 * self.width / self.fx)))
+
+
+@dataclass(frozen=True)
+class Workspace:
+    """Axis-aligned box (world frame, m) for the object's reference point."""
+
+    name: str
+    lower: tuple[float, float, float]
+    upper: tuple[float, float, float]
+    description: str = ""
+
+    def validate(self) -> None:
+        if any(lo >= hi for lo, hi in zip(self.lower, self.upper)):
+            raise ConfigError(f"workspace {self.name}: lower must be below upper on every axis")
+
+    @property
+    def center(self) -> np.ndarray:
+        return (np.asarray(self.lower) + np.asarray(self.upper)) / 2
+
+    @property
+    def size(self) -> np.ndarray:
+        return np.asarray(self.upper) - np.asarray(self.lower)
+
+
+@dataclass(frozen=True)
+class MotionConfig:
+    """One object motion pattern (speeds m/s, angles deg, times s).
+
+    ``planar`` = SE(2): translation in the table plane, rotation about z only.
+    ``rotation_deg`` bounds the random rotation about each axis; ``rotation_period`` is
+    how long one rotation segment lasts.  Disruptive motions add spikes of
+    ``spike_speed`` lasting ``spike_duration`` every ``spike_interval`` seconds.
+    """
+
+    name: str
+    description: str
+    speed: tuple[float, float]
+    rotation_deg: float
+    planar: bool
+    rotation_period: float = 2.0
+    direction_change_period: float = 0.0
+    spike_speed: tuple[float, float] = (0.0, 0.0)
+    spike_duration: float = 0.0
+    spike_interval: tuple[float, float] = (0.0, 0.0)
+
+    def validate(self) -> None:
+        if not 0 <= self.speed[0] <= self.speed[1]:
+            raise ConfigError(f"motion {self.name}: need 0 ≤ speed[0] ≤ speed[1]")
+        if self.rotation_deg < 0 or self.rotation_period <= 0:
+            raise ConfigError(f"motion {self.name}: rotation_deg ≥ 0 and rotation_period > 0 required")
+        if self.spike_duration > 0 and not 0 < self.spike_interval[0] <= self.spike_interval[1]:
+            raise ConfigError(f"motion {self.name}: spike_interval must be positive and ordered")
+
+    @property
+    def has_spikes(self) -> bool:
+        return self.spike_duration > 0
+
+
+def _named_tables(data: dict, key: str, cls: type, where: str) -> dict:
+    tables = data.get(key)
+    if not isinstance(tables, dict) or not tables:
+        raise ConfigError(f"{where}: needs at least one [{key}.NAME] table")
+    return {name: from_dict(cls, {"name": name, **t}, f"{where}:{key}.{name}") for name, t in tables.items()}
+
+
+@lru_cache(maxsize=8)
+def load_robot_config(path: Path | None = None) -> RobotConfig:
+    path = path or builtin_path("robot")
+    data = read_toml(path)
+    check_version(data, SUPPORTED_VERSION, str(path))
+    return from_dict(RobotConfig, data, str(path))
+
+
+@lru_cache(maxsize=8)
+def load_camera_config(path: Path | None = None) -> CameraConfig:
+    path = path or builtin_path("camera")
+    data = read_toml(path)
+    check_version(data, SUPPORTED_VERSION, str(path))
+    return from_dict(CameraConfig, data, str(path))
+
+
+@lru_cache(maxsize=8)
+def load_workspaces(path: Path | None = None) -> dict[str, Workspace]:
+    path = path or builtin_path("workspaces")
+    data = read_toml(path)
+    check_version(data, SUPPORTED_VERSION, str(path))
+    if set(data) - {"version", "workspaces"}:
+        raise ConfigError(f"{path}: unknown top-level keys {sorted(set(data) - {'version', 'workspaces'})}")
+    return _named_tables(data, "workspaces", Workspace, str(path))
+
+
+@lru_cache(maxsize=8)
+def load_motions(path: Path | None = None) -> dict[str, MotionConfig]:
+    path = path or builtin_path("motions")
+    data = read_toml(path)
+    check_version(data, SUPPORTED_VERSION, str(path))
+    if set(data) - {"version", "motions"}:
+        raise ConfigError(f"{path}: unknown top-level keys {sorted(set(data) - {'version', 'motions'})}")
+    return _named_tables(data, "motions", MotionConfig, str(path))
+
+
+def get_workspace(name: str) -> Workspace:
+    """Workspace by name (``W_EARL``, ``W_A``, ``W_B``, ``W_KARL``); unknown names list the allowed ones."""
+    ws = load_workspaces()
+    if name not in ws:
+        raise UnknownNameError("workspace", name, ws)
+    return ws[name]
+
+
+def get_motion(name: str) -> MotionConfig:
+    """Motion pattern by name; unknown names list the allowed ones."""
+    ms = load_motions()
+    if name not in ms:
+        raise UnknownNameError("motion", name, ms)
+    return ms[name]
+
+
+SCENES = ("simple", "complex")
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    """What one scene contains: the object (registry name or primitive) and obstacles.
+
+    ``scene = "complex"`` adds a shelf and a wall beside the workspace (KARL §V-F).
+    """
+
+    object: str = "cylinder"
+    scene: str = "simple"
+    visual: bool = True
+    table_size: tuple[float, float] = field(default=(1.6, 1.6))
+
+    def validate(self) -> None:
+        if self.scene not in SCENES:
+            raise UnknownNameError("scene", self.scene, SCENES)

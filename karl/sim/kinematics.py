@@ -1,0 +1,81 @@
+"""Batched UR5e forward kinematics from the published DH parameters, and a small IK.
+
+The simulator's hot path needs the flange pose of N arms per step; evaluating the DH
+chain in numpy for all envs at once is far cheaper than reading N ``MjData`` back.  The
+MuJoCo model built from the URDF and this DH chain agree to well below 1 mm (tested).
+
+Frames: ``base`` = the robot's REP-103 base frame (x forward, z up), placed at
+``robot.toml:arm.base_pos`` in the world; ``tool0`` = UR flange frame (z out of the flange).
+The UR controller's internal DH base frame is the REP-103 frame rotated by π about z.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+#: UR5e standard DH parameters (m, rad), Universal Robots' published values.
+UR5E_DH_D = np.array([0.1625, 0.0, 0.0, 0.1333, 0.0997, 0.0996])
+UR5E_DH_A = np.array([0.0, -0.425, -0.3922, 0.0, 0.0, 0.0])
+UR5E_DH_ALPHA = np.array([np.pi / 2, 0.0, 0.0, np.pi / 2, -np.pi / 2, 0.0])
+
+#: REP-103 base frame ← UR internal DH base frame (rotation by π about z).
+T_BASE_DHBASE = np.diag([-1.0, -1.0, 1.0, 1.0])
+
+
+def dh_fk(q: np.ndarray) -> np.ndarray:
+    """Flange poses ``T_base_tool0`` (N, 4, 4) for joint angles ``q`` (N, 6) in rad."""
+    q = np.atleast_2d(np.asarray(q, dtype=float))
+    n = q.shape[0]
+    T = np.broadcast_to(T_BASE_DHBASE, (n, 4, 4)).copy()
+    ca, sa = np.cos(UR5E_DH_ALPHA), np.sin(UR5E_DH_ALPHA)
+    ct, st = np.cos(q), np.sin(q)
+    A = np.zeros((n, 6, 4, 4))
+    # A_i = Rz(theta) Tz(d) Tx(a) Rx(alpha)
+    A[..., 0, 0] = ct
+    A[..., 0, 1] = -st * ca
+    A[..., 0, 2] = st * sa
+    A[..., 0, 3] = UR5E_DH_A * ct
+    A[..., 1, 0] = st
+    A[..., 1, 1] = ct * ca
+    A[..., 1, 2] = -ct * sa
+    A[..., 1, 3] = UR5E_DH_A * st
+    A[..., 2, 1] = sa
+    A[..., 2, 2] = ca
+    A[..., 2, 3] = UR5E_DH_D
+    A[..., 3, 3] = 1.0
+    for i in range(6):
+        T = T @ A[:, i]
+    return T
+
+
+def _pose_error(T: np.ndarray, T_goal: np.ndarray) -> np.ndarray:
+    dp = T_goal[:3, 3] - T[:3, 3]
+    Rerr = T_goal[:3, :3] @ T[:3, :3].T
+    w = 0.5 * np.array([Rerr[2, 1] - Rerr[1, 2], Rerr[0, 2] - Rerr[2, 0], Rerr[1, 0] - Rerr[0, 1]])
+    return np.concatenate([dp, w])
+
+
+def solve_ik(
+    T_base_tool0_goal: np.ndarray,
+    q0: np.ndarray,
+    *,
+    iters: int = 200,
+    damping: float = 1e-3,
+    tol: float = 1e-6,
+) -> tuple[np.ndarray, float]:
+    """Damped-least-squares IK for one flange pose.  Returns (q (6,), residual norm)."""
+    q = np.asarray(q0, dtype=float).copy()
+    eps = 1e-6
+    err = np.inf
+    for _ in range(iters):
+        T = dh_fk(q[None])[0]
+        e = _pose_error(T, T_base_tool0_goal)
+        err = float(np.linalg.norm(e))
+        if err < tol:
+            break
+        Q = q[None] + eps * np.eye(6)
+        Ts = dh_fk(Q)
+        J = np.stack([(_pose_error(T, Ts[k]) * -1 + 0) * -1 / eps for k in range(6)], axis=1)
+        dq = J.T @ np.linalg.solve(J @ J.T + damping * np.eye(6), e)
+        q += dq
+    return q, err

@@ -1,0 +1,277 @@
+"""Scene assembly: table, optional obstacles, the robot and one target object, in code.
+
+:func:`build_scene` is the one entry point.  It returns a compiled ``MjModel`` plus a
+:class:`SceneInfo` holding the ids the simulator needs, so no other module looks names up.
+
+Two model variants share one builder:
+
+* ``mode="kinematic"``: visuals optional, object–table contacts disabled (the object is
+  carried by its motion generator), used for training and batched evaluation.
+* ``mode="physics"``: all contacts on, gravity, actuators; used for grasp closure/lift.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+from karl.errors import UnknownNameError
+from karl.objects.spec import ObjectSpec
+from karl.sim.config import CameraConfig, RobotConfig, SceneConfig, load_camera_config, load_robot_config
+from karl.sim.robot import (
+    ARM_JOINTS,
+    CONTACT_OBJECT,
+    CONTACT_ROBOT,
+    CONTACT_STATIC,
+    FINGER_JOINTS,
+    GripperGeometry,
+    add_gripper,
+    add_ur5e,
+)
+from karl.sim.urdf import COLLISION_GROUP, VISUAL_GROUP
+
+MODES = ("kinematic", "physics")
+
+#: Table top thickness (m); the top surface is the plane z = 0.
+TABLE_THICKNESS = 0.04
+
+
+@dataclass
+class SceneInfo:
+    """Ids and geometry of a compiled scene (all frames world unless stated)."""
+
+    mode: str
+    arm_qpos_adr: np.ndarray  # (6,) qpos addresses of the UR5e joints
+    arm_dof_adr: np.ndarray  # (6,) dof addresses
+    finger_qpos_adr: np.ndarray  # (2,) slide joints (0 = open)
+    object_qpos_adr: int  # start of the object's free joint (pos 3 + quat 4)
+    object_dof_adr: int
+    object_body: int
+    tcp_site: int
+    keypoint_sites: np.ndarray  # (4,)
+    camera: int
+    gripper_actuator: int
+    gripper: GripperGeometry
+    object: ObjectSpec
+    robot_geoms: np.ndarray  # geom ids of the robot (collision)
+    pad_geoms: np.ndarray  # geom ids of the two finger pads
+    object_geoms: np.ndarray
+    static_geoms: np.ndarray  # table + obstacles
+    obstacle_geoms: np.ndarray
+    home_qpos: np.ndarray = field(repr=False, default=None)  # (nq,) robot at home, object at qpos0
+    geom_is_robot: np.ndarray = field(repr=False, default=None)  # (ngeom,) bool
+    geom_is_pad: np.ndarray = field(repr=False, default=None)
+    geom_is_object: np.ndarray = field(repr=False, default=None)
+
+
+def _static_box(body: mujoco.MjsBody, name: str, size, pos, rgba, conaffinity: int) -> None:
+    g = body.add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_BOX, size=size, pos=pos, rgba=rgba)
+    g.contype = CONTACT_STATIC
+    g.conaffinity = conaffinity
+    g.group = 0
+
+
+def _add_lookat_camera(world: mujoco.MjsBody, name: str, eye: np.ndarray, target: np.ndarray, fovy: float) -> None:
+    """A fixed camera at ``eye`` (world, m) looking at ``target`` with world z up."""
+    fwd = (target - eye) / np.linalg.norm(target - eye)
+    x = np.cross(fwd, [0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(x, fwd)
+    world.add_camera(name=name, pos=eye, xyaxes=[*x, *y], fovy=fovy)
+
+
+def _add_obstacles(world: mujoco.MjsBody, conaffinity: int) -> None:
+    """The "complex scene" of KARL §V-F: a shelf behind the workspace and a wall at one side."""
+    wood = (0.55, 0.4, 0.25, 1.0)
+    # shelf: two uprights and two planks, behind the workspace (x ≈ 0.9 m)
+    for k, y in enumerate((-0.35, 0.35)):
+        _static_box(world, f"shelf_upright_{k}", [0.12, 0.015, 0.35], [0.92, y, 0.35], wood, conaffinity)
+    for k, z in enumerate((0.3, 0.6)):
+        _static_box(world, f"shelf_plank_{k}", [0.12, 0.35, 0.012], [0.92, 0.0, z], wood, conaffinity)
+    # wall on the +y side of the enlarged workspace
+    _static_box(world, "wall", [0.3, 0.02, 0.35], [0.55, 0.5, 0.35], (0.8, 0.8, 0.75, 1.0), conaffinity)
+
+
+def _add_object(spec: mujoco.MjSpec, world: mujoco.MjsBody, obj: ObjectSpec, *, physics: bool, visual: bool) -> None:
+    body = world.add_body(name="object", pos=[0.55, 0.0, obj.rest_height])
+    body.add_freejoint(name="object_free")
+    n_parts = max(1, sum(not p.visual_only for p in obj.parts))
+    for k, part in enumerate(obj.parts):
+        if part.visual_only and not visual:
+            continue
+        g = body.add_geom(name=f"object_{k}", pos=part.pos, quat=part.quat, rgba=obj.rgba)
+        if part.kind == "box":
+            g.type = mujoco.mjtGeom.mjGEOM_BOX
+            g.size = part.size
+        elif part.kind == "cylinder":
+            g.type = mujoco.mjtGeom.mjGEOM_CYLINDER
+            g.size = (*part.size, 0)
+        elif part.kind == "sphere":
+            g.type = mujoco.mjtGeom.mjGEOM_SPHERE
+            g.size = (*part.size, 0, 0)
+        elif part.kind == "mesh":
+            mname = f"object_mesh_{k}"
+            mesh = spec.add_mesh(name=mname)
+            mesh.file = str(part.mesh_file)
+            g.type = mujoco.mjtGeom.mjGEOM_MESH
+            g.meshname = mname
+        else:  # pragma: no cover - validated by the registry
+            raise ValueError(f"unknown part kind {part.kind}")
+        if part.visual_only:
+            g.contype = 0
+            g.conaffinity = 0
+            g.group = VISUAL_GROUP
+            g.density = 0
+            g.mass = 0
+        else:
+            g.contype = CONTACT_OBJECT
+            g.conaffinity = CONTACT_ROBOT | (CONTACT_STATIC if physics else 0)
+            g.group = 1
+            g.mass = obj.mass / n_parts
+            g.friction = [1.0, 0.01, 0.001]
+            g.condim = 4
+
+
+def build_spec(
+    obj: ObjectSpec,
+    scene: SceneConfig | None = None,
+    *,
+    mode: str = "kinematic",
+    robot_cfg: RobotConfig | None = None,
+    camera_cfg: CameraConfig | None = None,
+) -> tuple[mujoco.MjSpec, GripperGeometry]:
+    """Assemble (but do not compile) the scene's ``MjSpec``."""
+    if mode not in MODES:
+        raise UnknownNameError("simulation mode", mode, MODES)
+    scene = scene or SceneConfig()
+    robot_cfg = robot_cfg or load_robot_config()
+    camera_cfg = camera_cfg or load_camera_config()
+    physics = mode == "physics"
+    spec = mujoco.MjSpec()
+    spec.modelname = f"karl_{scene.scene}_{mode}"
+    spec.compiler.degree = False
+    spec.option.timestep = 0.002
+    spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
+    spec.option.impratio = 10.0
+    if not physics:
+        spec.option.gravity = [0, 0, 0]
+    spec.visual.global_.offwidth = 1280
+    spec.visual.global_.offheight = 960
+    spec.visual.quality.shadowsize = 0
+    spec.visual.map.znear = 0.01
+    world = spec.worldbody
+    static_aff = CONTACT_ROBOT | (CONTACT_OBJECT if physics else 0)
+    tw, td = scene.table_size
+    _static_box(world, "table", [tw / 2, td / 2, TABLE_THICKNESS / 2], [0.35, 0.0, -TABLE_THICKNESS / 2],
+                (0.62, 0.6, 0.57, 1.0), static_aff)
+    floor = world.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[3, 3, 0.1], pos=[0, 0, -0.75],
+                           rgba=(0.3, 0.32, 0.35, 1))
+    floor.contype = 0
+    floor.conaffinity = 0
+    light = world.add_light(name="top", pos=[0.5, 0.0, 2.0], dir=[0, 0, -1])
+    light.castshadow = False
+    light.diffuse = [0.8, 0.8, 0.8]
+    light2 = world.add_light(name="side", pos=[-0.5, -1.0, 1.5], dir=[0.4, 0.6, -0.6])
+    light2.castshadow = False
+    light2.diffuse = [0.4, 0.4, 0.4]
+    _add_lookat_camera(world, "overview", eye=np.array([1.1, -1.25, 0.9]), target=np.array([0.45, 0.0, 0.15]), fovy=50)
+    if scene.scene == "complex":
+        _add_obstacles(world, static_aff)
+    base = world.add_body(name="robot_base", pos=robot_cfg.arm.base_pos)
+    tool_body, T_body_tool0 = add_ur5e(spec, base, robot_cfg, visual=scene.visual)
+    geo = add_gripper(spec, tool_body, T_body_tool0, robot_cfg, camera_cfg, visual=scene.visual)
+    _add_object(spec, world, obj, physics=physics, visual=scene.visual)
+    # Arm actuators for physics mode: joint velocity servos (the UR5e's speedj interface).
+    for j in ARM_JOINTS:
+        a = spec.add_actuator(name=f"{j}_vel", target=j, trntype=mujoco.mjtTrn.mjTRN_JOINT)
+        a.set_to_velocity(kv=2000.0 if j in ARM_JOINTS[:3] else 500.0)
+        a.forcerange = (-150.0, 150.0) if j in ARM_JOINTS[:3] else (-28.0, 28.0)
+        a.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
+    # The UR5e's joints are gravity-compensated by its controller; emulate with a gravcomp flag.
+    for b in spec.bodies:
+        if b.name not in ("world", "object"):
+            b.gravcomp = 1.0
+    return spec, geo
+
+
+def build_scene(
+    obj: ObjectSpec,
+    scene: SceneConfig | None = None,
+    *,
+    mode: str = "kinematic",
+    robot_cfg: RobotConfig | None = None,
+    camera_cfg: CameraConfig | None = None,
+) -> tuple[mujoco.MjModel, SceneInfo]:
+    """Build and compile the eye-on-hand scene.
+
+    Args:
+        obj: the target object.
+        scene: scene contents (obstacles, visuals).
+        mode: ``"kinematic"`` (training) or ``"physics"`` (closure and lift).
+    Returns:
+        The model and the ids of everything the simulator touches.
+    """
+    spec, geo = build_spec(obj, scene, mode=mode, robot_cfg=robot_cfg, camera_cfg=camera_cfg)
+    model = spec.compile()
+    robot_cfg = robot_cfg or load_robot_config()
+    info = _scene_info(model, geo, obj, mode)
+    # Home configuration.  (model.qpos0 stays untouched: MuJoCo measures hinge angles from it.)
+    info.home_qpos = model.qpos0.copy()
+    info.home_qpos[info.arm_qpos_adr] = robot_cfg.arm.home
+    return model, info
+
+
+def _ids(model: mujoco.MjModel, kind: mujoco.mjtObj, names) -> np.ndarray:
+    return np.array([mujoco.mj_name2id(model, kind, n) for n in names], dtype=int)
+
+
+def _scene_info(model: mujoco.MjModel, geo: GripperGeometry, obj: ObjectSpec, mode: str) -> SceneInfo:
+    J = mujoco.mjtObj
+    arm_j = _ids(model, J.mjOBJ_JOINT, ARM_JOINTS)
+    fin_j = _ids(model, J.mjOBJ_JOINT, FINGER_JOINTS)
+    obj_j = mujoco.mj_name2id(model, J.mjOBJ_JOINT, "object_free")
+    obj_b = mujoco.mj_name2id(model, J.mjOBJ_BODY, "object")
+    robot_bodies = set()
+    root = mujoco.mj_name2id(model, J.mjOBJ_BODY, "robot_base")
+    for b in range(model.nbody):
+        p = b
+        while p > 0:
+            if p == root:
+                robot_bodies.add(b)
+                break
+            p = model.body_parentid[p]
+    coll = (model.geom_contype > 0) | (model.geom_conaffinity > 0)
+    gb = model.geom_bodyid
+    is_robot = np.array([gb[g] in robot_bodies for g in range(model.ngeom)]) & coll
+    pads = _ids(model, J.mjOBJ_GEOM, ("pad_0", "pad_1"))
+    is_pad = np.zeros(model.ngeom, bool)
+    is_pad[pads] = True
+    is_obj = (gb == obj_b) & coll
+    static = np.where((model.geom_contype == CONTACT_STATIC))[0]
+    obstacles = np.array([g for g in static if model.geom(g).name not in ("table",)], dtype=int)
+    return SceneInfo(
+        mode=mode,
+        arm_qpos_adr=model.jnt_qposadr[arm_j].copy(),
+        arm_dof_adr=model.jnt_dofadr[arm_j].copy(),
+        finger_qpos_adr=model.jnt_qposadr[fin_j].copy(),
+        object_qpos_adr=int(model.jnt_qposadr[obj_j]),
+        object_dof_adr=int(model.jnt_dofadr[obj_j]),
+        object_body=obj_b,
+        tcp_site=mujoco.mj_name2id(model, J.mjOBJ_SITE, "tcp"),
+        keypoint_sites=_ids(model, J.mjOBJ_SITE, [f"gripper_kp{k}" for k in range(4)]),
+        camera=mujoco.mj_name2id(model, J.mjOBJ_CAMERA, "wrist_cam"),
+        gripper_actuator=mujoco.mj_name2id(model, J.mjOBJ_ACTUATOR, "gripper"),
+        gripper=geo,
+        object=obj,
+        robot_geoms=np.where(is_robot)[0],
+        pad_geoms=pads,
+        object_geoms=np.where(is_obj)[0],
+        static_geoms=static,
+        obstacle_geoms=obstacles,
+        geom_is_robot=is_robot,
+        geom_is_pad=is_pad,
+        geom_is_object=is_obj,
+    )
