@@ -104,30 +104,33 @@ class LossConfig:
 
 @dataclass(frozen=True)
 class AdaptiveConfig:
-    """Innovation-based process-noise adaptation (beyond KARL).
+    """Innovation-driven fading memory (beyond KARL), see :mod:`karl.estimation.adaptive`.
 
-    After each fresh measurement the normalised innovation ``ν = min(yᵀS⁻¹y, gate) / 6`` (1 on
-    average for a consistent filter) is smoothed, ``e ← (1 − α) e + α ν``, and the process-noise
-    density is scaled by ``clip(e, scale_min, scale_max)``: a manoeuvre that the constant-velocity
-    model misses raises the innovations and with them Q, so the gain (the "update size" the KARL
-    paper could not tune) follows the object's speed changes.
+    After each fresh measurement the normalised innovation ``ν = min(yᵀS⁻¹y, max_nis) / 6`` (1 on
+    average for a consistent filter) is smoothed, ``e ← (1 − α) e + α ν``; the next prediction
+    inflates the propagated covariance, ``P⁻ = λ F P Fᵀ + Q`` with
+    ``λ = clip(e / nis_threshold, 1, max_fading)``.
     """
 
     enabled: bool
-    """Use the adaptation; False gives the fixed-Q filter."""
+    """Use the adaptation; False gives the fixed filter (λ = 1)."""
     ema_alpha: float
     """Smoothing factor α of the innovation average, in (0, 1]."""
-    scale_min: float
-    """Lower bound of the Q scale, 1."""
-    scale_max: float
-    """Upper bound of the Q scale, 1."""
+    nis_threshold: float
+    """Smoothed normalised innovation above which the filter starts to fade, 1 (≥ 1)."""
+    max_fading: float
+    """Upper bound of the per-step fading factor λ, 1 (≥ 1)."""
+    max_nis: float
+    """Cap on one measurement's ``yᵀS⁻¹y`` in the average (rejected ones count too), 1."""
 
     def validate(self) -> None:
         if not 0.0 < self.ema_alpha <= 1.0:
             raise ValueError(f"ema_alpha must be in (0, 1] (got {self.ema_alpha})")
-        _positive("scale_min", self.scale_min)
-        if self.scale_max < self.scale_min:
-            raise ValueError("scale_max must be >= scale_min")
+        if not self.nis_threshold >= 1.0:
+            raise ValueError("nis_threshold must be >= 1")
+        if not self.max_fading >= 1.0:
+            raise ValueError("max_fading must be >= 1")
+        _positive("max_nis", self.max_nis)
 
 
 @dataclass(frozen=True)

@@ -116,9 +116,9 @@ def initial_covariance(init: InitConfig) -> NDArray[np.float64]:
     return np.diag(d)
 
 
-def gate_threshold(cfg: EKFConfig) -> float:
-    """χ²(6) quantile at ``cfg.gating.chi2_level``: the largest accepted ``yᵀ S⁻¹ y``."""
-    return float(chi2.ppf(cfg.gating.chi2_level, DIM_Z))
+def gate_threshold(cfg: EKFConfig, dof: int = DIM_Z) -> float:
+    """χ²(dof) quantile at ``cfg.gating.chi2_level``: the largest accepted ``yᵀ S⁻¹ y``."""
+    return float(chi2.ppf(cfg.gating.chi2_level, dof))
 
 
 def so3_coeffs(theta: NDArray[np.float64] | float):

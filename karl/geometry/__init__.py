@@ -27,6 +27,7 @@ from karl.geometry.transforms import (
     invert,
     make_T,
     T_to_pq,
+    transform_point,
     transform_points,
 )
 
@@ -46,5 +47,6 @@ __all__ = [
     "rotvec_to_quat",
     "rpy_to_quat",
     "T_to_pq",
+    "transform_point",
     "transform_points",
 ]

@@ -49,14 +49,23 @@ def compose(*Ts: ArrayLike) -> FloatArray:
 
 
 def transform_points(T_a_b: ArrayLike, p_b: ArrayLike) -> FloatArray:
-    """Map points from frame *b* to frame *a*: ``p_a = R p_b + t``.
+    """Map point sets from frame *b* to frame *a*: ``p_a = R p_b + t``.
 
-    ``T_a_b`` ``(..., 4, 4)``, ``p_b`` ``(..., K, 3)`` or ``(..., 3)``.
+    ``T_a_b`` ``(..., 4, 4)``; ``p_b`` ``(..., K, 3)`` point sets (batch dimensions broadcast,
+    so one ``(K, 3)`` set can be mapped by ``(N, 4, 4)`` poses) or a single point ``(3,)``.
+    For one point per pose, use :func:`transform_point`.
     """
     T = np.asarray(T_a_b, dtype=float)
     p = np.asarray(p_b, dtype=float)
     R = T[..., :3, :3]
     t = T[..., :3, 3]
-    if p.ndim == T.ndim - 1:  # (..., 3)
-        return np.einsum("...ij,...j->...i", R, p) + t
+    if p.ndim == 1:
+        return np.einsum("...ij,j->...i", R, p) + t
     return np.einsum("...ij,...kj->...ki", R, p) + t[..., None, :]
+
+
+def transform_point(T_a_b: ArrayLike, p_b: ArrayLike) -> FloatArray:
+    """One point per pose: ``T_a_b`` ``(..., 4, 4)``, ``p_b`` ``(..., 3)`` → ``(..., 3)``."""
+    T = np.asarray(T_a_b, dtype=float)
+    p = np.asarray(p_b, dtype=float)
+    return np.einsum("...ij,...j->...i", T[..., :3, :3], p) + T[..., :3, 3]

@@ -28,6 +28,8 @@ class GeomPart:
 
     ``kind`` is ``box`` (size = half extents, m), ``cylinder`` (radius, half length),
     ``sphere`` (radius) or ``mesh`` (``mesh_file`` = convex part, metres).
+    ``mass`` (kg), when set, is this part's share of the object mass (registry objects
+    split it by part volume); ``None`` lets the scene split the mass evenly.
     """
 
     kind: str
@@ -36,6 +38,7 @@ class GeomPart:
     quat: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
     mesh_file: Path | None = None
     visual_only: bool = False
+    mass: float | None = None
 
 
 @dataclass(frozen=True)
@@ -53,6 +56,10 @@ class ObjectSpec:
         keypoints_obj: (K, 3) object keypoints (m, object frame) used for visibility.
         symmetric: "none" | "z" (continuous about z) | "full" (sphere), for pose errors.
         render_mesh: optional full visual mesh file (metres, object frame).
+        aliases: other names the registry resolves to this object.
+        grasp_scores: (G,) quality of each grasp in ``T_obj_grasp`` (higher is better), if known.
+        com: centre of mass (m, object frame).
+        inertia: (3, 3) inertia tensor about the centre of mass (kg m², object axes), if known.
     """
 
     name: str
@@ -65,6 +72,10 @@ class ObjectSpec:
     keypoints_obj: np.ndarray = field(default_factory=lambda: np.zeros((1, 3)))
     symmetric: str = "none"
     render_mesh: Path | None = None
+    aliases: tuple[str, ...] = ()
+    grasp_scores: np.ndarray | None = None
+    com: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    inertia: np.ndarray | None = None
 
     @property
     def diameter(self) -> float:

@@ -1,0 +1,497 @@
+"""The batched eye-on-hand simulation: N envs stepped together in kinematic mode.
+
+:class:`BatchedSim` holds all per-env state as (N, ...) numpy arrays and one ``MjData``
+per env sharing one ``MjModel``.  It has no auto-reset; :class:`~karl.sim.vec_env.KarlVecEnv`
+(SB3) and :class:`~karl.sim.gym_env.KarlEnv` (gymnasium) are thin views on it.
+
+One control step (``dt = 1 / control_hz``):
+
+1. Arm: commanded joint speeds ``a[:, :6] · command_scale`` (rad/s) are followed within the
+   UR5e acceleration limit, integrated, and clipped to the joint limits.
+2. Gripper: ``a[:, 6] > 0`` closes (latched).  A closure *succeeds* when every gripper
+   keypoint is within ``close_distance`` of the grasp keypoints of the true object pose and
+   the arm is nearly still (and, with ``physics_check``, when MuJoCo physics confirms the
+   object is held after a 10 cm lift).  A failed closure reopens after ``reopen_delay``
+   (KARL's grasp-failure recovery); after ``max_grasp_attempts`` failures the episode ends.
+3. Object: the scripted motion advances.
+4. Kinematics: flange poses from the UR5e DH chain for all envs at once (numpy); TCP,
+   keypoints and camera are fixed offsets read from the MuJoCo model.
+5. Perception (oracle): visibility from the camera frustum, depth range and, with
+   obstacles, occlusion rays; a noisy pose when visible; otherwise the EKF belief (KARL)
+   or the last seen pose (EARL), per ``lost_pose_source``.
+6. Collisions: MuJoCo ``mj_kinematics`` + ``mj_collision`` per env; any robot contact other
+   than finger pads touching the object counts.
+7. Reward (the eight terms), termination, truncation at ``episode_time``.
+
+Termination vs truncation: success, collision (if ``terminate_on_collision``), view lost
+longer than ``view_loss_reset_after`` and exhausted grasp attempts *terminate*; running out
+of time *truncates* (PPO bootstraps on it).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from karl.control.observation import OBS_DIM, build_observation
+from karl.control.rewards import DEFAULT_WEIGHTS, TERM_NAMES, RewardInputs, RewardTable, RewardWeights
+from karl.errors import KarlError
+from karl.geometry import invert, make_T, quat_mul, rotvec_to_quat, transform_points
+from karl.objects.spec import ObjectSpec
+from karl.sim.config import SceneConfig, get_motion, get_workspace, load_camera_config, load_robot_config
+from karl.sim.env_config import EnvConfig
+from karl.sim.grasp_target import select_target_grasps
+from karl.sim.kinematics import dh_fk
+from karl.sim.motion import ObjectMotion
+from karl.sim.scene import build_scene
+
+#: Episode outcome codes (``BatchedSim.outcome``).
+OUTCOME_RUNNING = 0
+OUTCOME_SUCCESS = 1
+OUTCOME_TIMEOUT = 2
+OUTCOME_COLLISION = 3
+OUTCOME_TRACKING = 4
+OUTCOME_GRASP_FAIL = 5
+OUTCOME_NAMES = {
+    OUTCOME_RUNNING: "running",
+    OUTCOME_SUCCESS: "success",
+    OUTCOME_TIMEOUT: "timeout",
+    OUTCOME_COLLISION: "collision",
+    OUTCOME_TRACKING: "tracking_failure",
+    OUTCOME_GRASP_FAIL: "grasp_failure",
+}
+
+#: Rotation by π about the TCP z axis (the 2F-85 is symmetric under it).
+_FLIP = make_T(np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0]))
+
+
+def _resolve_object(name: str) -> ObjectSpec:
+    """Object by registry name or alias (primitives ``box``/``cylinder``/``sphere`` always exist)."""
+    try:
+        from karl.objects.registry import load_object
+    except ImportError:  # registry not installed: primitives only
+        from karl.objects.spec import primitive_object as load_object
+    return load_object(name)
+
+
+@dataclass
+class StepResult:
+    """Arrays returned by :meth:`BatchedSim.step` (N envs)."""
+
+    obs: np.ndarray  # (N, 49) float32
+    reward: np.ndarray  # (N,) float32
+    terminated: np.ndarray  # (N,) bool
+    truncated: np.ndarray  # (N,) bool
+    terms: dict[str, np.ndarray]  # weighted reward terms (N,)
+
+
+class BatchedSim:
+    """N kinematic-mode eye-on-hand envs sharing one ``MjModel``.
+
+    Args:
+        num_envs: number of envs (≥ 1).
+        cfg: environment settings.
+        reward_weights: weights of the eight reward terms.
+        seed: seed of the env-owned random generator.
+        obj: the target object (default: resolved from ``cfg.object``).
+    """
+
+    def __init__(
+        self,
+        num_envs: int,
+        cfg: EnvConfig | None = None,
+        reward_weights: RewardWeights | None = None,
+        seed: int | None = 0,
+        obj: ObjectSpec | None = None,
+    ) -> None:
+        if not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
+            raise KarlError(f"number of envs must be a positive integer (got {num_envs!r})")
+        from karl.sim.env_config import load_env_config
+
+        self.cfg = cfg or load_env_config()
+        self.n = int(num_envs)
+        self.robot_cfg = load_robot_config()
+        self.cam_cfg = load_camera_config()
+        self.obj = obj or _resolve_object(self.cfg.object)
+        self.workspace = get_workspace(self.cfg.workspace)
+        self.rng = np.random.default_rng(seed)
+        self.reward_table = RewardTable(reward_weights or DEFAULT_WEIGHTS)
+        self._configure_motions()
+
+        self.model, self.info = build_scene(
+            self.obj, SceneConfig(object=self.obj.name, scene=self.cfg.scene, visual=False), mode="kinematic"
+        )
+        self.datas = [mujoco.MjData(self.model) for _ in range(self.n)]
+        self._qpos = np.tile(self.info.home_qpos, (self.n, 1))
+        self._init_frames()
+        self._init_collision_tables()
+
+        arm = self.robot_cfg.arm
+        self.q_lower = np.asarray(arm.lower)
+        self.q_upper = np.asarray(arm.upper)
+        self.qvel_limit = np.asarray(arm.velocity_limit)
+        self.cmd_scale = np.asarray(arm.command_scale)
+        self.acc_limit = np.asarray(arm.acceleration_limit)
+        self.home = np.asarray(arm.home)
+        self.base_pos = np.asarray(arm.base_pos)
+
+        n = self.n
+        self.q = np.tile(self.home, (n, 1))
+        self.qvel = np.zeros((n, 6))
+        self.closed = np.zeros(n, bool)
+        self.reopen_timer = np.zeros(n)
+        self.attempts = np.zeros(n, int)
+        self.steps = np.zeros(n, int)
+        self.lost_time = np.zeros(n)
+        self.blackout = np.zeros((n, 2))  # start, end (s)
+        self.motion = ObjectMotion(n, self.workspace, self.obj.rest_height)
+        self.motion_id = np.zeros(n, int)
+        self.grasp_idx = np.zeros(n, int)
+        self.T_world_obj_est = np.tile(np.eye(4), (n, 1, 1))
+        self.P_o = np.zeros((n, 4, 3))
+        self.P_o_prev = np.zeros((n, 4, 3))
+        self.dist = np.zeros(n)
+        self.rot_err = np.zeros(n)
+        self.visible = np.ones(n, bool)
+        self.collision = np.zeros(n, bool)
+        self.outcome = np.zeros(n, int)
+        self.success = np.zeros(n, bool)
+        self.time_to_grasp = np.full(n, np.nan)
+        self.ever_lost = np.zeros(n, bool)
+        self._obs = np.zeros((n, OBS_DIM), np.float32)
+        self.episode_terms = {k: np.zeros(n) for k in TERM_NAMES}
+        from karl.estimation.batched import BatchedPoseEKF
+
+        self.ekf = BatchedPoseEKF(n)
+        self._physics = None
+        self.reset(np.arange(n))
+
+    # ------------------------------------------------------------------ set-up
+    def _configure_motions(self) -> None:
+        """Motion patterns and their probabilities from ``cfg.motions``."""
+        names = list(self.cfg.motions)
+        probs = np.array([self.cfg.motions[m] for m in names], float)
+        self._motion_probs = probs / probs.sum()
+        self._motions = [get_motion(m) for m in names]
+        if hasattr(self, "motion"):
+            self.motion = ObjectMotion(self.n, self.workspace, self.obj.rest_height)
+
+    def _init_frames(self) -> None:
+        """Fixed offsets from the flange (``tool0``) read off the model at home."""
+        m, d = self.model, mujoco.MjData(self.model)
+        d.qpos[:] = self.info.home_qpos
+        mujoco.mj_forward(m, d)  # (mj_kinematics alone does not place cameras)
+        sid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "tool0")
+        T_world_tool0 = make_T(d.site_xpos[sid], d.site_xmat[sid].reshape(3, 3))
+        T_tool0_world = invert(T_world_tool0)
+        T_world_tcp = make_T(d.site_xpos[self.info.tcp_site], d.site_xmat[self.info.tcp_site].reshape(3, 3))
+        self.T_tool0_tcp = T_tool0_world @ T_world_tcp
+        cam = self.info.camera
+        T_world_camgl = make_T(d.cam_xpos[cam], d.cam_xmat[cam].reshape(3, 3))
+        # OpenCV camera convention (x right, y down, z forward) from MuJoCo's (x right, y up, −z forward).
+        self.T_tool0_cam = T_tool0_world @ T_world_camgl @ np.diag([1.0, -1.0, -1.0, 1.0])
+        kp_world = d.site_xpos[self.info.keypoint_sites]
+        self.kp_tool0 = transform_points(T_tool0_world, kp_world)  # (4, 3)
+        self.kp_tcp = transform_points(invert(self.T_tool0_tcp), self.kp_tool0)  # (4, 3)
+        G = np.asarray(self.obj.T_obj_grasp)
+        self.T_obj_grasp = np.concatenate([G, G @ _FLIP], axis=0)  # both flips of every grasp
+        self.kp_obj = np.asarray(self.obj.keypoints_obj, float)
+        c = self.cam_cfg
+        self._tan_x = np.tan(np.deg2rad(c.fovx_deg) / 2)
+        self._tan_y = np.tan(np.deg2rad(c.fovy_deg) / 2)
+
+    def _init_collision_tables(self) -> None:
+        info = self.info
+        self._is_robot = info.geom_is_robot
+        self._is_pad = info.geom_is_pad
+        self._is_obj = info.geom_is_object
+        self._has_obstacles = info.obstacle_geoms.size > 0
+        self._ray_group = np.array([1, 0, 0, 0, 0, 0], dtype=np.uint8)  # static world only
+
+    # ------------------------------------------------------------------ reset
+    def reset(self, idx: np.ndarray) -> np.ndarray:
+        """Reset envs ``idx`` (others untouched); returns the full (N, 49) observation."""
+        idx = np.asarray(idx, dtype=int).reshape(-1)
+        k = idx.size
+        if k == 0:
+            return self._obs
+        cfg, rng = self.cfg, self.rng
+        q = np.tile(self.home, (k, 1))
+        if cfg.start == "center":
+            q += rng.normal(0.0, 0.03, (k, 6))
+        elif cfg.start == "random":
+            q += rng.uniform(-cfg.start_noise, cfg.start_noise, (k, 6))
+        self.q[idx] = q
+        self.qvel[idx] = 0.0
+        self.closed[idx] = False
+        self.reopen_timer[idx] = 0.0
+        self.attempts[idx] = 0
+        self.steps[idx] = 0
+        self.lost_time[idx] = 0.0
+        self.outcome[idx] = OUTCOME_RUNNING
+        self.success[idx] = False
+        self.time_to_grasp[idx] = np.nan
+        self.ever_lost[idx] = False
+        for t in self.episode_terms.values():
+            t[idx] = 0.0
+        mid = rng.choice(len(self._motions), size=k, p=self._motion_probs)
+        self.motion_id[idx] = mid
+        for j, mc in enumerate(self._motions):
+            sel = idx[mid == j]
+            self.motion.reset(sel, mc, rng)
+        if cfg.object_start == "near":
+            self._place_near(idx)
+        has_bo = rng.random(k) < cfg.blackout_prob
+        start = rng.uniform(*cfg.blackout_start, k)
+        dur = rng.uniform(*cfg.blackout_time, k)
+        self.blackout[idx, 0] = np.where(has_bo, start, np.inf)
+        self.blackout[idx, 1] = np.where(has_bo, start + dur, np.inf)
+        # kinematics + initial registration
+        T_world_tool0 = self._fk(idx)
+        T_world_obj = make_T(self.motion.p_world_obj[idx], self.motion.q_world_obj[idx])
+        z_p, z_q = self._noisy_pose(T_world_obj)
+        self.ekf.reset(idx, p_world_obj=z_p, q_world_obj=z_q)
+        self.T_world_obj_est[idx] = make_T(z_p, z_q)
+        T_world_tcp = T_world_tool0 @ self.T_tool0_tcp
+        self.grasp_idx[idx] = self._select_grasp(self.T_world_obj_est[idx], T_world_tcp, None)
+        P_o = self._grasp_keypoints(self.T_world_obj_est[idx], self.grasp_idx[idx])
+        self.P_o[idx] = P_o
+        self.P_o_prev[idx] = P_o
+        P_g = transform_points(T_world_tool0, self.kp_tool0)
+        self._P_g_cache = getattr(self, "_P_g_cache", np.zeros((self.n, 4, 3)))
+        self._P_g_cache[idx] = P_g
+        self.dist[idx], self.rot_err[idx] = self._errors(P_g, P_o, T_world_tcp, self.T_world_obj_est[idx], self.grasp_idx[idx])
+        self.visible[idx] = True
+        self._write_obs(idx)
+        return self._obs
+
+    def _place_near(self, idx: np.ndarray) -> None:
+        """Stage-0 start: object close below the camera's view, still inside the workspace."""
+        T = self._fk(idx) @ self.T_tool0_tcp
+        p = T[:, :3, 3].copy()
+        r = self.cfg.near_radius
+        p[:, :2] += self.rng.uniform(-r, r, (idx.size, 2))
+        lo, hi = self.motion.lower, self.motion.upper
+        p = np.clip(p, lo, hi)
+        planar = self.motion.planar[idx]
+        p[planar, 2] = lo[2]
+        p[~planar, 2] = self.rng.uniform(lo[2], min(hi[2], lo[2] + 0.15), (~planar).sum())
+        self.motion.p_world_obj[idx] = p
+
+    # ------------------------------------------------------------------ helpers
+    def _fk(self, idx: np.ndarray | slice = slice(None)) -> np.ndarray:
+        T = dh_fk(self.q[idx])
+        T[:, :3, 3] += self.base_pos
+        return T
+
+    def _noisy_pose(self, T_world_obj: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        k = T_world_obj.shape[0]
+        p = T_world_obj[:, :3, 3] + self.rng.normal(0.0, self.cfg.pose_noise_pos, (k, 3))
+        from karl.geometry import mat_to_quat
+
+        q = mat_to_quat(T_world_obj[:, :3, :3])
+        dq = rotvec_to_quat(self.rng.normal(0.0, np.deg2rad(self.cfg.pose_noise_rot_deg), (k, 3)))
+        return p, quat_mul(dq, q)
+
+    def _grasp_keypoints(self, T_world_obj: np.ndarray, gidx: np.ndarray) -> np.ndarray:
+        T_world_grasp = T_world_obj @ self.T_obj_grasp[gidx]
+        return transform_points(T_world_grasp, self.kp_tcp)
+
+    def _select_grasp(self, T_world_obj: np.ndarray, T_world_tcp: np.ndarray, current: np.ndarray | None) -> np.ndarray:
+        """Nearest reachable grasp in SE(3) with hysteresis (:mod:`karl.sim.grasp_target`)."""
+        return select_target_grasps(T_world_obj, T_world_tcp, self.T_obj_grasp, current)
+
+    def _errors(self, P_g, P_o, T_world_tcp, T_world_obj, gidx) -> tuple[np.ndarray, np.ndarray]:
+        dist = np.linalg.norm(P_g - P_o, axis=2).mean(axis=1)
+        R_world_grasp = T_world_obj[:, :3, :3] @ self.T_obj_grasp[gidx, :3, :3]
+        tr = np.einsum("nij,nij->n", R_world_grasp, T_world_tcp[:, :3, :3])
+        rot = np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0))
+        return dist, rot
+
+    def _visibility(self, T_world_cam: np.ndarray, T_world_obj: np.ndarray) -> np.ndarray:
+        """Fraction test: keypoints inside the frustum and depth range, not occluded."""
+        kp_world = transform_points(T_world_obj, self.kp_obj)  # (N, K, 3)
+        T_cam_world = invert(T_world_cam)
+        kp_cam = transform_points(T_cam_world, kp_world)
+        z = kp_cam[..., 2]
+        c = self.cam_cfg
+        ok = (z > c.near) & (z < c.far)
+        zs = np.where(ok, z, 1.0)
+        ok &= (np.abs(kp_cam[..., 0] / zs) < self._tan_x) & (np.abs(kp_cam[..., 1] / zs) < self._tan_y)
+        if self._has_obstacles:
+            ok = self._occlusion(T_world_cam, kp_world, ok)
+        return ok.mean(axis=1) >= c.min_visible_fraction
+
+    def _occlusion(self, T_world_cam: np.ndarray, kp_world: np.ndarray, ok: np.ndarray) -> np.ndarray:
+        """Clear keypoints hidden behind static geometry (ray casts from the camera centre)."""
+        m = self.model
+        K = kp_world.shape[1]
+        geomid = np.zeros(K, np.int32)
+        dist = np.zeros(K)
+        for i in np.where(ok.any(axis=1))[0]:
+            d = self.datas[i]
+            origin = T_world_cam[i, :3, 3]
+            vec = kp_world[i] - origin
+            L = np.linalg.norm(vec, axis=1)
+            dirs = (vec / L[:, None]).reshape(-1)
+            mujoco.mj_multiRay(m, d, origin, dirs, self._ray_group, 1, -1, geomid, dist, None, K, 10.0)
+            hidden = (geomid >= 0) & (dist < L - 0.01)
+            ok[i] &= ~hidden
+        return ok
+
+    def _collisions(self) -> np.ndarray:
+        """MuJoCo contacts per env (robot with anything, except finger pads on the object)."""
+        m = self.model
+        qpos = self._qpos
+        ia = self.info.arm_qpos_adr
+        qpos[:, ia] = self.q
+        oa = self.info.object_qpos_adr
+        qpos[:, oa : oa + 3] = self.motion.p_world_obj
+        qpos[:, oa + 3 : oa + 7] = self.motion.q_world_obj
+        fa = self.info.finger_qpos_adr
+        qpos[:, fa] = np.where(self.closed, self.info.gripper.slide_travel * 0.5, 0.0)[:, None]
+        out = np.zeros(self.n, bool)
+        is_pad, is_obj = self._is_pad, self._is_obj
+        kin, col = mujoco.mj_kinematics, mujoco.mj_collision
+        for i, d in enumerate(self.datas):
+            d.qpos[:] = qpos[i]
+            kin(m, d)
+            col(m, d)
+            if d.ncon:
+                g1 = d.contact.geom1[: d.ncon]
+                g2 = d.contact.geom2[: d.ncon]
+                allowed = (is_pad[g1] & is_obj[g2]) | (is_pad[g2] & is_obj[g1])
+                out[i] = not allowed.all()
+        return out
+
+    def _write_obs(self, idx: np.ndarray | slice = slice(None)) -> None:
+        self._obs[idx] = build_observation(
+            self._P_g_cache[idx], self.P_o[idx], self.P_o_prev[idx], self.q[idx], self.qvel[idx],
+            self.closed[idx], self.q_lower, self.q_upper, self.qvel_limit,
+        )
+
+    # ------------------------------------------------------------------ step
+    def step(self, action: np.ndarray) -> StepResult:
+        """Advance all envs by one control step.  ``action`` (N, 7) in [−1, 1]."""
+        a = np.asarray(action, dtype=float)
+        if a.shape != (self.n, 7):
+            raise KarlError(f"action must have shape ({self.n}, 7), got {a.shape}")
+        a = np.clip(np.nan_to_num(a), -1.0, 1.0)
+        cfg, dt = self.cfg, self.cfg.dt
+        # 1. arm
+        qd_cmd = a[:, :6] * self.cmd_scale
+        dv = np.clip(qd_cmd - self.qvel, -self.acc_limit * dt, self.acc_limit * dt)
+        qvel = np.clip(self.qvel + dv, -self.qvel_limit, self.qvel_limit)
+        q = self.q + qvel * dt
+        at_lim = (q <= self.q_lower) | (q >= self.q_upper)
+        self.q = np.clip(q, self.q_lower, self.q_upper)
+        self.qvel = np.where(at_lim, 0.0, qvel)
+        # 2. gripper command (latched; reopens after a failed attempt)
+        self.reopen_timer = np.maximum(self.reopen_timer - dt, 0.0)
+        reopen = self.closed & (self.reopen_timer <= 0) & ~self.success
+        self.closed &= ~reopen
+        close_now = (a[:, 6] > 0) & ~self.closed
+        # 3. object
+        self.motion.step(dt, self.rng)
+        self.steps += 1
+        t = self.steps * dt
+        # 4. kinematics
+        T_world_tool0 = self._fk()
+        T_world_tcp = T_world_tool0 @ self.T_tool0_tcp
+        T_world_cam = T_world_tool0 @ self.T_tool0_cam
+        P_g = transform_points(T_world_tool0, self.kp_tool0)
+        self._P_g_cache = P_g
+        T_world_obj = make_T(self.motion.p_world_obj, self.motion.q_world_obj)
+        # 5. perception (oracle) + EKF
+        in_blackout = (t >= self.blackout[:, 0]) & (t < self.blackout[:, 1])
+        visible = self._visibility(T_world_cam, T_world_obj) & ~in_blackout
+        z_p, z_q = self._noisy_pose(T_world_obj)
+        self.ekf.predict(dt)
+        self.ekf.update(z_p, z_q, visible)
+        T_meas = make_T(z_p, z_q)
+        if cfg.lost_pose_source == "ekf":
+            T_lost = self.ekf.T_world_obj
+        else:
+            T_lost = self.T_world_obj_est
+        self.T_world_obj_est = np.where(visible[:, None, None], T_meas, T_lost)
+        self.lost_time = np.where(visible, 0.0, self.lost_time + dt)
+        self.ever_lost |= ~visible
+        # grasp target on the estimate
+        self.grasp_idx = self._select_grasp(self.T_world_obj_est, T_world_tcp, self.grasp_idx)
+        self.P_o_prev = self.P_o
+        self.P_o = self._grasp_keypoints(self.T_world_obj_est, self.grasp_idx)
+        dist_prev, rot_prev = self.dist, self.rot_err
+        self.dist, self.rot_err = self._errors(P_g, self.P_o, T_world_tcp, self.T_world_obj_est, self.grasp_idx)
+        # closure test against the true object pose
+        P_true = self._grasp_keypoints(T_world_obj, self.grasp_idx)
+        err_true = np.linalg.norm(P_g - P_true, axis=2).max(axis=1)
+        still = np.abs(self.qvel).max(axis=1) < cfg.close_max_joint_speed
+        close_ok = close_now & (err_true < cfg.close_distance) & still
+        held = close_ok.copy()
+        if cfg.physics_check and close_ok.any():
+            held[close_ok] = self._physics_confirm(np.where(close_ok)[0])
+        failed = close_now & ~held
+        self.closed |= close_now
+        self.attempts += failed
+        self.reopen_timer = np.where(failed, cfg.reopen_delay, self.reopen_timer)
+        self.success |= held
+        self.time_to_grasp = np.where(held, t, self.time_to_grasp)
+        # 6. collisions
+        self.collision = self._collisions()
+        self.visible = visible
+        # 7. reward
+        x = RewardInputs(
+            dist=self.dist, dist_prev=dist_prev, rot_err=self.rot_err, rot_err_prev=rot_prev,
+            collision=self.collision, visible=visible, closed=close_now, close_ok=close_ok,
+            grasp_success=held, qvel=self.qvel,
+        )
+        reward, terms = self.reward_table(x)
+        for k, v in terms.items():
+            self.episode_terms[k] += v
+        # termination / truncation
+        term = held.copy()
+        outcome = np.where(held, OUTCOME_SUCCESS, OUTCOME_RUNNING)
+        if cfg.terminate_on_collision:
+            c = self.collision & ~term
+            outcome = np.where(c, OUTCOME_COLLISION, outcome)
+            term |= c
+        if cfg.view_loss_reset_after >= 0:
+            lost = (self.lost_time > cfg.view_loss_reset_after) & ~term
+            outcome = np.where(lost, OUTCOME_TRACKING, outcome)
+            term |= lost
+        gf = (self.attempts >= cfg.max_grasp_attempts) & ~term
+        outcome = np.where(gf, OUTCOME_GRASP_FAIL, outcome)
+        term |= gf
+        trunc = (self.steps >= cfg.max_steps) & ~term
+        outcome = np.where(trunc, OUTCOME_TIMEOUT, outcome)
+        self.outcome = outcome
+        self._write_obs()
+        return StepResult(self._obs, reward.astype(np.float32), term, trunc, terms)
+
+    # ------------------------------------------------------------------ physics
+    def _physics_confirm(self, idx: np.ndarray) -> np.ndarray:
+        from karl.sim.physics import PhysicsGraspCheck
+
+        if self._physics is None:
+            self._physics = PhysicsGraspCheck(self.obj, self.cfg.scene)
+        out = np.zeros(idx.size, bool)
+        for k, i in enumerate(idx):
+            out[k] = self._physics.check(
+                q=self.q[i], p_world_obj=self.motion.p_world_obj[i], q_world_obj=self.motion.q_world_obj[i],
+                v_world=self.motion.v_world[i],
+            ).held
+        return out
+
+    # ------------------------------------------------------------------ views
+    def true_T_world_obj(self) -> np.ndarray:
+        """Ground-truth object poses (N, 4, 4)."""
+        return make_T(self.motion.p_world_obj, self.motion.q_world_obj)
+
+    def T_world_tcp(self) -> np.ndarray:
+        return self._fk() @ self.T_tool0_tcp
+
+    def T_world_cam(self) -> np.ndarray:
+        """Wrist camera poses (N, 4, 4), OpenCV convention."""
+        return self._fk() @ self.T_tool0_cam

@@ -1,0 +1,99 @@
+"""Configuration of the batched eye-on-hand environment (``karl/config/env.toml``)."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+from karl.config import builtin_path, check_version, from_dict, read_toml
+from karl.errors import ConfigError, UnknownNameError
+from karl.sim.config import SCENES, load_motions, load_workspaces
+
+START_MODES = ("home", "center", "random")
+OBJECT_STARTS = ("boundary", "near")
+LOST_SOURCES = ("ekf", "last")
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Settings of :class:`~karl.sim.batched_env.KarlVecEnv` (units: m, s, Hz, rad unless ``_deg``).
+
+    See ``karl/config/env.toml`` for the meaning of each key.
+    """
+
+    version: int = 1
+    object: str = "cylinder"
+    scene: str = "simple"
+    workspace: str = "W_EARL"
+    motions: dict[str, float] = field(default_factory=lambda: {"linear": 0.7, "random": 0.3})
+    control_hz: float = 10.0
+    episode_time: float = 35.0
+    start: str = "center"
+    start_noise: float = 0.15
+    object_start: str = "boundary"
+    near_radius: float = 0.12
+    view_loss_reset_after: float = -1.0
+    terminate_on_collision: bool = True
+    close_distance: float = 0.025
+    close_max_joint_speed: float = 0.6
+    physics_check: bool = False
+    blackout_prob: float = 0.0
+    blackout_time: tuple[float, float] = (1.0, 3.0)
+    blackout_start: tuple[float, float] = (2.0, 8.0)
+    pose_noise_pos: float = 0.005
+    pose_noise_rot_deg: float = 2.0
+    lost_pose_source: str = "ekf"
+    reopen_delay: float = 0.5
+    max_grasp_attempts: int = 3
+
+    def validate(self) -> None:
+        if self.scene not in SCENES:
+            raise UnknownNameError("scene", self.scene, SCENES)
+        ws = load_workspaces()
+        if self.workspace not in ws:
+            raise UnknownNameError("workspace", self.workspace, ws)
+        ms = load_motions()
+        for m, p in self.motions.items():
+            if m not in ms:
+                raise UnknownNameError("motion", m, ms)
+            if p < 0:
+                raise ConfigError(f"motion probability for {m!r} must be ≥ 0 (got {p})")
+        if not self.motions or sum(self.motions.values()) <= 0:
+            raise ConfigError("motions needs at least one pattern with positive probability")
+        if self.start not in START_MODES:
+            raise UnknownNameError("start mode", self.start, START_MODES)
+        if self.object_start not in OBJECT_STARTS:
+            raise UnknownNameError("object start", self.object_start, OBJECT_STARTS)
+        if self.lost_pose_source not in LOST_SOURCES:
+            raise UnknownNameError("lost pose source", self.lost_pose_source, LOST_SOURCES)
+        if self.control_hz <= 0 or self.episode_time <= 0:
+            raise ConfigError("control_hz and episode_time must be positive")
+        if not 0 <= self.blackout_prob <= 1:
+            raise ConfigError("blackout_prob must be in [0, 1]")
+        if self.max_grasp_attempts < 1:
+            raise ConfigError("max_grasp_attempts must be ≥ 1")
+
+    @property
+    def dt(self) -> float:
+        """Control period (s)."""
+        return 1.0 / self.control_hz
+
+    @property
+    def max_steps(self) -> int:
+        return int(round(self.episode_time * self.control_hz))
+
+    def replace(self, **overrides: Any) -> "EnvConfig":
+        """A validated copy with some keys changed (unknown keys are a ConfigError)."""
+        data = {**dataclasses.asdict(self), **overrides}
+        return from_dict(EnvConfig, data, "env overrides")
+
+
+@lru_cache(maxsize=4)
+def load_env_config(path: Path | None = None) -> EnvConfig:
+    path = path or builtin_path("env")
+    data = read_toml(path)
+    check_version(data, 1, str(path))
+    return from_dict(EnvConfig, data, str(path))

@@ -1,0 +1,137 @@
+"""Stable-baselines3 ``VecEnv`` over :class:`~karl.sim.batched_sim.BatchedSim`.
+
+SB3 contract (``stable_baselines3/common/vec_env/base_vec_env.py``):
+
+* ``reset()`` returns observations only; per-env reset infos go to ``reset_infos``;
+  ``seed()`` applies at the next reset.
+* ``step_wait()`` returns ``(obs, rewards, dones, infos)`` with ``done = terminated or
+  truncated``; finished envs are reset at once, their last observation is in
+  ``infos[i]["terminal_observation"]`` and ``infos[i]["TimeLimit.truncated"]`` is True
+  exactly when the episode ended by the time limit (PPO then bootstraps the value).
+* Finished episodes also carry ``infos[i]["episode"] = {"r", "l", "t"}`` (as SB3's Monitor
+  writes it) plus ``outcome``, ``is_success`` and ``time_to_grasp`` (s).
+
+Per-step per-env data beyond that lives in arrays on ``env.sim`` (``visible``,
+``collision``, ``dist``, ``outcome`` ...), not in dicts.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices
+
+from karl.control.observation import OBS_BOUND, OBS_DIM
+from karl.control.rewards import RewardWeights
+from karl.objects.spec import ObjectSpec
+from karl.sim.batched_sim import OUTCOME_NAMES, OUTCOME_SUCCESS, BatchedSim
+from karl.sim.env_config import EnvConfig
+
+OBSERVATION_SPACE = spaces.Box(-OBS_BOUND, OBS_BOUND, (OBS_DIM,), np.float32)
+ACTION_SPACE = spaces.Box(-1.0, 1.0, (7,), np.float32)
+
+
+class KarlVecEnv(VecEnv):
+    """N eye-on-hand envs in one process, stepping in lock-step with auto-reset."""
+
+    def __init__(
+        self,
+        num_envs: int,
+        cfg: EnvConfig | None = None,
+        reward_weights: RewardWeights | None = None,
+        seed: int | None = 0,
+        obj: ObjectSpec | None = None,
+    ) -> None:
+        self.sim = BatchedSim(num_envs, cfg, reward_weights, seed=seed, obj=obj)
+        super().__init__(self.sim.n, OBSERVATION_SPACE, ACTION_SPACE)
+        self._actions: np.ndarray | None = None
+        self._ep_return = np.zeros(self.num_envs)
+        self._ep_len = np.zeros(self.num_envs, int)
+        self._pending_seed: int | None = None
+        self.render_mode = None
+
+    # -- stage switching (curriculum) -------------------------------------------
+    def set_stage(self, cfg: EnvConfig, reward_weights: RewardWeights) -> None:
+        """Swap env settings and reward weights; all envs restart on the next step."""
+        from karl.control.rewards import RewardTable
+
+        sim = self.sim
+        if cfg.object != sim.cfg.object or cfg.scene != sim.cfg.scene:
+            self.sim = BatchedSim(self.num_envs, cfg, reward_weights, seed=int(sim.rng.integers(2**31)))
+        else:
+            sim.cfg = cfg
+            sim.reward_table = RewardTable(reward_weights)
+            sim.workspace = __import__("karl.sim.config", fromlist=["get_workspace"]).get_workspace(cfg.workspace)
+            sim._configure_motions()
+            sim.reset(np.arange(self.num_envs))
+        self._ep_return[:] = 0
+        self._ep_len[:] = 0
+
+    # -- VecEnv API ---------------------------------------------------------------
+    def reset(self) -> np.ndarray:
+        if self._pending_seed is not None:
+            self.sim.rng = np.random.default_rng(self._pending_seed)
+            self._pending_seed = None
+        obs = self.sim.reset(np.arange(self.num_envs)).copy()
+        self._ep_return[:] = 0
+        self._ep_len[:] = 0
+        self.reset_infos = [{} for _ in range(self.num_envs)]
+        return obs
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self._actions = np.asarray(actions).reshape(self.num_envs, -1)
+
+    def step_wait(self):
+        assert self._actions is not None, "step_async must be called before step_wait"
+        r = self.sim.step(self._actions)
+        self._actions = None
+        self._ep_return += r.reward
+        self._ep_len += 1
+        dones = r.terminated | r.truncated
+        infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
+        obs = r.obs
+        done_idx = np.flatnonzero(dones)
+        if done_idx.size:
+            sim = self.sim
+            term_obs = obs[done_idx].copy()
+            for k, i in enumerate(done_idx):
+                infos[i] = {
+                    "terminal_observation": term_obs[k],
+                    "TimeLimit.truncated": bool(r.truncated[i] and not r.terminated[i]),
+                    "episode": {"r": float(self._ep_return[i]), "l": int(self._ep_len[i]), "t": 0.0},
+                    "outcome": OUTCOME_NAMES[int(sim.outcome[i])],
+                    "is_success": bool(sim.outcome[i] == OUTCOME_SUCCESS),
+                    "time_to_grasp": float(sim.time_to_grasp[i]),
+                    "ever_lost": bool(sim.ever_lost[i]),
+                    "reward_terms": {k2: float(v[i]) for k2, v in sim.episode_terms.items()},
+                }
+            self._ep_return[done_idx] = 0
+            self._ep_len[done_idx] = 0
+            obs = sim.reset(done_idx)
+        return obs.copy(), r.reward.copy(), dones, infos
+
+    def close(self) -> None:
+        pass
+
+    def seed(self, seed: int | None = None) -> Sequence[None | int]:
+        self._pending_seed = seed
+        return [seed] * self.num_envs
+
+    def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
+        return [getattr(self, attr_name)] * len(self._get_indices(indices))
+
+    def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
+        setattr(self, attr_name, value)
+
+    def env_method(self, method_name: str, *method_args, indices: VecEnvIndices = None, **method_kwargs) -> list[Any]:
+        out = getattr(self, method_name)(*method_args, **method_kwargs)
+        return [out] * len(self._get_indices(indices))
+
+    def env_is_wrapped(self, wrapper_class, indices: VecEnvIndices = None) -> list[bool]:
+        return [False] * len(self._get_indices(indices))
+
+    def get_images(self) -> Sequence[np.ndarray | None]:
+        return [None] * self.num_envs
