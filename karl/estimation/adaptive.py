@@ -1,48 +1,113 @@
-"""Innovation-driven fading memory: the adaptive variant (beyond KARL).
+"""Interacting multiple models (IMM) on the pose error state: the adaptive variant (beyond KARL).
 
-KARL's EKF "update size cannot be tuned for different object speeds" (paper §V-D): with a fixed Q
-the filter is either smooth and slow to follow a speed change, or quick and noisy.  Scaling Q
-itself reacts slowly (Q only adds ``q dt`` of velocity variance per step), so the adaptation here
-inflates the whole propagated covariance instead — a fading-memory filter whose fading factor is
-driven by the normalised innovation squared (NIS), in the spirit of strong-tracking filters::
+KARL's EKF "update size cannot be tuned for different object speeds" (paper §V-D): one fixed Q
+makes the filter either smooth and slow to follow a change of speed, or quick and noisy.  The IMM
+runs two constant-velocity models on the same state — *smooth* (``[noise]`` densities) and
+*manoeuvre* (``[adaptive]`` densities, much larger) — and lets the measurements weigh them.
 
-    ν  = min(yᵀ S⁻¹ y, max_nis) / 6          (E[ν] = 1 for a consistent filter)
-    e ← (1 − α) e + α ν                       (after every fresh measurement, accepted or gated)
-    λ  = clip(e / nis_threshold, 1, max_fading)
-    P⁻ = λ F P Fᵀ + Q                         (next prediction)
+One IMM cycle for mode probabilities ``μ`` (M,) and the Markov matrix ``Π`` (``Π[i, j]`` = P(model
+i → j) per step, from mean sojourn times ``τ``: ``Π[j, j] = exp(−dt/τ_j)``)::
 
-On steady motion ``e`` stays near 1, λ = 1 and the filter is the fixed one.  A manoeuvre that the
-constant-velocity model misses raises ν for a few steps; P (and the velocity uncertainty in it)
-grows geometrically, the gain grows and the velocity estimate catches up within a few steps; the
-innovations shrink and λ returns to 1.  Rejected measurements count (capped), so a persistent
-disagreement opens the filter up instead of being ignored.
+    mixing     c_j = Σ_i Π_ij μ_i,   μ_{i|j} = Π_ij μ_i / c_j
+               δ_ij = x_i ⊟ x_j,     δ̄_j = Σ_i μ_{i|j} δ_ij
+               x0_j = x_j ⊞ δ̄_j,     P0_j = Σ_i μ_{i|j} (P_i + (δ_ij − δ̄_j)(δ_ij − δ̄_j)ᵀ)
+    predict    each model from (x0_j, P0_j) with its own Q_j;   μ ← c
+    update     each model with the same pose;  log μ_j += log N(y_j; 0, S_j);  normalise
+    output     δ_j = x_j ⊟ x_0,  δ̄ = Σ μ_j δ_j,  x̂ = x_0 ⊞ δ̄,  P̂ = Σ μ_j (P_j + (δ_j − δ̄)(δ_j − δ̄)ᵀ)
+
+``⊟``/``⊞`` are the error-state difference and injection of :mod:`karl.estimation.model`
+(``[p_a − p_b, log(q_a ⊗ q_b⁻¹), v_a − v_b, w_a − w_b]``).  A measurement is gated out only when
+it fails the χ² gate under every model, so a genuine manoeuvre passes under the manoeuvre model
+while the smooth model still rejects it.
+
+Arrays: model axis first for states (``p`` (M, ..., 3), ``P`` (M, ..., 12, 12)), last for ``μ``
+(..., M).
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import NDArray
 
-from karl.estimation.config import AdaptiveConfig
-from karl.estimation.model import DIM_Z
+from karl.estimation.config import AdaptiveConfig, NoiseConfig
+from karl.geometry import quat_conj, quat_mul, quat_to_rotvec, rotvec_to_quat
 
-
-def update_nis_average(ema: ArrayLike, d2: ArrayLike, used: ArrayLike, cfg: AdaptiveConfig) -> NDArray[np.float64]:
-    """New smoothed normalised innovation ``e`` (1) from the previous ``ema`` and this step's ``d2``.
-
-    ``d2`` = ``yᵀ S⁻¹ y`` of this step's fresh measurement (NaN counts as ``max_nis``); only entries
-    with ``used`` True change.  Shapes broadcast.
-    """
-    ema = np.asarray(ema, dtype=float)
-    d2 = np.nan_to_num(np.asarray(d2, dtype=float), nan=cfg.max_nis, posinf=cfg.max_nis)
-    nu = np.minimum(d2, cfg.max_nis) / DIM_Z
-    new = (1.0 - cfg.ema_alpha) * ema + cfg.ema_alpha * nu
-    return np.where(np.asarray(used, dtype=bool), new, ema)
+FloatArray = NDArray[np.float64]
 
 
-def fading_factor(ema: ArrayLike, cfg: AdaptiveConfig) -> NDArray[np.float64]:
-    """Fading factor λ (1) for the next prediction: ``clip(e / nis_threshold, 1, max_fading)``; 1 when off."""
-    ema = np.asarray(ema, dtype=float)
-    if not cfg.enabled:
-        return np.ones_like(ema)
-    return np.clip(ema / cfg.nis_threshold, 1.0, cfg.max_fading)
+def model_densities(noise: NoiseConfig, adaptive: AdaptiveConfig) -> tuple[FloatArray, FloatArray]:
+    """Per-model (smooth, manoeuvre) linear (m²/s³) and angular (rad²/s³) acceleration densities."""
+    return (
+        np.array([noise.accel_density, adaptive.manoeuvre_accel_density]),
+        np.array([noise.ang_accel_density, adaptive.manoeuvre_ang_accel_density]),
+    )
+
+
+def transition_matrix(dt: float, adaptive: AdaptiveConfig) -> FloatArray:
+    """Markov matrix ``Π`` (2, 2) for a step of ``dt`` s: ``Π[j, j] = exp(−dt / τ_j)``."""
+    a = math.exp(-dt / adaptive.smooth_sojourn_s)
+    b = math.exp(-dt / adaptive.manoeuvre_sojourn_s)
+    return np.array([[a, 1.0 - a], [1.0 - b, b]])
+
+
+def initial_probs(adaptive: AdaptiveConfig) -> FloatArray:
+    """Mode probabilities (2,) right after (re)initialisation."""
+    return np.array([adaptive.initial_smooth_prob, 1.0 - adaptive.initial_smooth_prob])
+
+
+def boxminus(p_a, q_a, v_a, w_a, p_b, q_b, v_b, w_b) -> FloatArray:
+    """Error-state difference ``x_a ⊟ x_b`` (..., 12)."""
+    return np.concatenate([p_a - p_b, quat_to_rotvec(quat_mul(q_a, quat_conj(q_b))), v_a - v_b, w_a - w_b], -1)
+
+
+def boxplus(p, q, v, w, d):
+    """Injection ``x ⊞ δ``: ``(p + δp, exp(δθ) ⊗ q, v + δv, w + δω)`` with the quaternion renormalised."""
+    qn = quat_mul(rotvec_to_quat(d[..., 3:6]), q)
+    qn = qn / np.linalg.norm(qn, axis=-1, keepdims=True)
+    return p + d[..., 0:3], qn, v + d[..., 6:9], w + d[..., 9:12]
+
+
+def _outer(a: FloatArray) -> FloatArray:
+    return a[..., :, None] * a[..., None, :]
+
+
+def imm_mix(mu: FloatArray, Pi: FloatArray, p, q, v, w, P):
+    """Mixing step: returns ``(p0, q0, v0, w0, P0, c)`` with the same shapes and ``c`` (..., M)."""
+    M = mu.shape[-1]
+    c = mu @ Pi  # c_j = Σ_i μ_i Π_ij
+    out_p, out_q, out_v, out_w, out_P = [], [], [], [], []
+    for j in range(M):
+        wts = [Pi[i, j] * mu[..., i] / c[..., j] for i in range(M)]  # μ_{i|j}
+        d = [boxminus(p[i], q[i], v[i], w[i], p[j], q[j], v[j], w[j]) for i in range(M)]
+        dbar = sum(wt[..., None] * di for wt, di in zip(wts, d))
+        pj, qj, vj, wj = boxplus(p[j], q[j], v[j], w[j], dbar)
+        Pj = sum(wt[..., None, None] * (P[i] + _outer(d[i] - dbar)) for i, wt in enumerate(wts))
+        out_p.append(pj)
+        out_q.append(qj)
+        out_v.append(vj)
+        out_w.append(wj)
+        out_P.append(0.5 * (Pj + np.swapaxes(Pj, -1, -2)))
+    return np.stack(out_p), np.stack(out_q), np.stack(out_v), np.stack(out_w), np.stack(out_P), c
+
+
+def imm_combine(mu: FloatArray, p, q, v, w, P):
+    """Moment-matched output ``(p, q, v, w, P)`` (model axis removed) around model 0's state."""
+    M = mu.shape[-1]
+    d = [boxminus(p[j], q[j], v[j], w[j], p[0], q[0], v[0], w[0]) for j in range(M)]
+    dbar = sum(mu[..., j, None] * d[j] for j in range(M))
+    pc, qc, vc, wc = boxplus(p[0], q[0], v[0], w[0], dbar)
+    Pc = sum(mu[..., j, None, None] * (P[j] + _outer(d[j] - dbar)) for j in range(M))
+    return pc, qc, vc, wc, 0.5 * (Pc + np.swapaxes(Pc, -1, -2))
+
+
+def update_mode_probs(mu: FloatArray, loglik: FloatArray, used: NDArray[np.bool_]) -> FloatArray:
+    """``μ_j ∝ μ_j exp(loglik_j)`` where ``used`` (...,), unchanged elsewhere.  ``loglik`` (..., M)."""
+    ll = np.where(np.isfinite(loglik), loglik, -np.inf)
+    m = np.max(ll, axis=-1, keepdims=True)
+    m = np.where(np.isfinite(m), m, 0.0)
+    w = mu * np.exp(ll - m)
+    s = w.sum(-1, keepdims=True)
+    new = np.where(s > 0.0, w / np.where(s > 0.0, s, 1.0), mu)
+    return np.where(np.asarray(used, bool)[..., None], new, mu)

@@ -1,14 +1,19 @@
 """Batched error-state EKF: N independent object-pose filters as (N, ...) arrays.
 
-Same model, gating, loss handling and adaptation as :class:`~karl.estimation.ekf.PoseEKF` (and
-numerically equal to it, see ``tests/test_estimation_batched.py``), with no per-env Python objects:
-every step is a fixed number of vectorised numpy operations on ``(N, 12, 12)`` covariances and a
+Same model, gating, loss handling and re-initialisation as :class:`~karl.estimation.ekf.PoseEKF`
+(numerically equal to it, see ``tests/test_estimation_batched.py``), with no per-env Python objects:
+each step is a fixed number of vectorised numpy operations on ``(N, 12, 12)`` covariances and a
 hand-vectorised Cholesky solve on the ``(N, 6, 6)`` innovation covariances.  Invalid or missing
 measurements are per env (``valid`` mask or NaN); those envs are left untouched by the update
 (or re-use their last observation in ``last_observation`` mode).
 
-Shapes: ``p_world_obj`` (N, 3) m, ``q_world_obj`` (N, 4) wxyz world←obj, ``v_world`` (N, 3) m/s,
-``w_world`` (N, 3) rad/s, ``P`` (N, 12, 12) on the error state ``[δp, δθ, δv, δω]``.
+With ``adaptive`` (default: ``cfg.adaptive.enabled``) every env runs the two-model IMM of
+:mod:`karl.estimation.adaptive`; the model states are stacked model-major in ``(M·N, ...)``
+arrays (row ``j·N + e`` = model j of env e) so that both models share one vectorised pass, and the
+public ``p``/``q``/``v``/``w``/``P`` are the moment-matched combination.
+
+Shapes: ``p`` (N, 3) m = ``p_world_obj``, ``q`` (N, 4) wxyz world←obj, ``v`` (N, 3) m/s world,
+``w`` (N, 3) rad/s world, ``P`` (N, 12, 12) on the error state ``[δp, δθ, δv, δω]``.
 """
 
 from __future__ import annotations
@@ -16,7 +21,14 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from karl.estimation.adaptive import fading_factor, update_nis_average
+from karl.estimation.adaptive import (
+    imm_combine,
+    imm_mix,
+    initial_probs,
+    model_densities,
+    transition_matrix,
+    update_mode_probs,
+)
 from karl.estimation.config import EKFConfig, load_ekf_config
 from karl.estimation.ekf import EstimatorStateError
 from karl.estimation.gating import grasp_allowed_for, valid_pose_measurements
@@ -31,38 +43,49 @@ from karl.estimation.model import (
     gate_threshold,
     initial_covariance,
     measurement_noise_diag,
-    process_noise,
     rot_and_left_jacobian,
 )
 from karl.geometry import make_T, mat_to_quat, quat_conj, quat_mul, quat_normalize, quat_to_rotvec, rotvec_to_quat
+from filterpy.common import Q_continuous_white_noise
 
 FloatArray = NDArray[np.float64]
 
+_LOG_2PI = float(np.log(2.0 * np.pi))
+_IDX_LIN = [0, 1, 2, 6, 7, 8]
+_IDX_ANG = [3, 4, 5, 9, 10, 11]
 
-def chol_solve(S: FloatArray, B: FloatArray) -> tuple[FloatArray, NDArray[np.bool_]]:
-    """Solve ``S X = B`` for symmetric positive-definite ``S`` (N, m, m), ``B`` (N, m, k).
 
-    Vectorised over N with a Python loop over the m columns (fast for small m, unlike a LAPACK
-    call per matrix).  Returns ``(X (N, m, k), ok (N,))``; ``ok`` is False where ``S`` is not
-    positive definite (those rows of ``X`` are NaN).
+def spd_inv3(S: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Inverse and log-determinant of symmetric positive-definite 3×3 matrices ``S`` (N, 3, 3).
+
+    Closed-form Cholesky ``S = L Lᵀ`` on (N,) vectors (much faster than a LAPACK call per matrix),
+    then ``S⁻¹ = L⁻ᵀ L⁻¹``.  Returns ``(S⁻¹ (N, 3, 3), log det S (N,))``; NaN where ``S`` is not
+    positive definite.
     """
-    n, m, _ = S.shape
-    L = np.zeros_like(S)
-    for j in range(m):
-        Lj = L[:, j, :j]
-        d = S[:, j, j] - np.einsum("nk,nk->n", Lj, Lj)
-        ljj = np.sqrt(np.where(d > 0.0, d, np.nan))
-        L[:, j, j] = ljj
-        if j + 1 < m:
-            L[:, j + 1 :, j] = (S[:, j + 1 :, j] - (L[:, j + 1 :, :j] @ Lj[:, :, None])[..., 0]) / ljj[:, None]
-    ok = np.isfinite(np.diagonal(L, axis1=1, axis2=2)).all(-1)
-    Y = np.empty_like(B)
-    for i in range(m):  # forward: L Y = B
-        Y[:, i] = (B[:, i] - (L[:, i : i + 1, :i] @ Y[:, :i])[:, 0]) / L[:, i, i, None]
-    X = np.empty_like(B)
-    for i in range(m - 1, -1, -1):  # backward: Lᵀ X = Y
-        X[:, i] = (Y[:, i] - (L[:, i + 1 :, i][:, None, :] @ X[:, i + 1 :])[:, 0]) / L[:, i, i, None]
-    return X, ok
+    a, b, c = S[:, 0, 0], S[:, 1, 0], S[:, 2, 0]
+    d, e, f = S[:, 1, 1], S[:, 2, 1], S[:, 2, 2]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        l00 = np.sqrt(np.where(a > 0.0, a, np.nan))
+        l10 = b / l00
+        l20 = c / l00
+        t = d - l10 * l10
+        l11 = np.sqrt(np.where(t > 0.0, t, np.nan))
+        l21 = (e - l20 * l10) / l11
+        t = f - l20 * l20 - l21 * l21
+        l22 = np.sqrt(np.where(t > 0.0, t, np.nan))
+        m00, m11, m22 = 1.0 / l00, 1.0 / l11, 1.0 / l22  # M = L⁻¹ (lower triangular)
+        m10 = -l10 * m00 * m11
+        m21 = -l21 * m11 * m22
+        m20 = -(l20 * m00 + l21 * m10) * m22
+        i00 = m00 * m00 + m10 * m10 + m20 * m20  # S⁻¹ = Mᵀ M
+        i01 = m10 * m11 + m20 * m21
+        i02 = m20 * m22
+        i11 = m11 * m11 + m21 * m21
+        i12 = m21 * m22
+        i22 = m22 * m22
+        logdet = 2.0 * (np.log(l00) + np.log(l11) + np.log(l22))
+    Si = np.stack([i00, i01, i02, i01, i11, i12, i02, i12, i22], -1).reshape(-1, 3, 3)
+    return Si, logdet
 
 
 def _skew(a: FloatArray) -> FloatArray:
@@ -72,50 +95,85 @@ def _skew(a: FloatArray) -> FloatArray:
     return np.stack([o, -z, y, z, o, -x, -y, x, o], -1).reshape(-1, 3, 3)
 
 
+def _sym(P: FloatArray) -> FloatArray:
+    return 0.5 * (P + np.swapaxes(P, -1, -2))
+
+
 class BatchedPoseEKF:
-    """N error-state pose EKFs in arrays.
+    """N error-state pose EKFs (or two-model IMMs) in arrays.
 
     :param n: number of envs.
     :param cfg: filter config (built-in ``ekf.toml`` when None).
+    :param adaptive: run the IMM variant; None follows ``cfg.adaptive.enabled``.
 
     All envs start uninitialised; :meth:`reset` or the first valid measurement initialises one.
-    Array attributes (leading dimension N): ``p`` (N, 3), ``q`` (N, 4), ``v`` (N, 3), ``w`` (N, 3),
-    ``P`` (N, 12, 12), ``initialized`` (N,) bool, ``time_since_update`` (N,) s, ``nis`` (N,),
-    ``status`` (N,) int8 (``STATUS_*`` of :mod:`karl.estimation.model`), ``fading`` (N,) fading factor λ of the next prediction,
-    ``n_rejected`` (N,) consecutive gated measurements.
+    Per-env arrays: ``initialized`` (N,) bool, ``time_since_update`` (N,) s since the last accepted
+    fresh pose, ``nis`` (N,) ``yᵀS⁻¹y`` of this step's update (the smallest over the models),
+    ``status`` (N,) int8 (``STATUS_*`` of :mod:`karl.estimation.model`), ``n_rejected`` (N,)
+    consecutive gated measurements, ``mode_probs`` (N, M) IMM mode probabilities (smooth,
+    manoeuvre); M = 1 for the fixed filter.
+
+    Implementation note: F, Q, H and R never couple the translational pair ``(δp, δv)`` with the
+    rotational pair ``(δθ, δω)``, and neither do the Joseph update or the reset Jacobian, so the
+    12×12 covariance stays block-diagonal exactly; it is stored and updated as two 6×6 blocks
+    (``P_lin`` over ``[δp, δv]``, ``P_ang`` over ``[δθ, δω]``) and :attr:`P` assembles the 12×12 form.
+    The IMM's mixing spread terms would couple the blocks; those cross terms are dropped (a
+    block-diagonal moment match).
     """
 
-    def __init__(self, n: int, cfg: EKFConfig | None = None) -> None:
+    def __init__(self, n: int, cfg: EKFConfig | None = None, *, adaptive: bool | None = None) -> None:
         if n < 1:
             raise EstimatorStateError(f"n must be >= 1, got {n}")
-        self.n = int(n)
+        self.n = N = int(n)
         self.cfg = load_ekf_config() if cfg is None else cfg
-        self._r = measurement_noise_diag(self.cfg.noise)
-        self._r_stale = self._r * self.cfg.loss.stale_r_scale
-        self._P0 = initial_covariance(self.cfg.init)
+        self.adaptive = self.cfg.adaptive.enabled if adaptive is None else bool(adaptive)
+        self.M = M = 2 if self.adaptive else 1
+        r = measurement_noise_diag(self.cfg.noise)
+        self._r_p, self._r_th = float(r[0]), float(r[3])  # m², rad²
+        self._stale_scale = self.cfg.loss.stale_r_scale
+        P0 = initial_covariance(self.cfg.init)
+        self._P0_lin = P0[np.ix_(_IDX_LIN, _IDX_LIN)]
+        self._P0_ang = P0[np.ix_(_IDX_ANG, _IDX_ANG)]
         self._gate = gate_threshold(self.cfg)
         self._gate3 = gate_threshold(self.cfg, dof=3)
         self._stale_mode = self.cfg.loss.mode == "last_observation"
         self._reinit_after = self.cfg.gating.reinit_after_rejections
+        if self.adaptive:
+            lin, ang = model_densities(self.cfg.noise, self.cfg.adaptive)
+            self._mu0 = initial_probs(self.cfg.adaptive)
+        else:
+            lin, ang = np.array([self.cfg.noise.accel_density]), np.array([self.cfg.noise.ang_accel_density])
+            self._mu0 = np.ones(1)
+        #: Per-row (M·N,) linear (m²/s³) and angular (rad²/s³) acceleration densities.
+        self.accel_density = np.repeat(lin, N)
+        self.ang_accel_density = np.repeat(ang, N)
         self._cache_dt: float | None = None
-        N = self.n
-        self.p = np.zeros((N, 3))
-        self.q = np.tile([1.0, 0.0, 0.0, 0.0], (N, 1))
-        self.v = np.zeros((N, 3))
-        self.w = np.zeros((N, 3))
-        self.P = np.tile(self._P0, (N, 1, 1))
+        MN = M * N
+        self._p = np.zeros((MN, 3))
+        self._q = np.tile([1.0, 0.0, 0.0, 0.0], (MN, 1))
+        self._v = np.zeros((MN, 3))
+        self._w = np.zeros((MN, 3))
+        # covariance blocks stacked: _Pb[0] = P_lin over [δp, δv], _Pb[1] = P_ang over [δθ, δω]
+        self._Pb = np.stack([np.tile(self._P0_lin, (MN, 1, 1)), np.tile(self._P0_ang, (MN, 1, 1))])
+        self.mode_probs = np.tile(self._mu0, (N, 1))
         self.initialized = np.zeros(N, dtype=bool)
         self.time_since_update = np.full(N, np.inf)
         self.nis = np.full(N, np.nan)
         self.status = np.full(N, STATUS_NONE, dtype=np.int8)
         self.n_rejected = np.zeros(N, dtype=np.int64)
-        self.nis_ema = np.ones(N)
-        self.fading = np.ones(N)
         self._z_last_p = np.zeros((N, 3))
         self._z_last_q = np.tile([1.0, 0.0, 0.0, 0.0], (N, 1))
         self._has_last = np.zeros(N, dtype=bool)
+        self._combined = None
 
-    # ------------------------------------------------------------------ set-up
+    # ------------------------------------------------------------------ helpers
+    def _rows(self, env_idx: NDArray[np.intp]) -> NDArray[np.intp]:
+        """Row indices (all models) of envs ``env_idx``."""
+        return (np.arange(self.M)[:, None] * self.n + env_idx[None, :]).reshape(-1)
+
+    def _tile(self, a: np.ndarray) -> np.ndarray:
+        return a if self.M == 1 else np.concatenate([a] * self.M, axis=0)
+
     def _index(self, mask_or_indices: ArrayLike | None) -> NDArray[np.intp]:
         if mask_or_indices is None:
             return np.arange(self.n)
@@ -126,6 +184,20 @@ class BatchedPoseEKF:
             return np.flatnonzero(sel)
         return np.asarray(sel, dtype=np.intp).reshape(-1)
 
+    def _models(self, a: np.ndarray) -> np.ndarray:
+        """(M·N, ...) -> (M, N, ...) view."""
+        return a.reshape((self.M, self.n) + a.shape[1:])
+
+    @staticmethod
+    def _assemble(Pl: FloatArray, Pa: FloatArray) -> FloatArray:
+        """Two (K, 6, 6) blocks -> (K, 12, 12) in the ``[δp, δθ, δv, δω]`` layout."""
+        P = np.zeros(Pl.shape[:-2] + (DIM_DX, DIM_DX))
+        il, ia = np.array(_IDX_LIN), np.array(_IDX_ANG)
+        P[..., il[:, None], il[None, :]] = Pl
+        P[..., ia[:, None], ia[None, :]] = Pa
+        return P
+
+    # ------------------------------------------------------------------ set-up
     def reset(
         self,
         mask_or_indices: ArrayLike | None,
@@ -156,20 +228,24 @@ class BatchedPoseEKF:
             q = quat_normalize(np.broadcast_to(np.asarray(q_world_obj, dtype=float), (k, 4)))
         if not (np.isfinite(p).all() and np.isfinite(q).all()):
             raise EstimatorStateError("reset poses must be finite")
-        self.p[idx] = p
-        self.q[idx] = q
-        self.v[idx] = 0.0 if v_world is None else np.broadcast_to(np.asarray(v_world, float), (k, 3))
-        self.w[idx] = 0.0 if w_world is None else np.broadcast_to(np.asarray(w_world, float), (k, 3))
-        self.P[idx] = self._P0
+        v = np.zeros((k, 3)) if v_world is None else np.broadcast_to(np.asarray(v_world, float), (k, 3))
+        w = np.zeros((k, 3)) if w_world is None else np.broadcast_to(np.asarray(w_world, float), (k, 3))
+        rows = self._rows(idx)
+        self._p[rows] = self._tile(p)
+        self._q[rows] = self._tile(q)
+        self._v[rows] = self._tile(v)
+        self._w[rows] = self._tile(w)
+        self._Pb[0, rows] = self._P0_lin
+        self._Pb[1, rows] = self._P0_ang
+        self.mode_probs[idx] = self._mu0
         self.initialized[idx] = True
         self.time_since_update[idx] = 0.0
         self.n_rejected[idx] = 0
-        self.nis_ema[idx] = 1.0
-        self.fading[idx] = 1.0
         self.status[idx] = STATUS_REINIT
         self._z_last_p[idx] = p
         self._z_last_q[idx] = q
         self._has_last[idx] = True
+        self._combined = None
 
     def invalidate(self, mask_or_indices: ArrayLike | None) -> None:
         """Mark envs uninitialised (e.g. a new episode with an unknown object pose)."""
@@ -183,27 +259,56 @@ class BatchedPoseEKF:
     def _model_for(self, dt: float) -> None:
         if dt != self._cache_dt:
             self._cache_dt = dt
-            self._Q_base = process_noise(dt, self.cfg.noise)
-            F = np.eye(DIM_DX)
-            F[0:3, 6:9] = dt * np.eye(3)
-            self._F_base = F
+            # per-axis constant-velocity block for unit density, order [x(3), ẋ(3)] (filterpy)
+            self._Q_unit = Q_continuous_white_noise(2, dt, 1.0, block_size=3, order_by_dim=False)
+            F = np.eye(6)
+            F[0:3, 3:6] = dt * np.eye(3)
+            self._F_lin = F
+            if self.adaptive:
+                self._Pi = transition_matrix(dt, self.cfg.adaptive)
+
+    def _mix(self) -> None:
+        """IMM mixing step on the model rows (block-diagonal moment match)."""
+        m = self._models
+        Pf = self._assemble(self._Pb[0], self._Pb[1])
+        p, q, v, w, P, c = imm_mix(self.mode_probs, self._Pi, m(self._p), m(self._q), m(self._v), m(self._w),
+                                   m(Pf))
+        MN = self.M * self.n
+        self._p, self._q, self._v, self._w = p.reshape(MN, 3), q.reshape(MN, 4), v.reshape(MN, 3), w.reshape(MN, 3)
+        P = P.reshape(MN, DIM_DX, DIM_DX)
+        il, ia = np.array(_IDX_LIN), np.array(_IDX_ANG)
+        self._Pb = np.stack([P[:, il[:, None], il[None, :]], P[:, ia[:, None], ia[None, :]]])
+        self.mode_probs = c
 
     def predict(self, dt: float) -> None:
-        """Propagate all envs by ``dt`` s: ``p ← p + v dt``, ``q ← exp(w dt) ⊗ q``, ``P ← λ F P Fᵀ + Q``."""
+        """Propagate all envs by ``dt`` s: ``p ← p + v dt``, ``q ← exp(w dt) ⊗ q``, ``P ← F P Fᵀ + Q``.
+
+        For the IMM the models are mixed first and the mode probabilities propagated.
+        """
         if not (dt > 0.0 and np.isfinite(dt)):
             raise EstimatorStateError(f"dt must be positive and finite, got {dt!r}")
         self._model_for(dt)
-        phi = self.w * dt  # (N, 3) rad
-        q = quat_mul(rotvec_to_quat(phi), self.q)
-        self.q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-        self.p = self.p + self.v * dt
+        if self.adaptive:
+            self._mix()
+        phi = self._w * dt  # (MN, 3) rad
+        q = quat_mul(rotvec_to_quat(phi), self._q)
+        self._q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+        self._p = self._p + self._v * dt
+        # translational block F = [[I, dt I], [0, I]];  rotational F = [[R(w dt), dt J_l(w dt)], [0, I]]
         Rm, Jm = rot_and_left_jacobian(phi)
-        F = np.broadcast_to(self._F_base, self.P.shape).copy()
-        F[:, 3:6, 3:6] = Rm
-        F[:, 3:6, 9:12] = Jm * dt
-        P = self.fading[:, None, None] * (F @ self.P @ np.swapaxes(F, 1, 2)) + self._Q_base  # P⁻ = λ F P Fᵀ + Q
-        self.P = 0.5 * (P + np.swapaxes(P, 1, 2))
+        MN = self._p.shape[0]
+        Fb = np.empty((2, MN, 6, 6))
+        Fb[0] = self._F_lin
+        Fb[1, :, 0:3, 0:3] = Rm
+        Fb[1, :, 0:3, 3:6] = Jm * dt
+        Fb[1, :, 3:6] = self._F_lin[3:6]
+        Fb = Fb.reshape(2 * MN, 6, 6)
+        dens = np.concatenate([self.accel_density, self.ang_accel_density])  # (2MN,)
+        Ft = np.ascontiguousarray(np.swapaxes(Fb, 1, 2))  # (matmul is slow on transposed views)
+        P = Fb @ self._Pb.reshape(2 * MN, 6, 6) @ Ft + dens[:, None, None] * self._Q_unit
+        self._Pb = _sym(P).reshape(2, MN, 6, 6)  # P⁻ = F P Fᵀ + Q
         self.time_since_update = np.where(self.initialized, self.time_since_update + dt, np.inf)
+        self._combined = None
 
     # ------------------------------------------------------------------ update
     def update(
@@ -217,7 +322,7 @@ class BatchedPoseEKF:
         are initialised from it.  Returns ``accepted`` (N,) bool: a fresh measurement was fused (or
         (re)initialised the env).  ``z_pos = None`` means no measurement anywhere.
         """
-        N = self.n
+        N, M = self.n, self.M
         if z_pos is None or z_quat is None:
             z_pos = np.full((N, 3), np.nan)
             z_quat = np.full((N, 4), np.nan)
@@ -233,43 +338,58 @@ class BatchedPoseEKF:
         fresh = ok & self.initialized
         stale = ~ok & self.initialized & self._has_last & self._stale_mode
         use = fresh | stale
-        zp = np.where(fresh[:, None], z_pos, np.where(stale[:, None], self._z_last_p, self.p))
-        zq = np.where(fresh[:, None], zq, np.where(stale[:, None], self._z_last_q, self.q))
+        zp = np.where(fresh[:, None], z_pos, np.where(stale[:, None], self._z_last_p, 0.0))
+        zq = np.where(fresh[:, None], zq, np.where(stale[:, None], self._z_last_q, np.array([1.0, 0, 0, 0])))
+        rs = np.where(stale, self._stale_scale, 1.0)  # (N,) R multiplier
 
-        # residual y = [p_meas − p, log(q_meas ⊗ q⁻¹)]  (N, 6)
-        y = np.concatenate([zp - self.p, quat_to_rotvec(quat_mul(zq, quat_conj(self.q)))], axis=-1)
-        y[~use] = 0.0
-        r = np.where(stale[:, None], self._r_stale, self._r)  # (N, 6) diag of R
-        P = self.P
-        S = P[:, :6, :6].copy()  # S = H P Hᵀ + R
-        S[:, np.arange(6), np.arange(6)] += r
-        B = np.concatenate([P[:, :6, :], y[:, :, None]], axis=2)  # (N, 6, 13)
-        X, chol_ok = chol_solve(S, B)  # [S⁻¹ H P | S⁻¹ y]
-        d2 = np.einsum("ni,ni->n", y, X[:, :, DIM_DX])  # Mahalanobis² yᵀ S⁻¹ y
-        d2 = np.where(chol_ok, d2, np.nan)
-        passed = use & (d2 <= self._gate)
-        Kt = np.where(passed[:, None, None], X[:, :, :DIM_DX], 0.0)  # Kᵀ (N, 6, 12)
-        K = np.swapaxes(Kt, 1, 2)  # (N, 12, 6)
-        dx = (K @ y[:, :, None])[..., 0]  # δx = K y  (N, 12)
-        # Joseph form P⁺ = (I − K H) P (I − K H)ᵀ + K R Kᵀ with H = [I₆ 0]
-        M = P - K @ P[:, :6, :]
-        P = (M - M[:, :, :6] @ Kt) + (K * r[:, None, :]) @ Kt
-        # re-centre; reset Jacobian G = I + ½[δθ]× on the δθ block
-        G = np.eye(3) + _skew(0.5 * dx[:, 3:6])
-        P[:, 3:6] = G @ P[:, 3:6]
-        P[:, :, 3:6] = P[:, :, 3:6] @ np.swapaxes(G, 1, 2)
-        self.P = 0.5 * (P + np.swapaxes(P, 1, 2))
-        qn = quat_mul(rotvec_to_quat(dx[:, 3:6]), self.q)
+        # --- innovation on every model row and both blocks: y = [p_meas − p, log(q_meas ⊗ q⁻¹)]
+        MN = M * N
+        use_r, rs_r = self._tile(use), self._tile(rs)
+        yb = np.empty((2, MN, 3))
+        yb[0] = self._tile(zp) - self._p  # m
+        yb[1] = quat_to_rotvec(quat_mul(self._tile(zq), quat_conj(self._q)))  # rad
+        yb[:, ~use_r] = 0.0
+        yb = yb.reshape(2 * MN, 3)
+        rb = np.concatenate([rs_r * self._r_p, rs_r * self._r_th])  # (2MN,) variance, m² | rad²
+        P = self._Pb.reshape(2 * MN, 6, 6)
+        Si, logdet = spd_inv3(P[:, :3, :3] + rb[:, None, None] * np.eye(3))  # S = H P Hᵀ + R, H = [I₃ 0]
+        Siy = (Si @ yb[:, :, None])[..., 0]
+        d2b = np.einsum("ni,ni->n", yb, Siy).reshape(2, MN)  # per-block yᵀ S⁻¹ y
+        d2 = d2b[0] + d2b[1]
+        d2_env = np.min(np.where(np.isfinite(d2), d2, np.inf).reshape(M, N), axis=0)
+        passed = use & (d2_env <= self._gate)  # gated out only when every model rejects it
+        passed_r = self._tile(passed) & np.isfinite(d2)
+
+        # --- correction per block: K = P Hᵀ S⁻¹, δx = K y, Joseph form
+        # P⁺ = (I − K H) P (I − K H)ᵀ + K R Kᵀ;  with H = [I₃ 0]: (I − K H) P = P − K P[:3],
+        # (·)(I − K H)ᵀ = (·) − (·)[:, :3] Kᵀ
+        pr2 = np.concatenate([passed_r, passed_r])
+        K = np.where(pr2[:, None, None], P[:, :, :3] @ Si, 0.0)  # (2MN, 6, 3)
+        Kt = np.where(pr2[:, None, None], Si @ P[:, :3, :], 0.0)  # Kᵀ = S⁻¹ H P (S, P symmetric), contiguous
+        dx = (K @ yb[:, :, None])[..., 0].reshape(2, MN, 6)  # [δp, δv] | [δθ, δω]
+        Mj = P - K @ P[:, :3, :]
+        P = (Mj - Mj[:, :, :3] @ Kt) + (K * rb[:, None, None]) @ Kt
+        # re-centre; reset Jacobian G = I + ½[δθ]× on the δθ rows/columns of the rotational block
+        Gt = np.eye(3) + _skew(-0.5 * dx[1, :, 0:3])  # Gᵀ = I − ½[δθ]×
+        G = np.eye(3) + _skew(0.5 * dx[1, :, 0:3])
+        Pa = P[MN:]
+        Pa[:, 0:3] = G @ Pa[:, 0:3]
+        Pa[:, :, 0:3] = Pa[:, :, 0:3] @ Gt
+        self._Pb = _sym(P).reshape(2, MN, 6, 6)
+        qn = quat_mul(rotvec_to_quat(dx[1, :, 0:3]), self._q)
         qn = qn / np.linalg.norm(qn, axis=-1, keepdims=True)
-        self.q = np.where(passed[:, None], qn, self.q)
-        self.p = self.p + dx[:, 0:3]
-        self.v = self.v + dx[:, 6:9]
-        self.w = self.w + dx[:, 9:12]
+        self._q = np.where(passed_r[:, None], qn, self._q)
+        self._p = self._p + dx[0, :, 0:3]
+        self._v = self._v + dx[0, :, 3:6]
+        self._w = self._w + dx[1, :, 3:6]
+        if self.adaptive:
+            loglik = (-0.5 * (d2 + logdet[:MN] + logdet[MN:] + 6 * _LOG_2PI)).reshape(M, N).T  # (N, M)
+            self.mode_probs = update_mode_probs(self.mode_probs, loglik, passed)
 
-        # bookkeeping
+        # --- bookkeeping
         accepted = fresh & passed
         gated = fresh & ~passed
-        self.nis = np.where(use, d2, np.nan)
+        self.nis = np.where(use, d2_env, np.nan)
         status = np.full(N, STATUS_NONE, dtype=np.int8)
         status[stale & passed] = STATUS_STALE
         status[invalid] = STATUS_INVALID
@@ -281,43 +401,42 @@ class BatchedPoseEKF:
         self.n_rejected[gated] += 1
         self._z_last_p[accepted] = zp[accepted]
         self._z_last_q[accepted] = zq[accepted]
-        if self.cfg.adaptive.enabled:
-            self.nis_ema = update_nis_average(self.nis_ema, d2, fresh, self.cfg.adaptive)
-            self.fading = fading_factor(self.nis_ema, self.cfg.adaptive)
+        self._combined = None
         reinit = gated & (self.n_rejected > self._reinit_after) if self._reinit_after else np.zeros(N, bool)
         if reinit.any():
-            self._reinit_blocks(np.flatnonzero(reinit), zp, zq, y, S)
+            e = np.flatnonzero(reinit)
+            # model 0's block statistics decide which block restarts
+            self._reinit_blocks(e, zp, zq, d2b[0, e], d2b[1, e])
         if init_now.any():
             self.reset(init_now, p_world_obj=z_pos[init_now], q_world_obj=zq[init_now])
         return accepted | reinit | init_now
 
-    def _reinit_blocks(self, e: NDArray[np.intp], zp: FloatArray, zq: FloatArray, y: FloatArray,
-                       S: FloatArray) -> None:
-        """Block-wise re-initialisation of envs ``e`` at their measurements (see ``PoseEKF._reinit_blocks``)."""
-        ye, Se = y[e], S[e]
-        d2p = np.einsum("ni,ni->n", ye[:, :3], np.linalg.solve(Se[:, :3, :3], ye[:, :3, None])[..., 0])
-        d2r = np.einsum("ni,ni->n", ye[:, 3:], np.linalg.solve(Se[:, 3:, 3:], ye[:, 3:, None])[..., 0])
+    def _reinit_blocks(self, e: NDArray[np.intp], zp: FloatArray, zq: FloatArray, d2p: FloatArray,
+                       d2r: FloatArray) -> None:
+        """Block-wise re-initialisation of envs ``e`` at their measurements after persistent gate failures.
+
+        As ``PoseEKF._reinit_blocks``: the translational block (p, v) restarts when the position
+        residual alone fails its χ²(3) gate (``d2p`` (K,)), the rotational block (q, w) when the
+        rotation residual does (``d2r``), both when neither fails alone.  Velocity means are kept.
+        """
         bad_p, bad_r = ~(d2p <= self._gate3), ~(d2r <= self._gate3)
         both = ~(bad_p | bad_r)
         bad_p |= both
         bad_r |= both
-        mask = np.zeros((e.size, DIM_DX), dtype=bool)
-        mask[:, [0, 1, 2, 6, 7, 8]] = bad_p[:, None]
-        mask[:, [3, 4, 5, 9, 10, 11]] = bad_r[:, None]
-        keep = ~mask
-        Pe = self.P[e] * keep[:, :, None] * keep[:, None, :]
-        Pe[:, np.arange(DIM_DX), np.arange(DIM_DX)] += mask * np.diag(self._P0)
-        self.P[e] = Pe
-        self.p[e] = np.where(bad_p[:, None], zp[e], self.p[e])
-        self.q[e] = np.where(bad_r[:, None], zq[e], self.q[e])
+        rows = self._rows(e)
+        bp, br = self._tile(bad_p), self._tile(bad_r)
+        self._Pb[0, rows] = np.where(bp[:, None, None], self._P0_lin, self._Pb[0, rows])
+        self._Pb[1, rows] = np.where(br[:, None, None], self._P0_ang, self._Pb[1, rows])
+        self._p[rows] = np.where(bp[:, None], self._tile(zp[e]), self._p[rows])
+        self._q[rows] = np.where(br[:, None], self._tile(zq[e]), self._q[rows])
+        self.mode_probs[e] = self._mu0
         self.time_since_update[e] = 0.0
         self.n_rejected[e] = 0
-        self.nis_ema[e] = 1.0
-        self.fading[e] = 1.0
         self.status[e] = STATUS_REINIT
         self._z_last_p[e] = zp[e]
         self._z_last_q[e] = zq[e]
         self._has_last[e] = True
+        self._combined = None
 
     def step(self, dt: float, z_pos: ArrayLike | None, z_quat: ArrayLike | None,
              valid: ArrayLike | None = None) -> NDArray[np.bool_]:
@@ -325,26 +444,60 @@ class BatchedPoseEKF:
         self.predict(dt)
         return self.update(z_pos, z_quat, valid)
 
-    # ------------------------------------------------------------------ queries
-    @property
-    def mean_pos(self) -> FloatArray:
-        """Mean positions ``p_world_obj`` (N, 3), m."""
-        return self.p.copy()
+    # ------------------------------------------------------------------ belief
+    def _belief(self):
+        """Combined ``(p, q, v, w, P_lin, P_ang)`` per env (the model itself when M = 1)."""
+        if self.M == 1:
+            return self._p, self._q, self._v, self._w, self._Pb[0], self._Pb[1]
+        if self._combined is None:
+            m = self._models
+            pc, qc, vc, wc, Pc = imm_combine(self.mode_probs, m(self._p), m(self._q), m(self._v), m(self._w),
+                                             m(self._assemble(self._Pb[0], self._Pb[1])))
+            il, ia = np.array(_IDX_LIN), np.array(_IDX_ANG)
+            self._combined = (pc, qc, vc, wc, Pc[:, il[:, None], il[None, :]], Pc[:, ia[:, None], ia[None, :]])
+        return self._combined
 
     @property
-    def mean_quat(self) -> FloatArray:
+    def p(self) -> FloatArray:
+        """Mean positions ``p_world_obj`` (N, 3), m (do not modify in place)."""
+        return self._belief()[0]
+
+    @property
+    def q(self) -> FloatArray:
         """Mean orientations ``q_world_obj`` (N, 4), unit wxyz."""
-        return self.q.copy()
+        return self._belief()[1]
 
     @property
-    def mean_vel(self) -> FloatArray:
+    def v(self) -> FloatArray:
         """Mean linear velocities ``v_world`` (N, 3), m/s."""
-        return self.v.copy()
+        return self._belief()[2]
 
     @property
-    def mean_angvel(self) -> FloatArray:
+    def w(self) -> FloatArray:
         """Mean angular velocities ``w_world`` (N, 3), rad/s, world frame."""
-        return self.w.copy()
+        return self._belief()[3]
+
+    @property
+    def P(self) -> FloatArray:
+        """Error-state covariances (N, 12, 12), layout ``[δp, δθ, δv, δω]`` (the block-diagonal
+        moment-matched mixture for the IMM).  Assembled on each access."""
+        b = self._belief()
+        return self._assemble(b[4], b[5])
+
+    @property
+    def P_lin(self) -> FloatArray:
+        """Translational covariance block (N, 6, 6) over ``[δp, δv]`` (m², m²/s)."""
+        return self._belief()[4]
+
+    @property
+    def P_ang(self) -> FloatArray:
+        """Rotational covariance block (N, 6, 6) over ``[δθ, δω]`` (rad², rad²/s)."""
+        return self._belief()[5]
+
+    mean_pos = property(lambda self: self.p.copy(), doc="Copy of :attr:`p`, (N, 3) m.")
+    mean_quat = property(lambda self: self.q.copy(), doc="Copy of :attr:`q`, (N, 4) wxyz.")
+    mean_vel = property(lambda self: self.v.copy(), doc="Copy of :attr:`v`, (N, 3) m/s.")
+    mean_angvel = property(lambda self: self.w.copy(), doc="Copy of :attr:`w`, (N, 3) rad/s.")
 
     @property
     def T_world_obj(self) -> FloatArray:
@@ -359,12 +512,12 @@ class BatchedPoseEKF:
     @property
     def pos_sigma3(self) -> FloatArray:
         """3σ position radius along the worst axis, ``3 sqrt(λmax(P_pp))`` (N,), m."""
-        return 3.0 * np.sqrt(np.maximum(np.linalg.eigvalsh(self.P[:, 0:3, 0:3])[:, -1], 0.0))
+        return 3.0 * np.sqrt(np.maximum(np.linalg.eigvalsh(self.P_lin[:, 0:3, 0:3])[:, -1], 0.0))
 
     @property
     def rot_sigma3(self) -> FloatArray:
         """3σ rotation bound along the worst axis, ``3 sqrt(λmax(P_θθ))`` (N,), rad."""
-        return 3.0 * np.sqrt(np.maximum(np.linalg.eigvalsh(self.P[:, 3:6, 3:6])[:, -1], 0.0))
+        return 3.0 * np.sqrt(np.maximum(np.linalg.eigvalsh(self.P_ang[:, 0:3, 0:3])[:, -1], 0.0))
 
     @property
     def is_lost(self) -> NDArray[np.bool_]:
@@ -376,9 +529,14 @@ class BatchedPoseEKF:
         return grasp_allowed_for(self) & self.initialized
 
     def sample(self, n_samples: int, rng: np.random.Generator) -> tuple[FloatArray, FloatArray]:
-        """Poses drawn from each env's belief: ``p_world_obj`` (N, M, 3) m, ``q_world_obj`` (N, M, 4)."""
-        L = np.linalg.cholesky(self.P[:, :6, :6] + 1e-18 * np.eye(6))
-        e = np.einsum("nij,nmj->nmi", L, rng.standard_normal((self.n, n_samples, 6)))
-        p = self.p[:, None, :] + e[..., 0:3]
-        q = quat_mul(rotvec_to_quat(e[..., 3:6]), self.q[:, None, :])
-        return p, q
+        """Poses drawn from each env's belief: ``p_world_obj`` (N, S, 3) m, ``q_world_obj`` (N, S, 4).
+
+        ``δp ~ N(0, P_pp)``, ``δθ ~ N(0, P_θθ)`` (independent: the blocks do not couple); ``p = p̂ + δp``,
+        ``q = exp(δθ) ⊗ q̂``.  For the IMM the Gaussian of the combined belief is sampled.
+        """
+        p, q, _, _, Pl, Pa = self._belief()
+        Lp = np.linalg.cholesky(Pl[:, :3, :3] + 1e-18 * np.eye(3))
+        La = np.linalg.cholesky(Pa[:, :3, :3] + 1e-18 * np.eye(3))
+        ep = np.einsum("nij,nmj->nmi", Lp, rng.standard_normal((self.n, n_samples, 3)))
+        ea = np.einsum("nij,nmj->nmi", La, rng.standard_normal((self.n, n_samples, 3)))
+        return p[:, None, :] + ep, quat_mul(rotvec_to_quat(ea), q[:, None, :])

@@ -104,33 +104,32 @@ class LossConfig:
 
 @dataclass(frozen=True)
 class AdaptiveConfig:
-    """Innovation-driven fading memory (beyond KARL), see :mod:`karl.estimation.adaptive`.
+    """Interacting-multiple-model variant (beyond KARL), see :mod:`karl.estimation.adaptive`.
 
-    After each fresh measurement the normalised innovation ``ν = min(yᵀS⁻¹y, max_nis) / 6`` (1 on
-    average for a consistent filter) is smoothed, ``e ← (1 − α) e + α ν``; the next prediction
-    inflates the propagated covariance, ``P⁻ = λ F P Fᵀ + Q`` with
-    ``λ = clip(e / nis_threshold, 1, max_fading)``.
+    Two constant-velocity models share the state: the *smooth* one uses ``[noise]``'s densities,
+    the *manoeuvre* one the larger densities below; a Markov chain with the given mean sojourn
+    times switches between them and the measurements' likelihoods weigh them.
     """
 
     enabled: bool
-    """Use the adaptation; False gives the fixed filter (λ = 1)."""
-    ema_alpha: float
-    """Smoothing factor α of the innovation average, in (0, 1]."""
-    nis_threshold: float
-    """Smoothed normalised innovation above which the filter starts to fade, 1 (≥ 1)."""
-    max_fading: float
-    """Upper bound of the per-step fading factor λ, 1 (≥ 1)."""
-    max_nis: float
-    """Cap on one measurement's ``yᵀS⁻¹y`` in the average (rejected ones count too), 1."""
+    """Use the two-model IMM in :class:`BatchedPoseEKF` / :func:`make_pose_filter`; False: the fixed filter."""
+    manoeuvre_accel_density: float
+    """White linear-acceleration PSD of the manoeuvre model, per axis, m²/s³."""
+    manoeuvre_ang_accel_density: float
+    """White angular-acceleration PSD of the manoeuvre model, per axis, rad²/s³."""
+    smooth_sojourn_s: float
+    """Mean time spent in the smooth model before switching, s."""
+    manoeuvre_sojourn_s: float
+    """Mean time spent in the manoeuvre model before switching back, s."""
+    initial_smooth_prob: float
+    """Probability of the smooth model right after (re)initialisation, in (0, 1)."""
 
     def validate(self) -> None:
-        if not 0.0 < self.ema_alpha <= 1.0:
-            raise ValueError(f"ema_alpha must be in (0, 1] (got {self.ema_alpha})")
-        if not self.nis_threshold >= 1.0:
-            raise ValueError("nis_threshold must be >= 1")
-        if not self.max_fading >= 1.0:
-            raise ValueError("max_fading must be >= 1")
-        _positive("max_nis", self.max_nis)
+        for name in ("manoeuvre_accel_density", "manoeuvre_ang_accel_density", "smooth_sojourn_s",
+                     "manoeuvre_sojourn_s"):
+            _positive(name, getattr(self, name))
+        if not 0.0 < self.initial_smooth_prob < 1.0:
+            raise ValueError("initial_smooth_prob must be in (0, 1)")
 
 
 @dataclass(frozen=True)

@@ -121,9 +121,12 @@ def _rot_jl_rows(x, y, z, dt):
 
 
 class PoseEKF:
-    """Error-state EKF for one object: pose ``T_world_obj`` and twist, world frame.
+    """Error-state EKF for one object: pose ``T_world_obj`` and twist, world frame (fixed Q).
 
-    :param cfg: filter config (the built-in ``karl/config/ekf.toml`` when None).
+    :param cfg: filter config (the built-in ``karl/config/ekf.toml`` when None).  This class is
+        always the fixed-Q filter; ``cfg.adaptive`` is ignored here (the IMM variant is
+        :class:`~karl.estimation.filters.AdaptivePoseEKF`; :func:`~karl.estimation.filters.make_pose_filter`
+        picks by config).
 
     Attributes (shapes fixed; math names as in filterpy):
 
@@ -137,8 +140,6 @@ class PoseEKF:
     * ``nis``: ``yᵀ S⁻¹ y`` of the last update; :attr:`mahalanobis` is its square root.
     * ``last_status``: one of the ``STATUS_*`` codes in :mod:`karl.estimation.model`.
     * ``time_since_update``: s since the last accepted fresh pose (inf before the first).
-    * ``fading``: fading factor λ of the next prediction (1 when adaptation is off), see
-      :mod:`karl.estimation.adaptive`; ``nis_ema`` its smoothed normalised innovation.
     """
 
     def __init__(self, cfg: EKFConfig | None = None) -> None:
@@ -151,7 +152,6 @@ class PoseEKF:
         self._gate = gate_threshold(self.cfg)
         self._gate3 = gate_threshold(self.cfg, dof=3)
         self._P0_diag = np.diag(self._P0).copy()
-        self._adaptive = self.cfg.adaptive
         self._stale_mode = self.cfg.loss.mode == "last_observation"
         self._reinit_after = self.cfg.gating.reinit_after_rejections
         self._cache_dt: float | None = None
@@ -169,8 +169,6 @@ class PoseEKF:
         self.last_status = STATUS_NONE
         self.time_since_update = math.inf
         self.n_rejected = 0
-        self.nis_ema = 1.0
-        self.fading = 1.0
         self._z_last: tuple[float, ...] | None = None
         self._snapshot_prior()
         self._snapshot_post()
@@ -210,8 +208,6 @@ class PoseEKF:
         self.initialized = True
         self.time_since_update = 0.0
         self.n_rejected = 0
-        self.nis_ema = 1.0
-        self.fading = 1.0
         self.last_status = STATUS_REINIT
         self._z_last = tuple(p.tolist()) + tuple(q.tolist())
         self._snapshot_prior()
@@ -237,7 +233,7 @@ class PoseEKF:
     def predict(self, dt: float) -> None:
         """Propagate by ``dt`` s with the constant-velocity model (prior).
 
-        ``p ← p + v dt``, ``q ← exp(w dt) ⊗ q``;  ``P ← λ F P Fᵀ + Q`` with λ the fading factor.
+        ``p ← p + v dt``, ``q ← exp(w dt) ⊗ q``;  ``P ← F P Fᵀ + Q``.
         """
         if not self.initialized:
             raise EstimatorStateError("predict() before the filter was initialised (reset or first update)")
@@ -259,10 +255,7 @@ class PoseEKF:
         F[3:6, 9:12] = Jm
         self.F = F
         self.Q = self._Q_base
-        P = F @ self.P @ F.T  # P⁻ = λ F P Fᵀ + Q
-        if self.fading != 1.0:
-            P = self.fading * P
-        P = P + self.Q
+        P = F @ self.P @ F.T + self.Q  # P⁻ = F P Fᵀ + Q
         self.P = 0.5 * (P + P.T)
         self.time_since_update += dt
         self._snapshot_prior()
@@ -333,11 +326,6 @@ class PoseEKF:
             if self._reinit_after and self.n_rejected > self._reinit_after:
                 self._reinit_blocks(z)
                 return True
-        if self._adaptive.enabled and st in (STATUS_ACCEPTED, STATUS_GATED):
-            a = self._adaptive
-            nu = min(self.nis, a.max_nis) / 6.0 if math.isfinite(self.nis) else a.max_nis / 6.0
-            self.nis_ema = (1.0 - a.ema_alpha) * self.nis_ema + a.ema_alpha * nu
-            self.fading = min(max(self.nis_ema / a.nis_threshold, 1.0), a.max_fading)
         return st == STATUS_ACCEPTED
 
     def _reinit_blocks(self, z) -> None:
@@ -365,8 +353,6 @@ class PoseEKF:
         self.x, self.P = x, P
         self.time_since_update = 0.0
         self.n_rejected = 0
-        self.nis_ema = 1.0
-        self.fading = 1.0
         self.last_status = STATUS_REINIT
         self._z_last = tuple(z)
         self._snapshot_post()
@@ -491,6 +477,12 @@ class PoseEKF:
     def is_lost(self) -> bool:
         """True when :attr:`pos_sigma3` exceeds ``loss.lost_pos_sigma3`` (or before initialisation)."""
         return (not self.initialized) or self.pos_sigma3 > self.cfg.loss.lost_pos_sigma3
+
+    def grasp_allowed(self) -> bool:
+        """Premature-grasp guard (:func:`karl.estimation.gating.grasp_allowed`); False before initialisation."""
+        from karl.estimation.gating import grasp_allowed_for
+
+        return bool(self.initialized and grasp_allowed_for(self))
 
     def sample(self, n: int, rng: np.random.Generator) -> tuple[FloatArray, FloatArray]:
         """Draw ``n`` poses from the belief: ``p_world_obj`` (n, 3) m and ``q_world_obj`` (n, 4) wxyz.

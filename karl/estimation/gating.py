@@ -36,12 +36,12 @@ def valid_pose_measurements(
     """
     p = np.asarray(p_world_obj, dtype=float)
     q = np.asarray(q_world_obj, dtype=float)
-    ok = np.isfinite(p).all(-1) & np.isfinite(q).all(-1)
-    if valid is not None:
-        ok &= np.asarray(valid, dtype=bool)
-    n = np.linalg.norm(np.where(ok[:, None], q, 0.0), axis=-1)
-    ok &= n > 1e-6
-    q_unit = np.where(ok[:, None], q / np.where(ok, n, 1.0)[:, None], np.array([1.0, 0.0, 0.0, 0.0]))
+    with np.errstate(invalid="ignore", over="ignore"):
+        n = np.sqrt(np.einsum("ni,ni->n", q, q))
+        ok = np.isfinite(p).all(-1) & np.isfinite(n) & (n > 1e-6)  # finite q ⇔ finite norm
+        if valid is not None:
+            ok &= np.asarray(valid, dtype=bool)
+        q_unit = np.where(ok[:, None], q / np.where(ok, n, 1.0)[:, None], np.array([1.0, 0.0, 0.0, 0.0]))
     return ok, q_unit
 
 

@@ -134,7 +134,7 @@ def primitive_object(name: str) -> ObjectSpec:
         )
     if name == "cylinder":
         r, h = 0.03, 0.06
-        grasps = _side_grasps(r, (0.0, 0.02), 8)
+        grasps = _top_grasps(h - 0.015, 4) + _side_grasps(r, (0.0, 0.02), 8)
         return ObjectSpec(
             name="cylinder",
             parts=(GeomPart("cylinder", (r, h)),),

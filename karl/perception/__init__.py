@@ -1,0 +1,110 @@
+"""Eye-on-hand perception: camera rendering, language → target, mask tracking, 6-D pose
+registration and tracking from rendered RGB-D, and oracle perception for batched runs.
+
+Stages (see ``docs/perception.md`` for what replaces which network of the paper):
+
+1. :func:`resolve_target` + :class:`SegmentationDetector` — text → object → mask (Grounding DINO);
+2. :class:`SegmentationMaskTracker` — mask frame to frame, loss detection (ToMP);
+3. :class:`IcpRegistrar` — hypotheses + point-to-plane ICP + depth/mask scoring (FoundationPose);
+4. :class:`IcpPoseTracker` — frame-to-frame ICP (BundleTrack + R2D2);
+5. :func:`oracle_observe` — ground truth + measured noise, frustum/occlusion visibility.
+
+Importing this package sets ``MUJOCO_GL=egl`` unless it is already set (MuJoCo reads the
+variable once, on its first import).
+"""
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from karl.perception.camera import (  # noqa: E402
+    RenderError,
+    RgbdFrame,
+    WristCamera,
+    apply_depth_noise,
+    backproject,
+    backproject_world,
+    camera_pose_cv,
+    object_geom_ids,
+)
+from karl.perception.config import PerceptionConfig, load_perception_config  # noqa: E402
+from karl.perception.language import (  # noqa: E402
+    AmbiguousTargetError,
+    UnknownTargetError,
+    known_objects,
+    resolve_target,
+)
+from karl.perception.mask import SegmentationDetector, SegmentationMaskTracker  # noqa: E402
+from karl.perception.metrics import (  # noqa: E402
+    add,
+    add_s,
+    object_symmetry,
+    rotation_error,
+    rotation_error_vector,
+    translation_error,
+)
+from karl.perception.model_points import ModelCloud, model_cloud, sample_surface  # noqa: E402
+from karl.perception.oracle import (  # noqa: E402
+    OracleNoise,
+    OraclePerception,
+    frustum_visibility,
+    occluded_keypoints,
+    oracle_observe,
+)
+from karl.perception.protocols import (  # noqa: E402
+    Detection,
+    Detector,
+    MaskResult,
+    MaskTracker,
+    PoseRegistrar,
+    PoseResult,
+    PoseTracker,
+    Reason,
+)
+from karl.perception.registration import IcpRegistrar  # noqa: E402
+from karl.perception.rendered import PerceptionStep, RenderedPerception  # noqa: E402
+from karl.perception.tracking import IcpPoseTracker  # noqa: E402
+
+__all__ = [
+    "AmbiguousTargetError",
+    "Detection",
+    "Detector",
+    "IcpPoseTracker",
+    "IcpRegistrar",
+    "MaskResult",
+    "MaskTracker",
+    "ModelCloud",
+    "OracleNoise",
+    "OraclePerception",
+    "PerceptionConfig",
+    "PerceptionStep",
+    "PoseRegistrar",
+    "PoseResult",
+    "PoseTracker",
+    "Reason",
+    "RenderError",
+    "RenderedPerception",
+    "RgbdFrame",
+    "SegmentationDetector",
+    "SegmentationMaskTracker",
+    "UnknownTargetError",
+    "WristCamera",
+    "add",
+    "add_s",
+    "apply_depth_noise",
+    "backproject",
+    "backproject_world",
+    "camera_pose_cv",
+    "frustum_visibility",
+    "known_objects",
+    "load_perception_config",
+    "model_cloud",
+    "object_symmetry",
+    "occluded_keypoints",
+    "oracle_observe",
+    "resolve_target",
+    "rotation_error",
+    "rotation_error_vector",
+    "sample_surface",
+    "translation_error",
+]

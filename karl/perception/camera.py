@@ -43,10 +43,24 @@ class RenderError(KarlError):
     """No OpenGL context could be created (or rendering failed)."""
 
 
+def _mujoco_gl_backend() -> str:
+    """The MUJOCO_GL value MuJoCo read when it was first imported (it ignores later changes)."""
+    try:
+        from mujoco.rendering.classic import gl_context
+
+        return str(getattr(gl_context, "_MUJOCO_GL", os.environ.get("MUJOCO_GL", "")))
+    except ImportError:  # pragma: no cover - other MuJoCo layouts
+        return os.environ.get("MUJOCO_GL", "")
+
+
 def _gl_help(err: Exception) -> RenderError:
-    backend = os.environ.get("MUJOCO_GL", "")
+    backend = _mujoco_gl_backend()
+    late = ""
+    if backend != os.environ.get("MUJOCO_GL", ""):
+        late = (f" MuJoCo was imported with MUJOCO_GL={backend!r} before karl.perception set "
+                f"{os.environ.get('MUJOCO_GL')!r}: export MUJOCO_GL before starting Python.")
     return RenderError(
-        f"cannot create an OpenGL context for MuJoCo rendering (MUJOCO_GL={backend!r}): {err}. "
+        f"cannot create an OpenGL context for MuJoCo rendering (MUJOCO_GL={backend!r}): {err}.{late} "
         "Headless rendering needs MUJOCO_GL=egl (GPU or Mesa's software EGL: apt install libegl1 "
         "libgl1-mesa-dri) or MUJOCO_GL=osmesa (apt install libosmesa6), exported before MuJoCo is "
         "first imported; PyOpenGL must be installed."
@@ -65,6 +79,7 @@ class RgbdFrame:
         T_world_cam: (4, 4) camera pose (OpenCV convention), or None when unknown.
         t: time stamp, s.
         render_ms: wall time of the depth + segmentation render, ms (0 for non-rendered frames).
+        noise_ms: wall time of the simulated sensor's depth corruption, ms.
     """
 
     depth: np.ndarray
@@ -74,6 +89,7 @@ class RgbdFrame:
     T_world_cam: np.ndarray | None = None
     t: float = 0.0
     render_ms: float = 0.0
+    noise_ms: float = 0.0
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -277,16 +293,18 @@ class WristCamera:
         flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = False
         depth = self._linear_depth(self._depth_buf[::-1])
         geom_ids = self._segids_to_geoms(self._seg_buf[::-1])
-        render_ms = (time.perf_counter() - t0) * 1e3
+        t1 = time.perf_counter()
+        render_ms = (t1 - t0) * 1e3
         if self.noise:
             if rng is None:
                 raise KarlError("WristCamera.render: depth noise is on, pass rng=np.random.default_rng(seed)")
             depth = apply_depth_noise(depth, self.cfg.depth_noise, rng, near=self.cfg.near, far=self.cfg.far)
         else:
             depth = apply_depth_noise(depth, _NO_NOISE, np.random.default_rng(0), near=self.cfg.near, far=self.cfg.far)
+        noise_ms = (time.perf_counter() - t1) * 1e3
         colour = self.render_rgb() if rgb else None
         return RgbdFrame(depth=depth, K=self.K, geom_ids=geom_ids, rgb=colour, T_world_cam=self.T_world_cam(data),
-                         t=float(data.time), render_ms=render_ms)
+                         t=float(data.time), render_ms=render_ms, noise_ms=noise_ms)
 
     def render_rgb(self, data: mujoco.MjData | None = None) -> np.ndarray:
         """Colour image (H, W, 3) uint8, shadows and reflections off.  Without ``data`` it reuses

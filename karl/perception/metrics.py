@@ -114,9 +114,39 @@ def add(T_est: np.ndarray, T_gt: np.ndarray, points: np.ndarray) -> float:
 
 def add_s(T_est: np.ndarray, T_gt: np.ndarray, points: np.ndarray | ModelCloud, n: int = 500) -> float:
     """ADD-S: mean distance (m) from each model point under ``T_est`` to the closest model point
-    under ``T_gt`` (symmetry-free closest-point version of ADD)."""
+    under ``T_gt`` (symmetry-free closest-point version of ADD).  ``n`` query points against the
+    full cloud, so the floor is the cloud's sampling spacing (≈ 1 mm for 2000 points on a 10 cm
+    object)."""
     P = points.points if isinstance(points, ModelCloud) else np.asarray(points)
-    if len(P) > n:
-        P = P[np.linspace(0, len(P) - 1, n).astype(int)]
+    Q = P[np.linspace(0, len(P) - 1, n).astype(int)] if len(P) > n else P
     tree = cKDTree(_apply(T_gt, P))
-    return float(tree.query(_apply(T_est, P))[0].mean())
+    return float(tree.query(_apply(T_est, Q))[0].mean())
+
+
+def _log_rot(R: np.ndarray) -> np.ndarray:
+    from karl.geometry import mat_to_quat, quat_to_rotvec
+
+    return quat_to_rotvec(mat_to_quat(R))
+
+
+def rotation_error_vector(T_est: np.ndarray, T_gt: np.ndarray, symmetry: Symmetry = NO_SYMMETRY) -> np.ndarray:
+    """Rotation vector (rad, frame of the poses' parent, e.g. camera) of the smallest rotation
+    taking the closest equivalent true orientation to the estimate: ``log(R_est · (R_gt S)ᵀ)``.
+    Its norm equals :func:`rotation_error`.  ``(..., 4, 4) -> (..., 3)``."""
+    Re = np.asarray(T_est)[..., :3, :3]
+    Rg = np.asarray(T_gt)[..., :3, :3]
+    if symmetry.kind == "full":
+        return np.zeros(Re.shape[:-2] + (3,))
+    if symmetry.kind == "z":
+        ze, zg = Re[..., :, 2], Rg[..., :, 2]
+        if any(S[2, 2] < 0 for S in symmetry.discrete):
+            zg = np.where((np.sum(ze * zg, -1) < 0)[..., None], -zg, zg)
+        axis = np.cross(zg, ze)
+        s = np.linalg.norm(axis, axis=-1, keepdims=True)
+        ang = np.arctan2(s, np.sum(ze * zg, -1, keepdims=True))
+        return np.where(s > 1e-12, axis / np.maximum(s, 1e-12) * ang, 0.0)
+    RgS = np.einsum("...ij,gjk->...gik", Rg, symmetry.discrete)
+    rel = np.einsum("...ij,...gkj->...gik", Re, RgS)  # R_est (R_gt S)^T
+    best = _angle(rel).argmin(axis=-1)
+    Rb = np.take_along_axis(rel, best[..., None, None, None], axis=-3)[..., 0, :, :]
+    return _log_rot(Rb)

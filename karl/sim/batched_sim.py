@@ -8,7 +8,7 @@ One control step (``dt = 1 / control_hz``):
 
 1. Arm: commanded joint speeds ``a[:, :6] · command_scale`` (rad/s) are followed within the
    UR5e acceleration limit, integrated, and clipped to the joint limits.
-2. Gripper: ``a[:, 6] > 0`` closes (latched).  A closure *succeeds* when every gripper
+2. Gripper: ``a[:, 6] > close_threshold`` closes (latched).  A closure *succeeds* when every gripper
    keypoint is within ``close_distance`` of the grasp keypoints of the true object pose and
    the arm is nearly still (and, with ``physics_check``, when MuJoCo physics confirms the
    object is held after a 10 cm lift).  A failed closure reopens after ``reopen_delay``
@@ -20,7 +20,7 @@ One control step (``dt = 1 / control_hz``):
    obstacles, occlusion rays; a noisy pose when visible; otherwise the EKF belief (KARL)
    or the last seen pose (EARL), per ``lost_pose_source``.
 6. Collisions: MuJoCo ``mj_kinematics`` + ``mj_collision`` per env; any robot contact other
-   than finger pads touching the object counts.
+   than the fingers touching the object counts (fingers are tested at their open position).
 7. Reward (the eight terms), termination, truncation at ``episode_time``.
 
 Termination vs truncation: success, collision (if ``terminate_on_collision``), view lost
@@ -350,8 +350,8 @@ class BatchedSim:
         oa = self.info.object_qpos_adr
         qpos[:, oa : oa + 3] = self.motion.p_world_obj
         qpos[:, oa + 3 : oa + 7] = self.motion.q_world_obj
-        fa = self.info.finger_qpos_adr
-        qpos[:, fa] = np.where(self.closed, self.info.gripper.slide_travel * 0.5, 0.0)[:, None]
+        # Fingers stay at the open position for contact tests: in kinematic mode a closure is
+        # decided by the grasp test, and closed kinematic fingers would overlap the object.
         out = np.zeros(self.n, bool)
         is_pad, is_obj = self._is_pad, self._is_obj
         kin, col = mujoco.mj_kinematics, mujoco.mj_collision
@@ -392,7 +392,7 @@ class BatchedSim:
         self.reopen_timer = np.maximum(self.reopen_timer - dt, 0.0)
         reopen = self.closed & (self.reopen_timer <= 0) & ~self.success
         self.closed &= ~reopen
-        close_now = (a[:, 6] > 0) & ~self.closed
+        close_now = (a[:, 6] > cfg.close_threshold) & ~self.closed
         # 3. object
         self.motion.step(dt, self.rng)
         self.steps += 1

@@ -46,6 +46,7 @@ class EnvConfig:
     pose_noise_pos: float = 0.005
     pose_noise_rot_deg: float = 2.0
     lost_pose_source: str = "ekf"
+    close_threshold: float = 0.5
     reopen_delay: float = 0.5
     max_grasp_attempts: int = 3
 

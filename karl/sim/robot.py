@@ -9,8 +9,8 @@ Derivation (see also ``docs/sim.md``):
    replaced for physics by a **parallel-jaw model**: each finger is one body on a slide
    joint that moves its pad along the chord between the pad's open (θ = 0) and closed
    (θ = 0.8 rad) positions of the real linkage, so openings match the real stroke
-   (≈ 86 mm → ≈ 1 mm).  The two slides are tied by an equality; one position actuator
-   with a force limit drives them.  The real finger meshes ride on the slides for
+   (≈ 86 mm → ≈ 1 mm).  Two position servos (one per slide, same target, each with the
+   2F-85's force limit) drive them.  The real finger meshes ride on the slides for
    rendering; pads are the URDF's 22 × 6.35 × 37.5 mm boxes.
 3. A karl overlay adds a ``tcp`` site, four gripper keypoint sites (fingertip centres and
    two palm points) and the wrist camera (``wrist_cam``), whose pose comes from
@@ -286,18 +286,19 @@ def add_gripper(
         back.contype = CONTACT_ROBOT
         back.conaffinity = CONTACT_STATIC | CONTACT_OBJECT
         back.rgba = (0.3, 0.3, 0.3, 0.3)
-    eq = spec.add_equality(type=mujoco.mjtEq.mjEQ_JOINT, name1=FINGER_JOINTS[1], name2=FINGER_JOINTS[0])
-    eq.data[:5] = [0, 1, 0, 0, 0]
     spec.add_exclude(bodyname1="finger_0", bodyname2="finger_1")
     spec.add_exclude(bodyname1="gripper_base", bodyname2="wrist_3_link")
-    # Position servo on the left slide.  ctrl = 0 open, ctrl = travel closed; the force limit
-    # is the 2F-85's configured grip force.
-    act = spec.add_actuator(name="gripper", target=FINGER_JOINTS[0], trntype=mujoco.mjtTrn.mjTRN_JOINT)
-    act.set_to_position(kp=4000.0, kv=40.0)
-    act.ctrlrange = (0.0, geo.slide_travel)
-    act.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
-    act.forcerange = (-cfg.gripper.force, cfg.gripper.force)
-    act.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
+    # One position servo per slide, both driven with the same target (ctrl 0 = open,
+    # ctrl = travel = closed).  The real linkage closes both fingers together; two servos with
+    # the 2F-85's force limit each reproduce that without a stiff equality constraint, which
+    # let one finger stall while the other pushed the object away.
+    for k, jname in enumerate(FINGER_JOINTS):
+        act = spec.add_actuator(name="gripper" if k == 0 else "gripper_1", target=jname, trntype=mujoco.mjtTrn.mjTRN_JOINT)
+        act.set_to_position(kp=4000.0, kv=40.0)
+        act.ctrlrange = (0.0, geo.slide_travel)
+        act.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
+        act.forcerange = (-cfg.gripper.force, cfg.gripper.force)
+        act.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
 
     base.add_site(name="tcp", pos=geo.tcp, size=[0.004, 0, 0], rgba=[1, 0, 0, 0.5], group=4)
     for k, p in enumerate(geo.keypoints):

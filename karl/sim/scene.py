@@ -52,7 +52,8 @@ class SceneInfo:
     tcp_site: int
     keypoint_sites: np.ndarray  # (4,)
     camera: int
-    gripper_actuator: int
+    gripper_actuator: int  # first finger servo (see gripper_actuators)
+    gripper_actuators: np.ndarray  # (2,) both finger servos; drive them with the same ctrl
     gripper: GripperGeometry
     object: ObjectSpec
     robot_geoms: np.ndarray  # geom ids of the robot (collision)
@@ -62,7 +63,7 @@ class SceneInfo:
     obstacle_geoms: np.ndarray
     home_qpos: np.ndarray = field(repr=False, default=None)  # (nq,) robot at home, object at qpos0
     geom_is_robot: np.ndarray = field(repr=False, default=None)  # (ngeom,) bool
-    geom_is_pad: np.ndarray = field(repr=False, default=None)
+    geom_is_pad: np.ndarray = field(repr=False, default=None)  # finger geoms (pads + finger backs)
     geom_is_object: np.ndarray = field(repr=False, default=None)
 
 
@@ -247,8 +248,11 @@ def _scene_info(model: mujoco.MjModel, geo: GripperGeometry, obj: ObjectSpec, mo
     gb = model.geom_bodyid
     is_robot = np.array([gb[g] in robot_bodies for g in range(model.ngeom)]) & coll
     pads = _ids(model, J.mjOBJ_GEOM, ("pad_0", "pad_1"))
+    # Finger geoms (pads and the finger bodies behind them) may touch the object: that is
+    # grasping, not a collision.  Palm, camera and arm contacts with the object are collisions.
+    fingers = _ids(model, J.mjOBJ_GEOM, ("pad_0", "pad_1", "finger_back_0", "finger_back_1"))
     is_pad = np.zeros(model.ngeom, bool)
-    is_pad[pads] = True
+    is_pad[fingers] = True
     is_obj = (gb == obj_b) & coll
     static = np.where((model.geom_contype == CONTACT_STATIC))[0]
     obstacles = np.array([g for g in static if model.geom(g).name not in ("table",)], dtype=int)
@@ -264,6 +268,7 @@ def _scene_info(model: mujoco.MjModel, geo: GripperGeometry, obj: ObjectSpec, mo
         keypoint_sites=_ids(model, J.mjOBJ_SITE, [f"gripper_kp{k}" for k in range(4)]),
         camera=mujoco.mj_name2id(model, J.mjOBJ_CAMERA, "wrist_cam"),
         gripper_actuator=mujoco.mj_name2id(model, J.mjOBJ_ACTUATOR, "gripper"),
+        gripper_actuators=_ids(model, J.mjOBJ_ACTUATOR, ("gripper", "gripper_1")),
         gripper=geo,
         object=obj,
         robot_geoms=np.where(is_robot)[0],

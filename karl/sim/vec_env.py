@@ -46,12 +46,12 @@ class KarlVecEnv(VecEnv):
         obj: ObjectSpec | None = None,
     ) -> None:
         self.sim = BatchedSim(num_envs, cfg, reward_weights, seed=seed, obj=obj)
+        self.render_mode = None
         super().__init__(self.sim.n, OBSERVATION_SPACE, ACTION_SPACE)
         self._actions: np.ndarray | None = None
         self._ep_return = np.zeros(self.num_envs)
         self._ep_len = np.zeros(self.num_envs, int)
         self._pending_seed: int | None = None
-        self.render_mode = None
 
     # -- stage switching (curriculum) -------------------------------------------
     def set_stage(self, cfg: EnvConfig, reward_weights: RewardWeights) -> None:

@@ -1,0 +1,137 @@
+"""``karl bench sim``: batched env throughput, PPO throughput ratio, memory.
+
+* **Raw throughput**: random actions on ``KarlVecEnv`` (kinematic mode, all per-step work
+  included: motion, FK, visibility, oracle perception + EKF, grasp selection, MuJoCo
+  collisions, reward, auto-reset), in env-steps per second.
+* **PPO ratio**: SB3 PPO's ``learn`` throughput on this env divided by PPO's throughput on
+  a zero-cost VecEnv with the same spaces and the same hyper-parameters, measured in the
+  same run, so the ratio says how much the simulator costs on top of PPO itself.
+* **Memory**: resident set size increase for building the 1024-env batch.
+"""
+
+from __future__ import annotations
+
+import gc
+import time
+from typing import Any
+
+import numpy as np
+from stable_baselines3.common.vec_env.base_vec_env import VecEnv
+
+from karl.sim.vec_env import ACTION_SPACE, OBSERVATION_SPACE, KarlVecEnv
+
+
+def rss_mib() -> float:
+    """Current resident set size of this process (MiB), from /proc."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+class ZeroCostVecEnv(VecEnv):
+    """A VecEnv with karl's spaces whose step costs nothing (constant obs, fixed-length episodes)."""
+
+    def __init__(self, num_envs: int, episode_len: int = 350) -> None:
+        self.render_mode = None
+        super().__init__(num_envs, OBSERVATION_SPACE, ACTION_SPACE)
+        self._obs = np.zeros((num_envs, OBSERVATION_SPACE.shape[0]), np.float32)
+        self._t = np.zeros(num_envs, int)
+        self._len = episode_len
+
+    def reset(self):
+        self._t[:] = 0
+        return self._obs.copy()
+
+    def step_async(self, actions):
+        pass
+
+    def step_wait(self):
+        self._t += 1
+        done = self._t >= self._len
+        infos = [{} for _ in range(self.num_envs)]
+        for i in np.flatnonzero(done):
+            infos[i] = {"terminal_observation": self._obs[i], "TimeLimit.truncated": True}
+        self._t[done] = 0
+        return self._obs.copy(), np.zeros(self.num_envs, np.float32), done, infos
+
+    def close(self):
+        pass
+
+    def get_attr(self, attr_name, indices=None):
+        return [None] * self.num_envs
+
+    def set_attr(self, attr_name, value, indices=None):
+        pass
+
+    def env_method(self, method_name, *args, indices=None, **kwargs):
+        return [None] * self.num_envs
+
+    def env_is_wrapped(self, wrapper_class, indices=None):
+        return [False] * self.num_envs
+
+
+def bench_raw(num_envs: int = 1024, steps: int = 100, seed: int = 0) -> dict[str, float]:
+    gc.collect()
+    rss0 = rss_mib()
+    env = KarlVecEnv(num_envs, seed=seed)
+    rss1 = rss_mib()
+    rng = np.random.default_rng(seed)
+    env.reset()
+    actions = rng.uniform(-1, 1, (steps + 5, num_envs, 7)).astype(np.float32)
+    for k in range(5):
+        env.step(actions[k])
+    t = time.perf_counter()
+    for k in range(steps):
+        env.step(actions[5 + k])
+    dt = time.perf_counter() - t
+    out = {
+        "num_envs": num_envs,
+        "steps": steps,
+        "env_steps_per_s": num_envs * steps / dt,
+        "ms_per_batch_step": 1e3 * dt / steps,
+        "rss_mib_for_envs": rss1 - rss0,
+        "rss_mib_total": rss_mib(),
+    }
+    del env
+    return out
+
+
+def _ppo_rate(venv: VecEnv, n_steps: int, batch_size: int, iterations: int, seed: int) -> float:
+    from stable_baselines3 import PPO
+    from torch import nn
+
+    model = PPO(
+        "MlpPolicy", venv, n_steps=n_steps, batch_size=batch_size, n_epochs=5, learning_rate=3e-4,
+        policy_kwargs=dict(net_arch=dict(pi=[256, 128, 64], vf=[256, 128, 64]), activation_fn=nn.ELU),
+        device="cpu", seed=seed, verbose=0,
+    )
+    total = n_steps * venv.num_envs
+    model.learn(total)  # warm-up iteration
+    t = time.perf_counter()
+    model.learn(total * iterations, reset_num_timesteps=False)
+    return total * iterations / (time.perf_counter() - t)
+
+
+def bench_ppo(num_envs: int = 256, n_steps: int = 64, batch_size: int = 4096, iterations: int = 3, seed: int = 0):
+    zero = _ppo_rate(ZeroCostVecEnv(num_envs), n_steps, batch_size, iterations, seed)
+    karl = _ppo_rate(KarlVecEnv(num_envs, seed=seed), n_steps, batch_size, iterations, seed)
+    return {
+        "num_envs": num_envs, "n_steps": n_steps, "batch_size": batch_size, "n_epochs": 5,
+        "zero_cost_steps_per_s": zero, "karl_steps_per_s": karl, "ratio": karl / zero,
+    }
+
+
+def bench_sim(num_envs: int = 1024, steps: int = 100, ppo: bool = True, seed: int = 0) -> dict[str, Any]:
+    """All sim figures of the foundation issue in one run (JSON-able dict)."""
+    out: dict[str, Any] = {"raw": bench_raw(num_envs, steps, seed)}
+    out["targets"] = {"env_steps_per_s": 100_000, "ppo_ratio": 0.7, "rss_mib_for_1024_envs": 2048}
+    if ppo:
+        out["ppo"] = bench_ppo(seed=seed)
+    return out

@@ -1,0 +1,163 @@
+"""Grasp pools: sample, verify in physics, rank and store next to the object (``grasps.npz``).
+
+File layout (``numpy.savez``; G candidates, sorted best first, held ones before the rest):
+
+============== ========== ====================================================
+key            shape      meaning
+============== ========== ====================================================
+T_obj_grasp    (G, 4, 4)  TCP pose in the object frame (z approach, x closing)
+width          (G,)       object width between the contacts (m)
+score          (G,)       final score in [0, 1] (0 for grasps that failed)
+analytic       (G,)       sampler score (friction-cone alignment, torque)
+held           (G,)       bool, nominal physics trial held
+trials_held    (G,)       held trials out of ``n_trials`` (nominal + perturbed)
+n_trials       ()         trials per verified candidate
+drift          (G,)       object slip relative to the gripper in the nominal trial (m)
+seed           ()         RNG seed
+seconds        ()         wall time of sampling + verification (s)
+version        ()         file version (1)
+============== ========== ====================================================
+
+Final score = analytic × held fraction × exp(-drift / 5 mm).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from karl.errors import KarlError
+
+POOL_VERSION = 1
+
+
+class GraspPoolError(KarlError):
+    """A grasp pool cannot be built or read."""
+
+
+@dataclass(frozen=True)
+class GraspPool:
+    """A ranked, verified grasp pool (see the module docstring for the fields)."""
+
+    T_obj_grasp: np.ndarray
+    width: np.ndarray
+    score: np.ndarray
+    analytic: np.ndarray
+    held: np.ndarray
+    trials_held: np.ndarray
+    n_trials: int
+    drift: np.ndarray
+    seed: int = 0
+    seconds: float = 0.0
+
+    def __len__(self) -> int:
+        return len(self.width)
+
+    @property
+    def n_held(self) -> int:
+        return int(self.held.sum())
+
+    def summary(self) -> dict:
+        """JSON-ready summary numbers."""
+        top = self.trials_held[self.held][:10]
+        return {
+            "candidates": len(self),
+            "verified": self.n_held,
+            "robust": int(np.sum(self.trials_held == self.n_trials)),
+            "trials_per_grasp": self.n_trials,
+            "top10_trial_hold_rate": float(top.sum() / max(1, len(top) * self.n_trials)) if len(top) else 0.0,
+            "seconds": round(float(self.seconds), 2),
+            "seed": int(self.seed),
+        }
+
+
+def save_grasp_pool(path: Path, pool: GraspPool) -> None:
+    """Write ``pool`` to ``path`` atomically (temporary file + rename)."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp.npz")
+    np.savez(
+        tmp, T_obj_grasp=pool.T_obj_grasp, width=pool.width, score=pool.score, analytic=pool.analytic,
+        held=pool.held, trials_held=pool.trials_held, n_trials=pool.n_trials, drift=pool.drift,
+        seed=pool.seed, seconds=pool.seconds, version=POOL_VERSION,
+    )
+    os.replace(tmp, path)
+
+
+def load_grasp_pool(path: Path) -> GraspPool:
+    """Read a pool written by :func:`save_grasp_pool`."""
+    try:
+        with np.load(Path(path)) as z:
+            if int(z["version"]) != POOL_VERSION:
+                raise GraspPoolError(f"{path}: grasp pool version {int(z['version'])} is not {POOL_VERSION}")
+            return GraspPool(
+                T_obj_grasp=z["T_obj_grasp"], width=z["width"], score=z["score"], analytic=z["analytic"],
+                held=z["held"].astype(bool), trials_held=z["trials_held"], n_trials=int(z["n_trials"]),
+                drift=z["drift"], seed=int(z["seed"]), seconds=float(z["seconds"]),
+            )
+    except (OSError, KeyError, ValueError) as e:
+        raise GraspPoolError(f"cannot read grasp pool {path}: {e}") from None
+
+
+def rank(T, width, analytic, held, trials_held, n_trials, drift, seed=0, seconds=0.0) -> GraspPool:
+    """Final scores and best-first order (held before failed)."""
+    frac = trials_held / max(1, n_trials)
+    d = np.nan_to_num(drift, nan=1.0)
+    score = np.where(held, analytic * frac * np.exp(-d / 0.005), 0.0)
+    order = np.lexsort((-score, ~held))
+    return GraspPool(T[order], width[order], score[order], analytic[order], held[order], trials_held[order],
+                     n_trials, drift[order], seed, seconds)
+
+
+def build_grasp_pool(
+    entry,
+    *,
+    n: int = 200,
+    seed: int = 0,
+    progress: Callable[[str, int, int], None] | None = None,
+    sampler_cfg=None,
+    verify_cfg=None,
+    save: bool = True,
+) -> GraspPool:
+    """Sample ``n`` antipodal candidates for a registry object, verify them in physics, rank, store.
+
+    Args:
+        entry: :class:`karl.objects.registry.ObjectEntry`.
+        n: candidates to sample and verify.
+        seed: RNG seed (sampling and perturbations).
+        progress: ``(stage, done, total)`` callback, stage ``"sample"`` or ``"verify"``.
+        save: write ``grasps.npz`` into the object folder.
+    Raises:
+        GraspPoolError: when no candidate can be sampled.
+    """
+    import trimesh
+
+    from karl.grasping.gripper_rig import GripperRig
+    from karl.grasping.sampling import AntipodalSampler
+    from karl.grasping.verify import verify_grasps
+    from karl.objects.registry import spec_from_entry
+
+    if n <= 0:
+        raise GraspPoolError(f"number of candidates must be positive (got {n})")
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(seed)
+    obj = spec_from_entry(entry)
+    mesh = trimesh.load(entry.folder / entry.meta.visual_mesh, force="mesh", process=False)
+    rig = GripperRig(obj)
+    sampler = AntipodalSampler(sampler_cfg, rig=rig)
+    cand = sampler.generate(obj, mesh, n, rng, progress=(lambda k, t: progress("sample", k, t)) if progress else None)
+    if len(cand) == 0:
+        raise GraspPoolError(f"{entry.name}: no collision-free antipodal grasp found for the 2F-85")
+    if progress:
+        progress("sample", n, n)
+    res = verify_grasps(rig, cand.T_obj_grasp, cand.width, verify_cfg, rng,
+                        progress=(lambda k, t: progress("verify", k, t)) if progress else None)
+    pool = rank(cand.T_obj_grasp, cand.width, cand.score, res.held, res.trials_held, res.n_trials, res.drift,
+                seed, time.perf_counter() - t0)
+    if save:
+        save_grasp_pool(entry.grasps_file, pool)
+    return pool

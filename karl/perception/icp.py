@@ -1,0 +1,216 @@
+"""Batched point-to-plane ICP against a model cloud, and depth/mask consistency scoring.
+
+Both work on H pose hypotheses at once (numpy, one KD-tree query per iteration for all of them).
+
+ICP aligns the observed points ``p_cam`` (M, 3) with the model: the unknown is ``T_obj_cam``
+(H, 4, 4), so the model's KD-tree (object frame) is built once per object.  Each iteration:
+
+1. ``x = T_obj_cam · p`` (H, M, 3); nearest model point ``q`` with outward normal ``n``;
+2. keep correspondences closer than the (shrinking) rejection distance whose model normal faces
+   the camera (``n · (c − q) > 0``, ``c`` = camera centre in the object frame): the back of the
+   object cannot be seen;
+3. minimise ``Σ ρ(nᵀ(x + ω×x + t − q))² + λ Σ |x + ω×x + t − q|²`` (Huber ρ; the small
+   point-to-point term λ keeps planar views well posed) by one 6×6 Gauss–Newton step per
+   hypothesis, ``T_obj_cam ← Exp(ω, t) · T_obj_cam``.
+
+The score of a hypothesis multiplies
+
+* **fitness**: the fraction of observed points within ``inlier_dist`` of the model, and
+* **consistency**: model points facing the camera, projected with ``T_cam_obj`` into the image,
+  must either land on the mask at the observed depth (agree) or lie behind something observed
+  (occluded, neutral); a model point in front of the observed depth (seeing through the object's
+  supposed surface) or agreeing in depth but off the mask is a violation.
+  ``consistency = agree / (agree + violations)``, each point weighted by the cosine between its
+  normal and the view ray (its projected area, i.e. the pixels it would cover).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from karl.perception.config import IcpConfig, ScoreConfig
+from karl.perception.model_points import ModelCloud
+
+#: Weight of the point-to-point term relative to point-to-plane (dimensionless).
+POINT_TO_POINT_WEIGHT = 0.05
+#: Levenberg damping added to the 6×6 normal equations (relative to their trace).
+DAMPING = 1e-6
+#: Model points that project inside the image needed for a meaningful consistency score.
+MIN_SCORED_POINTS = 10
+#: Model points seen more obliquely than this (cos of the angle between normal and view ray) are
+#: not scored: a grazing face covers almost no pixels.
+GRAZING_COS = 0.2
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    z = np.zeros(v.shape[:-1])
+    return np.stack([
+        np.stack([z, -v[..., 2], v[..., 1]], -1),
+        np.stack([v[..., 2], z, -v[..., 0]], -1),
+        np.stack([-v[..., 1], v[..., 0], z], -1),
+    ], -2)
+
+
+def se3_exp(xi: np.ndarray) -> np.ndarray:
+    """(…, 6) twist ``(ω, t)`` (rad, m) → (…, 4, 4) transform ``[Exp(ω) | t]`` (small-step form)."""
+    w, t = xi[..., :3], xi[..., 3:]
+    th = np.linalg.norm(w, axis=-1)[..., None, None]
+    K = _skew(w)
+    ths = np.where(th < 1e-12, 1.0, th)
+    a = np.where(th < 1e-12, 1.0, np.sin(ths) / ths)
+    b = np.where(th < 1e-12, 0.5, (1 - np.cos(ths)) / ths**2)
+    R = np.eye(3) + a * K + b * (K @ K)
+    T = np.zeros(xi.shape[:-1] + (4, 4))
+    T[..., :3, :3] = R
+    T[..., :3, 3] = t
+    T[..., 3, 3] = 1.0
+    return T
+
+
+def _apply(T: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """(H, 4, 4) × (M, 3) → (H, M, 3), or (H, 4, 4) × (H, M, 3)."""
+    if P.ndim == 2:
+        return np.einsum("hij,mj->hmi", T[:, :3, :3], P) + T[:, None, :3, 3]
+    return np.einsum("hij,hmj->hmi", T[:, :3, :3], P) + T[:, None, :3, 3]
+
+
+@dataclass
+class IcpOutput:
+    """Result of :func:`icp` for H hypotheses."""
+
+    T_obj_cam: np.ndarray  # (H, 4, 4)
+    fitness: np.ndarray  # (H,) inlier fraction of the observed points
+    rmse: np.ndarray  # (H,) RMS point-to-plane residual of the inliers, m
+    n_corr: np.ndarray  # (H,) correspondences used in the last iteration
+
+
+def correspondences(
+    x: np.ndarray, cam_obj: np.ndarray, cloud: ModelCloud
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Nearest model points for (H, M, 3) points; returns (dist, q, n, facing) each (H, M[, 3])."""
+    H, M, _ = x.shape
+    d, idx = cloud.tree.query(x.reshape(-1, 3))
+    d = d.reshape(H, M)
+    idx = idx.reshape(H, M)
+    q = cloud.points[idx]
+    n = cloud.normals[idx]
+    facing = np.einsum("hmi,hmi->hm", n, cam_obj[:, None, :] - q) > 0
+    return d, q, n, facing
+
+
+def icp(
+    p_cam: np.ndarray,
+    T_obj_cam: np.ndarray,
+    cloud: ModelCloud,
+    cfg: IcpConfig,
+    iterations: int,
+) -> IcpOutput:
+    """Refine H hypotheses ``T_obj_cam`` (H, 4, 4) so that ``T_obj_cam · p_cam`` lies on the model."""
+    T = np.array(T_obj_cam, dtype=float, copy=True)
+    H = T.shape[0]
+    M = p_cam.shape[0]
+    if iterations > 1:
+        sched = cfg.corr_dist_start * (cfg.corr_dist_end / cfg.corr_dist_start) ** (np.arange(iterations) /
+                                                                                     (iterations - 1))
+    else:
+        sched = np.array([cfg.corr_dist_end])
+    active = np.ones(H, bool)
+    n_corr = np.zeros(H, int)
+    eye6 = np.eye(6)
+    for it in range(iterations):
+        idx_h = np.nonzero(active)[0]
+        if len(idx_h) == 0:
+            break
+        Ta = T[idx_h]
+        x = _apply(Ta, p_cam)  # (h, M, 3)
+        d, q, n, facing = correspondences(x, Ta[:, :3, 3], cloud)
+        valid = d < sched[it]  # back faces included: overhanging points must pull at the edges
+        nv = valid.sum(1)
+        n_corr[idx_h] = nv
+        r = np.einsum("hmi,hmi->hm", x - q, n)  # point-to-plane residual
+        a = np.abs(r)
+        w = np.where(a <= cfg.huber, 1.0, cfg.huber / np.maximum(a, 1e-12)) * valid
+        J = np.concatenate([np.cross(x, n), n], axis=-1)  # (h, M, 6)
+        A = np.einsum("hm,hmi,hmj->hij", w, J, J)
+        b = np.einsum("hm,hmi,hm->hi", w, J, r)
+        # point-to-point term: J_pt = [-[x]×, I], e = x − q
+        lam = POINT_TO_POINT_WEIGHT * valid
+        e = x - q
+        S = _skew(x)  # (h, M, 3, 3)
+        SS = np.einsum("hm,hmki,hmkj->hij", lam, S, S)  # Σ λ [x]×ᵀ[x]×
+        Ssum = np.einsum("hm,hmij->hij", lam, S)
+        A[:, :3, :3] += SS
+        A[:, :3, 3:] += Ssum  # −[x]×ᵀ = [x]×
+        A[:, 3:, :3] += np.swapaxes(Ssum, 1, 2)
+        A[:, 3:, 3:] += lam.sum(1)[:, None, None] * np.eye(3)
+        b[:, :3] += np.einsum("hm,hmi->hi", lam, np.cross(x, e))
+        b[:, 3:] += np.einsum("hm,hmi->hi", lam, e)
+        tr = np.trace(A, axis1=1, axis2=2)[:, None, None]
+        ok = nv >= cfg.min_correspondences
+        A = A + (DAMPING * tr + 1e-12) * eye6
+        xi = -np.linalg.solve(A, b[..., None])[..., 0]
+        xi[~ok] = 0.0
+        T[idx_h] = se3_exp(xi) @ Ta
+        step = np.maximum(np.linalg.norm(xi[:, :3], axis=1), np.linalg.norm(xi[:, 3:], axis=1))
+        done = (step < cfg.converge_step) | ~ok
+        # keep iterating while the rejection distance still shrinks; stop converged ones late
+        if it >= iterations // 2:
+            active[idx_h[done]] = False
+    # final statistics
+    x = _apply(T, p_cam)
+    d, q, n, facing = correspondences(x, T[:, :3, 3], cloud)
+    inl = (d < cfg.inlier_dist) & facing
+    r = np.einsum("hmi,hmi->hm", x - q, n)
+    cnt = inl.sum(1)
+    rmse = np.sqrt(np.where(cnt > 0, (r**2 * inl).sum(1) / np.maximum(cnt, 1), np.nan))
+    return IcpOutput(T_obj_cam=T, fitness=cnt / max(M, 1), rmse=rmse, n_corr=n_corr)
+
+
+def dilate(mask: np.ndarray, px: int) -> np.ndarray:
+    """Square dilation of a bool mask by ``px`` pixels."""
+    if px <= 0:
+        return mask
+    import cv2
+
+    k = np.ones((2 * px + 1, 2 * px + 1), np.uint8)
+    return cv2.dilate(mask.astype(np.uint8), k).astype(bool)
+
+
+def consistency(
+    T_cam_obj: np.ndarray,
+    cloud_pts: np.ndarray,
+    cloud_nrm: np.ndarray,
+    depth: np.ndarray,
+    mask_dilated: np.ndarray,
+    K: np.ndarray,
+    cfg: ScoreConfig,
+) -> np.ndarray:
+    """Depth/mask consistency in [0, 1] of H hypotheses ``T_cam_obj`` (H, 4, 4) (see module doc)."""
+    Hh, Wimg = depth.shape
+    y = _apply(T_cam_obj, cloud_pts)  # (H, S, 3)
+    nc = np.einsum("hij,sj->hsi", T_cam_obj[:, :3, :3], cloud_nrm)
+    # projected-area weight: cos of the angle between the outward normal and the ray to the camera
+    cos = -np.einsum("hsi,hsi->hs", nc, y) / np.maximum(np.linalg.norm(y, axis=-1), 1e-9)
+    w = np.where(cos > GRAZING_COS, cos, 0.0)
+    z = y[..., 2]
+    zs = np.where(z > 1e-6, z, 1e-6)
+    u = np.rint(K[0, 0] * y[..., 0] / zs + K[0, 2]).astype(np.int64)
+    v = np.rint(K[1, 1] * y[..., 1] / zs + K[1, 2]).astype(np.int64)
+    inside = (w > 0) & (z > 1e-6) & (u >= 0) & (u < Wimg) & (v >= 0) & (v < Hh)
+    uc = np.clip(u, 0, Wimg - 1)
+    vc = np.clip(v, 0, Hh - 1)
+    d_obs = depth[vc, uc]
+    m_obs = mask_dilated[vc, uc]
+    has = inside & np.isfinite(d_obs) & (d_obs > 0)
+    near = np.abs(z - d_obs) < cfg.depth_tolerance
+    agree = has & near & m_obs
+    see_through = has & (d_obs > z + cfg.free_space_tolerance)
+    off_mask = has & near & ~m_obs
+    bad = see_through | off_mask
+    na = (w * agree).sum(1)
+    nb = (w * bad).sum(1)
+    tot = na + nb
+    n_scored = (agree | bad).sum(1)
+    return np.where(n_scored >= MIN_SCORED_POINTS, na / np.maximum(tot, 1e-12), 0.0)

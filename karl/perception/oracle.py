@@ -1,0 +1,202 @@
+"""Oracle perception for large batched evaluations and training: ground truth + measured noise.
+
+The same role as the rendered pipeline (a pose measurement and a "mask present" flag) at a tiny
+fraction of the cost:
+
+* **pose**: the true ``T_cam_obj`` corrupted in the camera frame (OpenCV axes) by
+  ``δp = bias + σ_p ⊙ ε`` and ``δθ = σ_θ ⊙ ε`` (rotation vector, left-multiplied):
+  ``T_cam_obj_meas = [Exp(δθ) R | t + δp]``.  ``bias``, ``σ_p``, ``σ_θ`` and the AR(1)
+  coefficient ``rho`` are *measured* from the rendered stages 3–4 and stored in
+  ``perception.toml [oracle]`` (``python -m karl.perception.calibration``).
+  :func:`oracle_observe` draws white noise; :class:`OracleNoise` draws the temporally correlated
+  AR(1) version for envs that keep state.
+* **visibility**: enough object keypoints (``camera.toml min_visible_fraction``) project inside
+  the image within the depth range (:func:`frustum_visibility`) and, when a MuJoCo model is at
+  hand, are not hidden behind the shelf, the wall or the robot (:func:`occluded_keypoints`, rays
+  cast with ``mj_multiRay``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import mujoco
+import numpy as np
+
+from karl.geometry import invert, quat_to_mat, rotvec_to_quat
+from karl.perception.config import OracleConfig, load_perception_config
+from karl.sim.config import CameraConfig, load_camera_config
+
+#: Geom groups the occlusion rays test: 0 = table/obstacles, 1 = object collision, 3 = robot collision.
+RAY_GEOMGROUP = np.array([1, 1, 0, 1, 0, 0], np.uint8)
+#: A ray that reaches this close to its keypoint (m) counts as unoccluded.
+RAY_SLACK = 0.005
+
+
+def frustum_visibility(
+    p_cam_kp: np.ndarray,
+    camera_cfg: CameraConfig | None = None,
+) -> np.ndarray:
+    """(N, K) bool: keypoints (N, K, 3) in the OpenCV camera frame that project inside the image
+    with depth in ``[near, far]``."""
+    cc = camera_cfg or load_camera_config()
+    K = cc.K
+    z = p_cam_kp[..., 2]
+    zs = np.where(z > 1e-9, z, 1e-9)
+    u = K[0, 0] * p_cam_kp[..., 0] / zs + K[0, 2]
+    v = K[1, 1] * p_cam_kp[..., 1] / zs + K[1, 2]
+    return (z >= cc.near) & (z <= cc.far) & (u >= -0.5) & (u <= cc.width - 0.5) & (v >= -0.5) & (v <= cc.height - 0.5)
+
+
+def occluded_keypoints(
+    model: mujoco.MjModel,
+    datas: Sequence[mujoco.MjData],
+    camera: int,
+    p_world_kp: np.ndarray,
+    object_body: int,
+) -> np.ndarray:
+    """(N, K) bool: keypoints (N, K, 3, world) hidden from camera ``camera`` by a non-object geom.
+
+    One ``mj_multiRay`` per env from the camera centre towards its K keypoints; a keypoint is
+    occluded when the first hit is a geom of another body before the ray gets within
+    :data:`RAY_SLACK` of the keypoint.  ``datas`` need current kinematics.
+    """
+    p_world_kp = np.asarray(p_world_kp, float)
+    N, Kk, _ = p_world_kp.shape
+    if len(datas) != N:
+        raise ValueError(f"{len(datas)} MjData for {N} keypoint sets")
+    out = np.zeros((N, Kk), bool)
+    geomid = np.zeros(Kk, np.int32)
+    dist = np.zeros(Kk)
+    cam_body = int(model.cam_bodyid[camera])
+    for i, d in enumerate(datas):
+        c = d.cam_xpos[camera].copy()
+        vec = p_world_kp[i] - c
+        rng_ = np.linalg.norm(vec, axis=1)
+        vec = vec / np.maximum(rng_, 1e-12)[:, None]
+        mujoco.mj_multiRay(model, d, c, vec.reshape(-1), RAY_GEOMGROUP, 1, cam_body, geomid, dist, None, Kk,
+                           float(rng_.max() + 1.0))
+        hit_other = (geomid >= 0) & (model.geom_bodyid[np.maximum(geomid, 0)] != object_body)
+        out[i] = hit_other & (dist < rng_ - RAY_SLACK)
+    return out
+
+
+def perturb_cam(T_cam_obj: np.ndarray, noise: np.ndarray, bias: np.ndarray | None = None) -> np.ndarray:
+    """Apply camera-frame noise (N, 6) = (δp, δθ) to poses (N, 4, 4)."""
+    T = np.array(T_cam_obj, float, copy=True)
+    dR = quat_to_mat(rotvec_to_quat(noise[:, 3:]))
+    T[:, :3, :3] = dR @ T[:, :3, :3]
+    T[:, :3, 3] += noise[:, :3] + (0.0 if bias is None else bias)
+    return T
+
+
+def sample_noise(rng: np.random.Generator, n: int, cfg: OracleConfig) -> np.ndarray:
+    """(n, 6) white camera-frame noise ``(δp, δθ)`` with the calibrated sigmas (no bias)."""
+    sig = np.concatenate([np.asarray(cfg.pos_sigma_cam), cfg.rot_sigma_rad])
+    return rng.standard_normal((n, 6)) * sig
+
+
+class OracleNoise:
+    """AR(1) camera-frame noise for N envs: ``e_t = ρ e_{t−1} + √(1−ρ²) σ ε`` (stationary σ).
+
+    Call :meth:`reset` for envs that start a new episode (or reacquire after a loss).
+    """
+
+    def __init__(self, n_envs: int, rng: np.random.Generator, cfg: OracleConfig | None = None) -> None:
+        self.cfg = cfg or load_perception_config().oracle
+        self.rng = rng
+        self.e = sample_noise(rng, n_envs, self.cfg)
+
+    def reset(self, idx: np.ndarray | slice | None = None) -> None:
+        idx = slice(None) if idx is None else idx
+        n = len(self.e[idx])
+        self.e[idx] = sample_noise(self.rng, n, self.cfg)
+
+    def sample(self) -> np.ndarray:
+        rho = self.cfg.rho
+        self.e = rho * self.e + np.sqrt(1 - rho * rho) * sample_noise(self.rng, len(self.e), self.cfg)
+        return self.e.copy()
+
+
+def oracle_observe(
+    T_world_obj: np.ndarray,
+    T_world_cam: np.ndarray,
+    rng: np.random.Generator,
+    *,
+    keypoints_obj: np.ndarray | None = None,
+    occluded: np.ndarray | None = None,
+    noise: np.ndarray | None = None,
+    cfg: OracleConfig | None = None,
+    camera_cfg: CameraConfig | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Batched oracle measurement.
+
+    Args:
+        T_world_obj: (N, 4, 4) true object poses.
+        T_world_cam: (N, 4, 4) camera poses, OpenCV convention.
+        rng: noise source (ignored when ``noise`` is given).
+        keypoints_obj: (K, 3) object keypoints for visibility (object origin only if None).
+        occluded: (N, K) bool from :func:`occluded_keypoints` (no occlusion test if None).
+        noise: (N, 6) pre-drawn camera-frame noise (e.g. :meth:`OracleNoise.sample`); white if None.
+        cfg, camera_cfg: oracle calibration and camera (built-in configs by default).
+    Returns:
+        ``T_world_obj_meas`` (N, 4, 4) — noisy for every env, meaningful where visible — and
+        ``visible`` (N,) bool.
+    """
+    T_world_obj = np.asarray(T_world_obj, float)
+    T_world_cam = np.asarray(T_world_cam, float)
+    if T_world_obj.ndim != 3 or T_world_obj.shape[1:] != (4, 4) or T_world_cam.shape != T_world_obj.shape:
+        raise ValueError(f"need (N, 4, 4) poses, got {T_world_obj.shape} and {T_world_cam.shape}")
+    cfg = cfg or load_perception_config().oracle
+    cc = camera_cfg or load_camera_config()
+    N = len(T_world_obj)
+    T_cam_obj = invert(T_world_cam) @ T_world_obj
+    kp = np.zeros((1, 3)) if keypoints_obj is None else np.asarray(keypoints_obj, float)
+    p_cam_kp = np.einsum("nij,kj->nki", T_cam_obj[:, :3, :3], kp) + T_cam_obj[:, None, :3, 3]
+    vis_kp = frustum_visibility(p_cam_kp, cc)
+    if occluded is not None:
+        if occluded.shape != vis_kp.shape:
+            raise ValueError(f"occluded must be {vis_kp.shape}, got {occluded.shape}")
+        vis_kp &= ~occluded
+    visible = vis_kp.mean(1) >= cc.min_visible_fraction
+    if noise is None:
+        noise = sample_noise(rng, N, cfg)
+    T_meas = T_world_cam @ perturb_cam(T_cam_obj, noise, np.asarray(cfg.pos_bias_cam))
+    return T_meas, visible
+
+
+class OraclePerception:
+    """Single-env oracle with the rendered pipeline's inputs: a scene's model and data.
+
+    ``observe(data)`` returns ``(T_world_obj_meas (4, 4), visible)`` using the scene's camera,
+    object keypoints and occlusion rays, with AR(1) noise that restarts after each loss.
+    """
+
+    def __init__(self, model: mujoco.MjModel, info, rng: np.random.Generator,
+                 cfg: OracleConfig | None = None, camera_cfg: CameraConfig | None = None) -> None:
+        from karl.perception.camera import camera_pose_cv
+
+        self._pose = camera_pose_cv
+        self.model = model
+        self.info = info
+        self.cfg = cfg or load_perception_config().oracle
+        self.camera_cfg = camera_cfg or load_camera_config()
+        self.noise = OracleNoise(1, rng, self.cfg)
+        self.keypoints = np.asarray(info.object.keypoints_obj, float)
+        self._was_visible = False
+
+    def observe(self, data: mujoco.MjData) -> tuple[np.ndarray, bool]:
+        info = self.info
+        T_world_obj = np.eye(4)
+        T_world_obj[:3, :3] = data.xmat[info.object_body].reshape(3, 3)
+        T_world_obj[:3, 3] = data.xpos[info.object_body]
+        T_world_cam = self._pose(data, info.camera)
+        p_world = self.keypoints @ T_world_obj[:3, :3].T + T_world_obj[:3, 3]
+        occ = occluded_keypoints(self.model, [data], info.camera, p_world[None], info.object_body)
+        if not self._was_visible:
+            self.noise.reset()
+        T_meas, vis = oracle_observe(T_world_obj[None], T_world_cam[None], self.noise.rng,
+                                     keypoints_obj=self.keypoints, occluded=occ, noise=self.noise.sample(),
+                                     cfg=self.cfg, camera_cfg=self.camera_cfg)
+        self._was_visible = bool(vis[0])
+        return T_meas[0], bool(vis[0])

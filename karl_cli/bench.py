@@ -1,0 +1,69 @@
+"""``karl bench``: throughput and latency figures, each measured against its baseline in one run."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+import typer
+
+from karl_cli.common import console, handle_errors, print_json
+
+app = typer.Typer(help="Benchmarks: sim throughput, EKF and perception latency (use --json for scripts).",
+                  no_args_is_help=True)
+
+JSON = Annotated[bool, typer.Option("--json", help="Print the figures as JSON.")]
+
+
+def _show(res: dict, json_out: bool) -> None:
+    if json_out:
+        print_json(res)
+        return
+
+    def walk(d: dict, pre: str = "") -> None:
+        for k, v in d.items():
+            if isinstance(v, dict):
+                walk(v, f"{pre}{k}.")
+            else:
+                console.print(f"{pre}{k}: {v:,.3f}" if isinstance(v, float) else f"{pre}{k}: {v}")
+
+    walk(res)
+
+
+@app.command("sim")
+@handle_errors
+def sim_command(
+    envs: Annotated[int, typer.Option(help="Batch size for the raw throughput test.")] = 1024,
+    steps: Annotated[int, typer.Option(help="Batch steps timed.")] = 100,
+    ppo: Annotated[bool, typer.Option(help="Also measure PPO throughput vs a zero-cost env.")] = True,
+    seed: Annotated[int, typer.Option(help="Random seed.")] = 0,
+    json_out: JSON = False,
+) -> None:
+    """Raw env-steps/s (random actions), PPO steps/s ratio vs a zero-cost env, memory."""
+    from karl.bench.sim import bench_sim
+    from karl.errors import KarlError
+
+    if envs < 1 or steps < 1:
+        raise KarlError(f"--envs and --steps must be positive (got {envs}, {steps})")
+    _show(bench_sim(envs, steps, ppo, seed), json_out)
+
+
+@app.command("ekf")
+@handle_errors
+def ekf_command(seed: Annotated[int, typer.Option(help="Random seed.")] = 0, json_out: JSON = False) -> None:
+    """EKF latency (single, batched 1024) and blackout accuracy of each filter variant."""
+    from karl.bench.ekf import bench_ekf
+
+    _show(bench_ekf(seed=seed), json_out)
+
+
+@app.command("perception")
+@handle_errors
+def perception_command(seed: Annotated[int, typer.Option(help="Random seed.")] = 0, json_out: JSON = False) -> None:
+    """Per-frame perception latency (with the MuJoCo render share) and pose accuracy per motion."""
+    try:
+        from karl.bench.perception import bench_perception
+    except ImportError:
+        from karl_cli.common import not_done
+
+        not_done("`karl bench perception`", "the perception issue")
+    _show(bench_perception(seed=seed), json_out)
