@@ -188,6 +188,8 @@ class StageCallback(BaseCallback):
 def _seed_everything(seed: int) -> None:
     np.random.seed(seed)
     torch.manual_seed(seed)
+    # Small MLPs: one intra-op thread is as fast and leaves the other core to the simulator.
+    torch.set_num_threads(1)
 
 
 def train_stage(

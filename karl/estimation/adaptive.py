@@ -16,12 +16,18 @@ i → j) per step, from mean sojourn times ``τ``: ``Π[j, j] = exp(−dt/τ_j)`
     output     δ_j = x_j ⊟ x_0,  δ̄ = Σ μ_j δ_j,  x̂ = x_0 ⊞ δ̄,  P̂ = Σ μ_j (P_j + (δ_j − δ̄)(δ_j − δ̄)ᵀ)
 
 ``⊟``/``⊞`` are the error-state difference and injection of :mod:`karl.estimation.model`
-(``[p_a − p_b, log(q_a ⊗ q_b⁻¹), v_a − v_b, w_a − w_b]``).  A measurement is gated out only when
+(``[p_a − p_b, log(q_a ⊗ q_b⁻¹), v_a − v_b, w_a − w_b]``).  The filters keep the covariance
+block-diagonal over ``[δp, δv]`` and ``[δθ, δω]``, with an isotropic translational block
+``C ⊗ I₃`` (exact for each model: P0, Q and R are isotropic, see :mod:`karl.estimation.batched`).
+The spread terms ``(δ − δ̄)(δ − δ̄)ᵀ`` would break that structure, so they are moment-matched
+within it: cross terms between the blocks are dropped and the translational spread is replaced by
+its isotropic part ``tr/3`` per 2×2 entry (an approximation of the IMM on top of its usual
+first-order treatment of the manifold).  A measurement is gated out only when
 it fails the χ² gate under every model, so a genuine manoeuvre passes under the manoeuvre model
 while the smooth model still rejects it.
 
-Arrays: model axis first for states (``p`` (M, ..., 3), ``P`` (M, ..., 12, 12)), last for ``μ``
-(..., M).
+Arrays: model axis first for states (``p`` (M, ..., 3), ``C_lin`` (M, ..., 3), ``P_ang``
+(M, ..., 6, 6)), last for ``μ`` (..., M).
 """
 
 from __future__ import annotations
@@ -57,49 +63,69 @@ def initial_probs(adaptive: AdaptiveConfig) -> FloatArray:
     return np.array([adaptive.initial_smooth_prob, 1.0 - adaptive.initial_smooth_prob])
 
 
-def boxminus(p_a, q_a, v_a, w_a, p_b, q_b, v_b, w_b) -> FloatArray:
-    """Error-state difference ``x_a ⊟ x_b`` (..., 12)."""
-    return np.concatenate([p_a - p_b, quat_to_rotvec(quat_mul(q_a, quat_conj(q_b))), v_a - v_b, w_a - w_b], -1)
+def boxminus(p_a, q_a, v_a, w_a, p_b, q_b, v_b, w_b) -> tuple[FloatArray, FloatArray]:
+    """Error-state difference ``x_a ⊟ x_b`` as its translational ``[δp, δv]`` and rotational
+    ``[δθ, δω]`` halves, (..., 6) each."""
+    lin = np.concatenate([p_a - p_b, v_a - v_b], -1)
+    ang = np.concatenate([quat_to_rotvec(quat_mul(q_a, quat_conj(q_b))), w_a - w_b], -1)
+    return lin, ang
 
 
-def boxplus(p, q, v, w, d):
+def boxplus(p, q, v, w, d_lin, d_ang):
     """Injection ``x ⊞ δ``: ``(p + δp, exp(δθ) ⊗ q, v + δv, w + δω)`` with the quaternion renormalised."""
-    qn = quat_mul(rotvec_to_quat(d[..., 3:6]), q)
+    qn = quat_mul(rotvec_to_quat(d_ang[..., 0:3]), q)
     qn = qn / np.linalg.norm(qn, axis=-1, keepdims=True)
-    return p + d[..., 0:3], qn, v + d[..., 6:9], w + d[..., 9:12]
+    return p + d_lin[..., 0:3], qn, v + d_lin[..., 3:6], w + d_ang[..., 3:6]
 
 
 def _outer(a: FloatArray) -> FloatArray:
     return a[..., :, None] * a[..., None, :]
 
 
-def imm_mix(mu: FloatArray, Pi: FloatArray, p, q, v, w, P):
-    """Mixing step: returns ``(p0, q0, v0, w0, P0, c)`` with the same shapes and ``c`` (..., M)."""
+def _sym(P: FloatArray) -> FloatArray:
+    return 0.5 * (P + np.swapaxes(P, -1, -2))
+
+
+def _iso_spread(d_lin: FloatArray) -> FloatArray:
+    """Isotropic part ``(1/3) D Dᵀ`` (…, 3) = ``[|δp|², δp·δv, |δv|²] / 3`` of a translational spread."""
+    dp, dv = d_lin[..., 0:3], d_lin[..., 3:6]
+    return np.stack([(dp * dp).sum(-1), (dp * dv).sum(-1), (dv * dv).sum(-1)], -1) / 3.0
+
+
+def imm_mix(mu: FloatArray, Pi: FloatArray, p, q, v, w, C_lin, P_ang):
+    """Mixing step.
+
+    States ``p`` (M, ..., 3) etc.; translational covariance ``C_lin`` (M, ..., 3) = per-axis
+    ``[var_p, cov_pv, var_v]`` (the block is ``C ⊗ I₃``); rotational block ``P_ang`` (M, ..., 6, 6)
+    over ``[δθ, δω]``.  Returns ``(p0, q0, v0, w0, C0_lin, P0_ang, c)`` with ``c`` (..., M).
+    Spread terms: per block, the translational one projected on the isotropic form.
+    """
     M = mu.shape[-1]
     c = mu @ Pi  # c_j = Σ_i μ_i Π_ij
-    out_p, out_q, out_v, out_w, out_P = [], [], [], [], []
+    outs: list[list[FloatArray]] = [[] for _ in range(6)]
     for j in range(M):
         wts = [Pi[i, j] * mu[..., i] / c[..., j] for i in range(M)]  # μ_{i|j}
         d = [boxminus(p[i], q[i], v[i], w[i], p[j], q[j], v[j], w[j]) for i in range(M)]
-        dbar = sum(wt[..., None] * di for wt, di in zip(wts, d))
-        pj, qj, vj, wj = boxplus(p[j], q[j], v[j], w[j], dbar)
-        Pj = sum(wt[..., None, None] * (P[i] + _outer(d[i] - dbar)) for i, wt in enumerate(wts))
-        out_p.append(pj)
-        out_q.append(qj)
-        out_v.append(vj)
-        out_w.append(wj)
-        out_P.append(0.5 * (Pj + np.swapaxes(Pj, -1, -2)))
-    return np.stack(out_p), np.stack(out_q), np.stack(out_v), np.stack(out_w), np.stack(out_P), c
+        dl = sum(wt[..., None] * di[0] for wt, di in zip(wts, d))
+        da = sum(wt[..., None] * di[1] for wt, di in zip(wts, d))
+        pj, qj, vj, wj = boxplus(p[j], q[j], v[j], w[j], dl, da)
+        Cl = sum(wt[..., None] * (C_lin[i] + _iso_spread(d[i][0] - dl)) for i, wt in enumerate(wts))
+        Pa = sum(wt[..., None, None] * (P_ang[i] + _outer(d[i][1] - da)) for i, wt in enumerate(wts))
+        for k, val in enumerate((pj, qj, vj, wj, Cl, _sym(Pa))):
+            outs[k].append(val)
+    return tuple(np.stack(o) for o in outs) + (c,)
 
 
-def imm_combine(mu: FloatArray, p, q, v, w, P):
-    """Moment-matched output ``(p, q, v, w, P)`` (model axis removed) around model 0's state."""
+def imm_combine(mu: FloatArray, p, q, v, w, C_lin, P_ang):
+    """Moment-matched output ``(p, q, v, w, C_lin, P_ang)`` (model axis removed) around model 0's state."""
     M = mu.shape[-1]
     d = [boxminus(p[j], q[j], v[j], w[j], p[0], q[0], v[0], w[0]) for j in range(M)]
-    dbar = sum(mu[..., j, None] * d[j] for j in range(M))
-    pc, qc, vc, wc = boxplus(p[0], q[0], v[0], w[0], dbar)
-    Pc = sum(mu[..., j, None, None] * (P[j] + _outer(d[j] - dbar)) for j in range(M))
-    return pc, qc, vc, wc, 0.5 * (Pc + np.swapaxes(Pc, -1, -2))
+    dl = sum(mu[..., j, None] * d[j][0] for j in range(M))
+    da = sum(mu[..., j, None] * d[j][1] for j in range(M))
+    pc, qc, vc, wc = boxplus(p[0], q[0], v[0], w[0], dl, da)
+    Cl = sum(mu[..., j, None] * (C_lin[j] + _iso_spread(d[j][0] - dl)) for j in range(M))
+    Pa = sum(mu[..., j, None, None] * (P_ang[j] + _outer(d[j][1] - da)) for j in range(M))
+    return pc, qc, vc, wc, Cl, _sym(Pa)
 
 
 def update_mode_probs(mu: FloatArray, loglik: FloatArray, used: NDArray[np.bool_]) -> FloatArray:

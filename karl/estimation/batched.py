@@ -2,8 +2,15 @@
 
 Same model, gating, loss handling and re-initialisation as :class:`~karl.estimation.ekf.PoseEKF`
 (numerically equal to it, see ``tests/test_estimation_batched.py``), with no per-env Python objects:
-each step is a fixed number of vectorised numpy operations on ``(N, 12, 12)`` covariances and a
-hand-vectorised Cholesky solve on the ``(N, 6, 6)`` innovation covariances.  Invalid or missing
+each step is a fixed number of vectorised numpy operations.
+
+Structure used for speed (exact, not an approximation): F, Q, H, R and the reset Jacobian never
+couple the translational pair ``(δp, δv)`` with the rotational pair ``(δθ, δω)``, so the 12×12
+covariance stays block-diagonal.  The translational block is moreover isotropic, ``C ⊗ I₃`` with a
+per-env 2×2 ``C = [[var_p, cov_pv], [cov_pv, var_v]]``, because P0, Q and R are isotropic and all
+three axes are updated together; it is stored as three numbers per env and updated in closed form
+(Joseph form included).  The rotational block (its F contains ``R(w dt)``) is a full 6×6,
+``(N, 6, 6)``, with closed-form 3×3 innovation inverses.  Invalid or missing
 measurements are per env (``valid`` mask or NaN); those envs are left untouched by the update
 (or re-use their last observation in ``last_observation`` mode).
 
@@ -43,9 +50,18 @@ from karl.estimation.model import (
     gate_threshold,
     initial_covariance,
     measurement_noise_diag,
-    rot_and_left_jacobian,
+    left_jacobian,
 )
-from karl.geometry import make_T, mat_to_quat, quat_conj, quat_mul, quat_normalize, quat_to_rotvec, rotvec_to_quat
+from karl.geometry import (
+    make_T,
+    mat_to_quat,
+    quat_conj,
+    quat_mul,
+    quat_normalize,
+    quat_to_mat,
+    quat_to_rotvec,
+    rotvec_to_quat,
+)
 from filterpy.common import Q_continuous_white_noise
 
 FloatArray = NDArray[np.float64]
@@ -58,34 +74,34 @@ _IDX_ANG = [3, 4, 5, 9, 10, 11]
 def spd_inv3(S: FloatArray) -> tuple[FloatArray, FloatArray]:
     """Inverse and log-determinant of symmetric positive-definite 3×3 matrices ``S`` (N, 3, 3).
 
-    Closed-form Cholesky ``S = L Lᵀ`` on (N,) vectors (much faster than a LAPACK call per matrix),
-    then ``S⁻¹ = L⁻ᵀ L⁻¹``.  Returns ``(S⁻¹ (N, 3, 3), log det S (N,))``; NaN where ``S`` is not
-    positive definite.
+    Closed-form Cholesky ``S = L Lᵀ`` on contiguous (N,) vectors (much faster than a LAPACK call
+    per matrix), then ``S⁻¹ = L⁻ᵀ L⁻¹``.  Returns ``(S⁻¹ (N, 3, 3), log det S (N,))``; NaN where
+    ``S`` is not positive definite.
     """
-    a, b, c = S[:, 0, 0], S[:, 1, 0], S[:, 2, 0]
-    d, e, f = S[:, 1, 1], S[:, 2, 1], S[:, 2, 2]
+    n = S.shape[0]
+    St = np.ascontiguousarray(S.reshape(n, 9).T)  # (9, N), row k = entry (k // 3, k % 3)
     with np.errstate(invalid="ignore", divide="ignore"):
-        l00 = np.sqrt(np.where(a > 0.0, a, np.nan))
-        l10 = b / l00
-        l20 = c / l00
-        t = d - l10 * l10
-        l11 = np.sqrt(np.where(t > 0.0, t, np.nan))
-        l21 = (e - l20 * l10) / l11
-        t = f - l20 * l20 - l21 * l21
-        l22 = np.sqrt(np.where(t > 0.0, t, np.nan))
-        m00, m11, m22 = 1.0 / l00, 1.0 / l11, 1.0 / l22  # M = L⁻¹ (lower triangular)
-        m10 = -l10 * m00 * m11
+        l00 = np.sqrt(St[0])
+        m00 = 1.0 / l00
+        l10 = St[3] * m00
+        l20 = St[6] * m00
+        l11 = np.sqrt(St[4] - l10 * l10)
+        m11 = 1.0 / l11
+        l21 = (St[7] - l20 * l10) * m11
+        l22 = np.sqrt(St[8] - l20 * l20 - l21 * l21)
+        m22 = 1.0 / l22
+        m10 = -l10 * m00 * m11  # M = L⁻¹ (lower triangular)
         m21 = -l21 * m11 * m22
         m20 = -(l20 * m00 + l21 * m10) * m22
-        i00 = m00 * m00 + m10 * m10 + m20 * m20  # S⁻¹ = Mᵀ M
-        i01 = m10 * m11 + m20 * m21
-        i02 = m20 * m22
-        i11 = m11 * m11 + m21 * m21
-        i12 = m21 * m22
-        i22 = m22 * m22
-        logdet = 2.0 * (np.log(l00) + np.log(l11) + np.log(l22))
-    Si = np.stack([i00, i01, i02, i01, i11, i12, i02, i12, i22], -1).reshape(-1, 3, 3)
-    return Si, logdet
+        out = np.empty((9, n))  # S⁻¹ = Mᵀ M
+        out[0] = m00 * m00 + m10 * m10 + m20 * m20
+        out[1] = out[3] = m10 * m11 + m20 * m21
+        out[2] = out[6] = m20 * m22
+        out[4] = m11 * m11 + m21 * m21
+        out[5] = out[7] = m21 * m22
+        out[8] = m22 * m22
+        logdet = 2.0 * np.log(l00 * l11 * l22)
+    return np.ascontiguousarray(out.T).reshape(n, 3, 3), logdet
 
 
 def _skew(a: FloatArray) -> FloatArray:
@@ -96,7 +112,10 @@ def _skew(a: FloatArray) -> FloatArray:
 
 
 def _sym(P: FloatArray) -> FloatArray:
-    return 0.5 * (P + np.swapaxes(P, -1, -2))
+    """``½ (P + Pᵀ)`` over the last two axes (a new array)."""
+    out = np.add(P, np.swapaxes(P, -1, -2))
+    out *= 0.5
+    return out
 
 
 class BatchedPoseEKF:
@@ -111,14 +130,8 @@ class BatchedPoseEKF:
     fresh pose, ``nis`` (N,) ``yᵀS⁻¹y`` of this step's update (the smallest over the models),
     ``status`` (N,) int8 (``STATUS_*`` of :mod:`karl.estimation.model`), ``n_rejected`` (N,)
     consecutive gated measurements, ``mode_probs`` (N, M) IMM mode probabilities (smooth,
-    manoeuvre); M = 1 for the fixed filter.
-
-    Implementation note: F, Q, H and R never couple the translational pair ``(δp, δv)`` with the
-    rotational pair ``(δθ, δω)``, and neither do the Joseph update or the reset Jacobian, so the
-    12×12 covariance stays block-diagonal exactly; it is stored and updated as two 6×6 blocks
-    (``P_lin`` over ``[δp, δv]``, ``P_ang`` over ``[δθ, δω]``) and :attr:`P` assembles the 12×12 form.
-    The IMM's mixing spread terms would couple the blocks; those cross terms are dropped (a
-    block-diagonal moment match).
+    manoeuvre); M = 1 for the fixed filter.  Covariances: :attr:`P` (N, 12, 12) assembled on
+    access from ``C_lin`` (N, 3) and ``P_ang`` (N, 6, 6) (module docstring).
     """
 
     def __init__(self, n: int, cfg: EKFConfig | None = None, *, adaptive: bool | None = None) -> None:
@@ -132,7 +145,7 @@ class BatchedPoseEKF:
         self._r_p, self._r_th = float(r[0]), float(r[3])  # m², rad²
         self._stale_scale = self.cfg.loss.stale_r_scale
         P0 = initial_covariance(self.cfg.init)
-        self._P0_lin = P0[np.ix_(_IDX_LIN, _IDX_LIN)]
+        self._C0 = np.array([P0[0, 0], 0.0, P0[6, 6]])  # var_p m², cov_pv m²/s, var_v m²/s²
         self._P0_ang = P0[np.ix_(_IDX_ANG, _IDX_ANG)]
         self._gate = gate_threshold(self.cfg)
         self._gate3 = gate_threshold(self.cfg, dof=3)
@@ -153,8 +166,8 @@ class BatchedPoseEKF:
         self._q = np.tile([1.0, 0.0, 0.0, 0.0], (MN, 1))
         self._v = np.zeros((MN, 3))
         self._w = np.zeros((MN, 3))
-        # covariance blocks stacked: _Pb[0] = P_lin over [δp, δv], _Pb[1] = P_ang over [δθ, δω]
-        self._Pb = np.stack([np.tile(self._P0_lin, (MN, 1, 1)), np.tile(self._P0_ang, (MN, 1, 1))])
+        self._C = np.tile(self._C0, (MN, 1))  # (MN, 3) translational block C ⊗ I₃
+        self._Pa = np.tile(self._P0_ang, (MN, 1, 1))  # (MN, 6, 6) over [δθ, δω]
         self.mode_probs = np.tile(self._mu0, (N, 1))
         self.initialized = np.zeros(N, dtype=bool)
         self.time_since_update = np.full(N, np.inf)
@@ -189,11 +202,21 @@ class BatchedPoseEKF:
         return a.reshape((self.M, self.n) + a.shape[1:])
 
     @staticmethod
-    def _assemble(Pl: FloatArray, Pa: FloatArray) -> FloatArray:
-        """Two (K, 6, 6) blocks -> (K, 12, 12) in the ``[δp, δθ, δv, δω]`` layout."""
-        P = np.zeros(Pl.shape[:-2] + (DIM_DX, DIM_DX))
+    def _lin_block(C: FloatArray) -> FloatArray:
+        """``C ⊗ I₃`` (K, 6, 6) over ``[δp, δv]`` from (K, 3) ``[var_p, cov_pv, var_v]``."""
+        P = np.zeros(C.shape[:-1] + (6, 6))
+        for i in range(3):
+            P[..., i, i] = C[..., 0]
+            P[..., i, 3 + i] = P[..., 3 + i, i] = C[..., 1]
+            P[..., 3 + i, 3 + i] = C[..., 2]
+        return P
+
+    @classmethod
+    def _assemble(cls, C: FloatArray, Pa: FloatArray) -> FloatArray:
+        """(K, 3) and (K, 6, 6) blocks -> (K, 12, 12) in the ``[δp, δθ, δv, δω]`` layout."""
+        P = np.zeros(Pa.shape[:-2] + (DIM_DX, DIM_DX))
         il, ia = np.array(_IDX_LIN), np.array(_IDX_ANG)
-        P[..., il[:, None], il[None, :]] = Pl
+        P[..., il[:, None], il[None, :]] = cls._lin_block(C)
         P[..., ia[:, None], ia[None, :]] = Pa
         return P
 
@@ -235,8 +258,8 @@ class BatchedPoseEKF:
         self._q[rows] = self._tile(q)
         self._v[rows] = self._tile(v)
         self._w[rows] = self._tile(w)
-        self._Pb[0, rows] = self._P0_lin
-        self._Pb[1, rows] = self._P0_ang
+        self._C[rows] = self._C0
+        self._Pa[rows] = self._P0_ang
         self.mode_probs[idx] = self._mu0
         self.initialized[idx] = True
         self.time_since_update[idx] = 0.0
@@ -259,25 +282,20 @@ class BatchedPoseEKF:
     def _model_for(self, dt: float) -> None:
         if dt != self._cache_dt:
             self._cache_dt = dt
-            # per-axis constant-velocity block for unit density, order [x(3), ẋ(3)] (filterpy)
+            # per-axis constant-velocity noise for unit density, order [x(3), ẋ(3)] (filterpy)
             self._Q_unit = Q_continuous_white_noise(2, dt, 1.0, block_size=3, order_by_dim=False)
-            F = np.eye(6)
-            F[0:3, 3:6] = dt * np.eye(3)
-            self._F_lin = F
+            self._q_unit_lin = self._Q_unit[[0, 0, 3], [0, 3, 3]]  # dt³/3, dt²/2, dt
             if self.adaptive:
                 self._Pi = transition_matrix(dt, self.cfg.adaptive)
 
     def _mix(self) -> None:
-        """IMM mixing step on the model rows (block-diagonal moment match)."""
+        """IMM mixing step on the model rows."""
         m = self._models
-        Pf = self._assemble(self._Pb[0], self._Pb[1])
-        p, q, v, w, P, c = imm_mix(self.mode_probs, self._Pi, m(self._p), m(self._q), m(self._v), m(self._w),
-                                   m(Pf))
         MN = self.M * self.n
+        p, q, v, w, C, Pa, c = imm_mix(self.mode_probs, self._Pi, m(self._p), m(self._q), m(self._v), m(self._w),
+                                       m(self._C), m(self._Pa))
         self._p, self._q, self._v, self._w = p.reshape(MN, 3), q.reshape(MN, 4), v.reshape(MN, 3), w.reshape(MN, 3)
-        P = P.reshape(MN, DIM_DX, DIM_DX)
-        il, ia = np.array(_IDX_LIN), np.array(_IDX_ANG)
-        self._Pb = np.stack([P[:, il[:, None], il[None, :]], P[:, ia[:, None], ia[None, :]]])
+        self._C, self._Pa = C.reshape(MN, 3), Pa.reshape(MN, 6, 6)
         self.mode_probs = c
 
     def predict(self, dt: float) -> None:
@@ -291,24 +309,30 @@ class BatchedPoseEKF:
         if self.adaptive:
             self._mix()
         phi = self._w * dt  # (MN, 3) rad
-        q = quat_mul(rotvec_to_quat(phi), self._q)
+        dq = rotvec_to_quat(phi)  # exp(w dt)
+        q = quat_mul(dq, self._q)
         self._q = q / np.linalg.norm(q, axis=-1, keepdims=True)
         self._p = self._p + self._v * dt
-        # translational block F = [[I, dt I], [0, I]];  rotational F = [[R(w dt), dt J_l(w dt)], [0, I]]
-        Rm, Jm = rot_and_left_jacobian(phi)
-        MN = self._p.shape[0]
-        Fb = np.empty((2, MN, 6, 6))
-        Fb[0] = self._F_lin
-        Fb[1, :, 0:3, 0:3] = Rm
-        Fb[1, :, 0:3, 3:6] = Jm * dt
-        Fb[1, :, 3:6] = self._F_lin[3:6]
-        Fb = Fb.reshape(2 * MN, 6, 6)
-        dens = np.concatenate([self.accel_density, self.ang_accel_density])  # (2MN,)
-        Ft = np.ascontiguousarray(np.swapaxes(Fb, 1, 2))  # (matmul is slow on transposed views)
-        P = Fb @ self._Pb.reshape(2 * MN, 6, 6) @ Ft + dens[:, None, None] * self._Q_unit
-        self._Pb = _sym(P).reshape(2, MN, 6, 6)  # P⁻ = F P Fᵀ + Q
+        # translational: F = [[1, dt], [0, 1]] per axis -> C' = F C Fᵀ + q_a [dt³/3, dt²/2, dt]
+        a, b, d = self._C[:, 0], self._C[:, 1], self._C[:, 2]
+        qa = self.accel_density[:, None] * self._q_unit_lin
+        C = np.empty_like(self._C)
+        C[:, 0] = a + 2.0 * dt * b + dt * dt * d
+        C[:, 1] = b + dt * d
+        C[:, 2] = d
+        self._C = C + qa
+        # rotational: F = [[R(w dt), dt J_l(w dt)], [0, I]]
+        Fa = np.empty(self._Pa.shape)
+        Fa[:, 0:3, 0:3] = quat_to_mat(dq)
+        Fa[:, 0:3, 3:6] = left_jacobian(phi) * dt
+        Fa[:, 3:6] = self._F_low
+        Ft = np.ascontiguousarray(np.swapaxes(Fa, 1, 2))  # (matmul is slow on transposed views)
+        Pa = Fa @ self._Pa @ Ft + self.ang_accel_density[:, None, None] * self._Q_unit
+        self._Pa = _sym(Pa)  # P⁻ = F P Fᵀ + Q
         self.time_since_update = np.where(self.initialized, self.time_since_update + dt, np.inf)
         self._combined = None
+
+    _F_low = np.hstack([np.zeros((3, 3)), np.eye(3)])  # rows [0 I] of F
 
     # ------------------------------------------------------------------ update
     def update(
@@ -338,52 +362,75 @@ class BatchedPoseEKF:
         fresh = ok & self.initialized
         stale = ~ok & self.initialized & self._has_last & self._stale_mode
         use = fresh | stale
-        zp = np.where(fresh[:, None], z_pos, np.where(stale[:, None], self._z_last_p, 0.0))
-        zq = np.where(fresh[:, None], zq, np.where(stale[:, None], self._z_last_q, np.array([1.0, 0, 0, 0])))
+        all_fresh = bool(fresh.all())
+        if all_fresh:
+            zp = z_pos
+        else:
+            zp = np.where(fresh[:, None], z_pos, np.where(stale[:, None], self._z_last_p, 0.0))
+            zq = np.where(fresh[:, None], zq, np.where(stale[:, None], self._z_last_q, np.array([1.0, 0, 0, 0])))
         rs = np.where(stale, self._stale_scale, 1.0)  # (N,) R multiplier
-
-        # --- innovation on every model row and both blocks: y = [p_meas − p, log(q_meas ⊗ q⁻¹)]
         MN = M * N
         use_r, rs_r = self._tile(use), self._tile(rs)
-        yb = np.empty((2, MN, 3))
-        yb[0] = self._tile(zp) - self._p  # m
-        yb[1] = quat_to_rotvec(quat_mul(self._tile(zq), quat_conj(self._q)))  # rad
-        yb[:, ~use_r] = 0.0
-        yb = yb.reshape(2 * MN, 3)
-        rb = np.concatenate([rs_r * self._r_p, rs_r * self._r_th])  # (2MN,) variance, m² | rad²
-        P = self._Pb.reshape(2 * MN, 6, 6)
-        Si, logdet = spd_inv3(P[:, :3, :3] + rb[:, None, None] * np.eye(3))  # S = H P Hᵀ + R, H = [I₃ 0]
-        Siy = (Si @ yb[:, :, None])[..., 0]
-        d2b = np.einsum("ni,ni->n", yb, Siy).reshape(2, MN)  # per-block yᵀ S⁻¹ y
-        d2 = d2b[0] + d2b[1]
+
+        # --- innovation y = [p_meas − p, log(q_meas ⊗ q⁻¹)] on every model row
+        yp = self._tile(zp) - self._p  # (MN, 3) m
+        ya = quat_to_rotvec(quat_mul(self._tile(zq), quat_conj(self._q)))  # (MN, 3) rad
+        if not all_fresh:
+            yp[~use_r] = 0.0
+            ya[~use_r] = 0.0
+        rp = rs_r * self._r_p  # (MN,) m²
+        ra = rs_r * self._r_th  # (MN,) rad²
+        # translational, per axis: s = var_p + r,  d² = |y_p|² / s
+        a, b, d = self._C[:, 0], self._C[:, 1], self._C[:, 2]
+        s = a + rp
+        d2p = np.einsum("ni,ni->n", yp, yp) / s
+        # rotational: S = P_θθ + r I (3×3)
+        Pa = self._Pa
+        Si, logdet_a = spd_inv3(Pa[:, :3, :3] + ra[:, None, None] * np.eye(3))
+        Siy = np.einsum("nij,nj->ni", Si, ya)
+        d2r = np.einsum("ni,ni->n", ya, Siy)
+        d2 = d2p + d2r  # yᵀ S⁻¹ y (S is block-diagonal)
         d2_env = np.min(np.where(np.isfinite(d2), d2, np.inf).reshape(M, N), axis=0)
         passed = use & (d2_env <= self._gate)  # gated out only when every model rejects it
         passed_r = self._tile(passed) & np.isfinite(d2)
+        all_passed = bool(passed_r.all())
 
-        # --- correction per block: K = P Hᵀ S⁻¹, δx = K y, Joseph form
-        # P⁺ = (I − K H) P (I − K H)ᵀ + K R Kᵀ;  with H = [I₃ 0]: (I − K H) P = P − K P[:3],
-        # (·)(I − K H)ᵀ = (·) − (·)[:, :3] Kᵀ
-        pr2 = np.concatenate([passed_r, passed_r])
-        K = np.where(pr2[:, None, None], P[:, :, :3] @ Si, 0.0)  # (2MN, 6, 3)
-        Kt = np.where(pr2[:, None, None], Si @ P[:, :3, :], 0.0)  # Kᵀ = S⁻¹ H P (S, P symmetric), contiguous
-        dx = (K @ yb[:, :, None])[..., 0].reshape(2, MN, 6)  # [δp, δv] | [δθ, δω]
-        Mj = P - K @ P[:, :3, :]
-        P = (Mj - Mj[:, :, :3] @ Kt) + (K * rb[:, None, None]) @ Kt
-        # re-centre; reset Jacobian G = I + ½[δθ]× on the δθ rows/columns of the rotational block
-        Gt = np.eye(3) + _skew(-0.5 * dx[1, :, 0:3])  # Gᵀ = I − ½[δθ]×
-        G = np.eye(3) + _skew(0.5 * dx[1, :, 0:3])
-        Pa = P[MN:]
+        # --- translational correction in closed form: K = [a, b]/s per axis, Joseph form
+        k1, k2 = a / s, b / s
+        if not all_passed:
+            k1 = np.where(passed_r, k1, 0.0)
+            k2 = np.where(passed_r, k2, 0.0)
+        # P⁺ = (I − K H) C (I − K H)ᵀ + K r Kᵀ with H = [1 0]
+        C = np.empty_like(self._C)
+        C[:, 0] = (1.0 - k1) ** 2 * a + rp * k1 * k1
+        C[:, 1] = (1.0 - k1) * (b - k2 * a) + rp * k1 * k2
+        C[:, 2] = d - 2.0 * k2 * b + k2 * k2 * a + rp * k2 * k2
+        self._C = C
+        self._p = self._p + k1[:, None] * yp  # δp = k1 y_p
+        self._v = self._v + k2[:, None] * yp  # δv = k2 y_p
+
+        # --- rotational correction: K = P Hᵀ S⁻¹ (6×3), Joseph form, reset Jacobian
+        K = Pa[:, :, :3] @ Si
+        Kt = Si @ Pa[:, :3, :]  # Kᵀ = S⁻¹ H P (S, P symmetric), contiguous
+        if not all_passed:
+            K = np.where(passed_r[:, None, None], K, 0.0)
+            Kt = np.where(passed_r[:, None, None], Kt, 0.0)
+        dxa = np.einsum("nij,nj->ni", K, ya)  # [δθ, δω]
+        # (I − K H) P = P − K P[:3];  (·)(I − K H)ᵀ = (·) − (·)[:, :3] Kᵀ
+        Mj = Pa - K @ Pa[:, :3, :]
+        Pa = (Mj - Mj[:, :, :3] @ Kt) + (K * ra[:, None, None]) @ Kt
+        # re-centre q ← exp(δθ) ⊗ q; P_θ· ← G P_θ·, P_·θ ← P_·θ Gᵀ with G = I + ½[δθ]×
+        h = 0.5 * dxa[:, 0:3]
+        G = np.eye(3) + _skew(h)
         Pa[:, 0:3] = G @ Pa[:, 0:3]
-        Pa[:, :, 0:3] = Pa[:, :, 0:3] @ Gt
-        self._Pb = _sym(P).reshape(2, MN, 6, 6)
-        qn = quat_mul(rotvec_to_quat(dx[1, :, 0:3]), self._q)
-        qn = qn / np.linalg.norm(qn, axis=-1, keepdims=True)
-        self._q = np.where(passed_r[:, None], qn, self._q)
-        self._p = self._p + dx[0, :, 0:3]
-        self._v = self._v + dx[0, :, 3:6]
-        self._w = self._w + dx[1, :, 3:6]
+        Pa[:, :, 0:3] = Pa[:, :, 0:3] @ np.ascontiguousarray(np.swapaxes(G, 1, 2))
+        self._Pa = _sym(Pa)
+        qn = quat_mul(rotvec_to_quat(dxa[:, 0:3]), self._q)
+        qn /= np.linalg.norm(qn, axis=-1, keepdims=True)
+        self._q = qn if all_passed else np.where(passed_r[:, None], qn, self._q)
+        self._w = self._w + dxa[:, 3:6]
         if self.adaptive:
-            loglik = (-0.5 * (d2 + logdet[:MN] + logdet[MN:] + 6 * _LOG_2PI)).reshape(M, N).T  # (N, M)
+            loglik = (-0.5 * (d2 + 3.0 * np.log(s) + logdet_a + 6 * _LOG_2PI)).reshape(M, N).T  # (N, M)
             self.mode_probs = update_mode_probs(self.mode_probs, loglik, passed)
 
         # --- bookkeeping
@@ -398,15 +445,18 @@ class BatchedPoseEKF:
         self.status = status
         self.time_since_update[accepted] = 0.0
         self.n_rejected[accepted] = 0
-        self.n_rejected[gated] += 1
-        self._z_last_p[accepted] = zp[accepted]
-        self._z_last_q[accepted] = zq[accepted]
         self._combined = None
+        if all_fresh and all_passed:
+            self._z_last_p = zp.copy()
+            self._z_last_q = zq
+        else:
+            self.n_rejected[gated] += 1
+            self._z_last_p[accepted] = zp[accepted]
+            self._z_last_q[accepted] = zq[accepted]
         reinit = gated & (self.n_rejected > self._reinit_after) if self._reinit_after else np.zeros(N, bool)
         if reinit.any():
             e = np.flatnonzero(reinit)
-            # model 0's block statistics decide which block restarts
-            self._reinit_blocks(e, zp, zq, d2b[0, e], d2b[1, e])
+            self._reinit_blocks(e, zp, zq, d2p[e], d2r[e])  # model 0's block statistics decide
         if init_now.any():
             self.reset(init_now, p_world_obj=z_pos[init_now], q_world_obj=zq[init_now])
         return accepted | reinit | init_now
@@ -425,8 +475,8 @@ class BatchedPoseEKF:
         bad_r |= both
         rows = self._rows(e)
         bp, br = self._tile(bad_p), self._tile(bad_r)
-        self._Pb[0, rows] = np.where(bp[:, None, None], self._P0_lin, self._Pb[0, rows])
-        self._Pb[1, rows] = np.where(br[:, None, None], self._P0_ang, self._Pb[1, rows])
+        self._C[rows] = np.where(bp[:, None], self._C0, self._C[rows])
+        self._Pa[rows] = np.where(br[:, None, None], self._P0_ang, self._Pa[rows])
         self._p[rows] = np.where(bp[:, None], self._tile(zp[e]), self._p[rows])
         self._q[rows] = np.where(br[:, None], self._tile(zq[e]), self._q[rows])
         self.mode_probs[e] = self._mu0
@@ -446,15 +496,13 @@ class BatchedPoseEKF:
 
     # ------------------------------------------------------------------ belief
     def _belief(self):
-        """Combined ``(p, q, v, w, P_lin, P_ang)`` per env (the model itself when M = 1)."""
+        """Combined ``(p, q, v, w, C_lin, P_ang)`` per env (the model itself when M = 1)."""
         if self.M == 1:
-            return self._p, self._q, self._v, self._w, self._Pb[0], self._Pb[1]
+            return self._p, self._q, self._v, self._w, self._C, self._Pa
         if self._combined is None:
             m = self._models
-            pc, qc, vc, wc, Pc = imm_combine(self.mode_probs, m(self._p), m(self._q), m(self._v), m(self._w),
-                                             m(self._assemble(self._Pb[0], self._Pb[1])))
-            il, ia = np.array(_IDX_LIN), np.array(_IDX_ANG)
-            self._combined = (pc, qc, vc, wc, Pc[:, il[:, None], il[None, :]], Pc[:, ia[:, None], ia[None, :]])
+            self._combined = imm_combine(self.mode_probs, m(self._p), m(self._q), m(self._v), m(self._w),
+                                         m(self._C), m(self._Pa))
         return self._combined
 
     @property
@@ -478,21 +526,20 @@ class BatchedPoseEKF:
         return self._belief()[3]
 
     @property
-    def P(self) -> FloatArray:
-        """Error-state covariances (N, 12, 12), layout ``[δp, δθ, δv, δω]`` (the block-diagonal
-        moment-matched mixture for the IMM).  Assembled on each access."""
-        b = self._belief()
-        return self._assemble(b[4], b[5])
-
-    @property
-    def P_lin(self) -> FloatArray:
-        """Translational covariance block (N, 6, 6) over ``[δp, δv]`` (m², m²/s)."""
+    def C_lin(self) -> FloatArray:
+        """Translational covariance per axis (N, 3): ``[var_p m², cov_pv m²/s, var_v m²/s²]``."""
         return self._belief()[4]
 
     @property
     def P_ang(self) -> FloatArray:
-        """Rotational covariance block (N, 6, 6) over ``[δθ, δω]`` (rad², rad²/s)."""
+        """Rotational covariance block (N, 6, 6) over ``[δθ, δω]`` (rad², rad²/s, rad²/s²)."""
         return self._belief()[5]
+
+    @property
+    def P(self) -> FloatArray:
+        """Error-state covariances (N, 12, 12), layout ``[δp, δθ, δv, δω]``; assembled on each access."""
+        b = self._belief()
+        return self._assemble(b[4], b[5])
 
     mean_pos = property(lambda self: self.p.copy(), doc="Copy of :attr:`p`, (N, 3) m.")
     mean_quat = property(lambda self: self.q.copy(), doc="Copy of :attr:`q`, (N, 4) wxyz.")
@@ -511,8 +558,8 @@ class BatchedPoseEKF:
 
     @property
     def pos_sigma3(self) -> FloatArray:
-        """3σ position radius along the worst axis, ``3 sqrt(λmax(P_pp))`` (N,), m."""
-        return 3.0 * np.sqrt(np.maximum(np.linalg.eigvalsh(self.P_lin[:, 0:3, 0:3])[:, -1], 0.0))
+        """3σ position radius along the worst axis, ``3 sqrt(λmax(P_pp))`` (N,), m (isotropic here)."""
+        return 3.0 * np.sqrt(np.maximum(self.C_lin[:, 0], 0.0))
 
     @property
     def rot_sigma3(self) -> FloatArray:
@@ -534,9 +581,8 @@ class BatchedPoseEKF:
         ``δp ~ N(0, P_pp)``, ``δθ ~ N(0, P_θθ)`` (independent: the blocks do not couple); ``p = p̂ + δp``,
         ``q = exp(δθ) ⊗ q̂``.  For the IMM the Gaussian of the combined belief is sampled.
         """
-        p, q, _, _, Pl, Pa = self._belief()
-        Lp = np.linalg.cholesky(Pl[:, :3, :3] + 1e-18 * np.eye(3))
+        p, q, _, _, C, Pa = self._belief()
         La = np.linalg.cholesky(Pa[:, :3, :3] + 1e-18 * np.eye(3))
-        ep = np.einsum("nij,nmj->nmi", Lp, rng.standard_normal((self.n, n_samples, 3)))
+        ep = np.sqrt(np.maximum(C[:, 0], 0.0))[:, None, None] * rng.standard_normal((self.n, n_samples, 3))
         ea = np.einsum("nij,nmj->nmi", La, rng.standard_normal((self.n, n_samples, 3)))
         return p[:, None, :] + ep, quat_mul(rotvec_to_quat(ea), q[:, None, :])

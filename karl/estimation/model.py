@@ -137,6 +137,24 @@ def so3_coeffs(theta: NDArray[np.float64] | float):
     return A, B, C
 
 
+def left_jacobian(phi: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Left Jacobian ``J_l(φ)`` of SO(3) for rotation vectors ``φ`` (rad), ``(..., 3) -> (..., 3, 3)``."""
+    phi = np.asarray(phi, dtype=float)
+    t2 = np.einsum("...i,...i->...", phi, phi)
+    _, B, C = so3_coeffs(np.sqrt(t2))
+    x, y, z = phi[..., 0], phi[..., 1], phi[..., 2]
+    Bx, By, Bz = B * x, B * y, B * z
+    Cx, Cy, Cz = C * x, C * y, C * z
+    d = 1.0 - C * t2
+    J = np.stack(
+        [d + Cx * x, -Bz + Cx * y, By + Cx * z,
+         Bz + Cy * x, d + Cy * y, -Bx + Cy * z,
+         -By + Cz * x, Bx + Cz * y, d + Cz * z],
+        -1,
+    )
+    return J.reshape(phi.shape[:-1] + (3, 3))
+
+
 def rot_and_left_jacobian(phi: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """``R(φ)`` and ``J_l(φ)`` for rotation vectors ``φ`` (rad), ``(..., 3) -> (..., 3, 3)`` each."""
     phi = np.asarray(phi, dtype=float)

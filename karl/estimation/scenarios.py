@@ -118,16 +118,24 @@ def speed_change_tracks(
     return Tracks(t, p, q, V, np.zeros_like(p))
 
 
-def model_tracks(n: int, steps: int, dt: float, cfg: EKFConfig, rng: np.random.Generator) -> Tracks:
-    """Tracks drawn from the filter's process model: initial state from ``P0`` around
-    ``(p0, q0, 0, 0)``, then ``x ← f(x) ⊕ w``, ``w ~ N(0, Q)`` on the error state each step."""
+def model_tracks(
+    n: int, steps: int, dt: float, cfg: EKFConfig, rng: np.random.Generator
+) -> tuple[Tracks, FloatArray, FloatArray]:
+    """Tracks drawn from the filter's own model, for consistency (NEES) tests.
+
+    The truth starts at ``(p̄0, q̄0, 0, 0) ⊞ e0`` with ``e0 ~ N(0, P0)`` and evolves as
+    ``x ← f(x) ⊞ w``, ``w ~ N(0, Q)`` (the smooth model's Q).  Returns ``(tracks, p̄0 (N, 3),
+    q̄0 (N, 4))``: a filter reset at ``(p̄0, q̄0)`` with ``P0`` is then consistent from the start.
+    """
     from karl.estimation.model import initial_covariance
 
     Q = process_noise(dt, cfg.noise)
     LQ = np.linalg.cholesky(Q + 1e-30 * np.eye(12))
     L0 = np.linalg.cholesky(initial_covariance(cfg.init))
-    p, q = _start(rng, n)
+    p_mean, q_mean = _start(rng, n)
     e0 = rng.standard_normal((n, 12)) @ L0.T
+    p = p_mean + e0[:, 0:3]
+    q = quat_mul(rotvec_to_quat(e0[:, 3:6]), q_mean)
     v, w = e0[:, 6:9], e0[:, 9:12]
     P_ = np.empty((n, steps + 1, 3))
     Q_ = np.empty((n, steps + 1, 4))
@@ -142,7 +150,7 @@ def model_tracks(n: int, steps: int, dt: float, cfg: EKFConfig, rng: np.random.G
         v = v + e[:, 6:9]
         w = w + e[:, 9:12]
         P_[:, k + 1], Q_[:, k + 1], V_[:, k + 1], W_[:, k + 1] = p, q, v, w
-    return Tracks(np.arange(steps + 1) * dt, P_, Q_, V_, W_)
+    return Tracks(np.arange(steps + 1) * dt, P_, Q_, V_, W_), p_mean, q_mean
 
 
 def noisy_measurements(

@@ -1,0 +1,46 @@
+"""Grasping: grasp pools (antipodal sampling + MuJoCo verification), selection, outcome.
+
+* :class:`GraspGenerator` — protocol for grasp proposal; :class:`AntipodalSampler` implements
+  it here (the paper uses Contact-GraspNet, which does not run on these machines).
+* :func:`build_grasp_pool` — sample, verify in physics (close, lift, shake), rank, store.
+* :class:`SelectBestGrasp` / :func:`select_grasps` — closest reachable grasp with hysteresis,
+  symmetric under the gripper's 180° flip.
+* :func:`grasp_held` / :func:`grasp_outcome` — held or empty from the finger opening.
+"""
+
+from karl.grasping.outcome import finger_opening, grasp_held, grasp_outcome
+from karl.grasping.pool import GraspPool, GraspPoolError, build_grasp_pool, load_grasp_pool, save_grasp_pool
+from karl.grasping.sampling import AntipodalSampler, GraspGenerator, GraspSet, SamplerConfig
+from karl.grasping.select import (
+    GraspSelectionConfig,
+    SelectBestGrasp,
+    grasp_distances,
+    grasp_reachable,
+    select_grasps,
+)
+from karl.grasping.verify import VerifyConfig, VerifyResult, hold_rate, run_trial, verify_grasps
+
+__all__ = [
+    "AntipodalSampler",
+    "GraspGenerator",
+    "GraspPool",
+    "GraspPoolError",
+    "GraspSelectionConfig",
+    "GraspSet",
+    "SamplerConfig",
+    "SelectBestGrasp",
+    "VerifyConfig",
+    "VerifyResult",
+    "build_grasp_pool",
+    "finger_opening",
+    "grasp_distances",
+    "grasp_held",
+    "grasp_outcome",
+    "grasp_reachable",
+    "hold_rate",
+    "load_grasp_pool",
+    "run_trial",
+    "save_grasp_pool",
+    "select_grasps",
+    "verify_grasps",
+]

@@ -116,6 +116,7 @@ class GripperRig:
         self.finger_qpos = np.array(
             [m.jnt_qposadr[mujoco.mj_name2id(m, J.mjOBJ_JOINT, j)] for j in FINGER_JOINTS], int
         )
+        finger_jids = [mujoco.mj_name2id(m, J.mjOBJ_JOINT, j) for j in FINGER_JOINTS]
         #: every actuator that drives a finger slide (one coupled servo or one per finger)
         self.actuators = np.array(
             [a for a in range(m.nu) if m.actuator_trntype[a] == mujoco.mjtTrn.mjTRN_JOINT
@@ -123,7 +124,6 @@ class GripperRig:
         )
         self.pad_geoms = np.array([mujoco.mj_name2id(m, J.mjOBJ_GEOM, f"pad_{i}") for i in range(2)])
         self.table_geom = mujoco.mj_name2id(m, J.mjOBJ_GEOM, "table_top")
-        finger_jids = [mujoco.mj_name2id(m, J.mjOBJ_JOINT, j) for j in FINGER_JOINTS]
         m.geom_solref[self.pad_geoms] = PAD_SOLREF
         m.geom_solimp[self.pad_geoms, :3] = PAD_SOLIMP
         m.dof_armature[m.jnt_dofadr[finger_jids]] = FINGER_ARMATURE

@@ -37,10 +37,6 @@ import trimesh
 from karl.objects.mesh_import import MeshImportError
 from karl.objects.spec import ObjectSpec
 
-#: Rotation of pi about z: the 2F-85 looks the same after it (fingers swap).
-FLIP_Z = np.diag([-1.0, -1.0, 1.0])
-
-
 @dataclass(frozen=True)
 class GraspSet:
     """Grasp candidates in the object frame.
@@ -168,13 +164,14 @@ class AntipodalPairs:
 
 def _far_contact(
     caster: MeshRaycaster, p1: np.ndarray, d: np.ndarray, max_width: float, max_opening: float | None,
-    max_crossings: int = 8,
+    min_width: float = 0.0, max_crossings: int = 8,
 ) -> tuple[float, np.ndarray]:
     """Walk the ray ``p1 + t d`` through the object and return the opposite contact.
 
-    The contact is the first exit point (face normal along ``d``) after which the ray stays
-    outside the object for the free length a pad needs to come in from the open position;
-    enclosed cavities (a cup's inside) are crossed.  Returns (width, normal) or (inf, 0).
+    The contact is the first exit point (face normal along ``d``) at least ``min_width`` from
+    ``p1`` after which the ray stays outside the object for the free length a pad needs to
+    come in from the open position; cavities in between (a cup's inside) are crossed, so a
+    cup is grasped across its whole body.  Returns (width, normal) or (inf, 0).
     """
     eps = 1e-4
     origin, travelled = p1 + eps * d, eps
@@ -187,7 +184,7 @@ def _far_contact(
         if w > max_width:
             return np.inf, np.zeros(3)
         hit, nrm = origin + t * d, n.copy()
-        if nrm @ d > 0:  # leaving the material
+        if nrm @ d > 0 and w >= min_width:  # leaving the material
             if max_opening is None:
                 return w, nrm
             free = 0.5 * (max_opening - w) + 0.005
@@ -226,7 +223,7 @@ def antipodal_pairs(
     w = np.full(n_points, np.inf)
     n2 = np.zeros((n_points, 3))
     for i in np.where(c1 >= cos_lim)[0]:
-        w[i], n2[i] = _far_contact(caster, pts[i], d[i], max_width, max_opening)
+        w[i], n2[i] = _far_contact(caster, pts[i], d[i], max_width, max_opening, min_width)
     c2 = np.sum(n2 * d, axis=1)
     ok = np.isfinite(w) & (w >= min_width) & (w <= max_width) & (c1 >= cos_lim) & (c2 >= cos_lim)
     idx = np.where(ok)[0]

@@ -48,7 +48,7 @@ class VerifyConfig:
     shake_accel: float = 6.0
     shake_freq: float = 3.0
     max_drift: float = 0.015
-    n_perturbed: int = 2
+    n_perturbed: int = 4
     perturb_pos: float = 0.005
     perturb_rot_deg: float = 5.0
     gravity: float = 9.81

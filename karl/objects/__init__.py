@@ -1,5 +1,57 @@
-"""Objects: the simulator-facing :class:`ObjectSpec` and (issue 3) the registry."""
+"""Objects: the simulator-facing :class:`ObjectSpec`, the registry and mesh import.
 
+``load_object("mug")`` resolves names and aliases (case-insensitive) over the user registry
+and the built-in objects in ``assets/objects/``; ``register_object`` imports a mesh file.
+Mesh import (:mod:`karl.objects.mesh_import`, trimesh + CoACD) and the built-in object
+generator (:mod:`karl.objects.builtin`) load lazily.
+"""
+
+from karl.objects.registry import (
+    BUILTIN_DIR,
+    REGISTRY_ENV,
+    ObjectEntry,
+    ObjectMeta,
+    RegistryError,
+    find_object,
+    known_names,
+    list_objects,
+    load_object,
+    register_object,
+    remove_object,
+    user_registry_dir,
+)
 from karl.objects.spec import PRIMITIVES, GeomPart, ObjectSpec, primitive_object
 
-__all__ = ["PRIMITIVES", "GeomPart", "ObjectSpec", "primitive_object"]
+__all__ = [
+    "BUILTIN_DIR",
+    "PRIMITIVES",
+    "REGISTRY_ENV",
+    "GeomPart",
+    "MeshImportError",
+    "ObjectEntry",
+    "ObjectMeta",
+    "ObjectSpec",
+    "RegistryError",
+    "find_object",
+    "generate_builtin",
+    "import_mesh",
+    "known_names",
+    "list_objects",
+    "load_object",
+    "primitive_object",
+    "register_object",
+    "remove_object",
+    "user_registry_dir",
+]
+
+
+def __getattr__(name: str):
+    if name in ("MeshImportError", "import_mesh"):
+        from karl.objects import mesh_import
+
+        return getattr(mesh_import, name)
+    if name == "generate_builtin":
+        from karl.objects.builtin import generate_builtin
+
+        return generate_builtin
+    raise AttributeError(f"module 'karl.objects' has no attribute {name!r}")

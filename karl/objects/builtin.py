@@ -227,3 +227,11 @@ def generate_builtin(
         log.info("built-in object %r written to %s", recipe.name, entry.folder)
         written.append(entry.folder)
     return written
+
+
+if __name__ == "__main__":  # python -m karl.objects.builtin [OUT_DIR]
+    import sys
+
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    for folder in generate_builtin(Path(sys.argv[1]) if len(sys.argv) > 1 else None):
+        print(folder)

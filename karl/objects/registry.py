@@ -359,8 +359,7 @@ def register_object(
     if symmetric not in SYMMETRIES:
         raise RegistryError(f"symmetric must be one of {', '.join(SYMMETRIES)} (got {symmetric!r})")
     root = user_registry_dir(registry)
-    if check_conflicts:
-        _conflicts(name, aliases, registry, force)
+    replaced = _conflicts(name, aliases, registry, force) if check_conflicts else []
     dest = root / slug(name)
     if dest.exists() and not force:
         raise RegistryError(f"object folder {dest} already exists; pass --force to replace it")
@@ -375,6 +374,7 @@ def register_object(
     except OSError as e:
         raise RegistryError(f"cannot create registry folder {root}: {e.strerror}") from None
     tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{slug(name)}-", dir=root))
+    tmp.chmod(0o755)  # mkdtemp makes it private
     try:
         imp.visual.export(tmp / MESH_FILE, include_normals=False)
         (tmp / COLLISION_DIR).mkdir()
@@ -418,6 +418,9 @@ def register_object(
         tmp.rename(dest)
         if old is not None:
             shutil.rmtree(old, ignore_errors=True)
+        for e in replaced:  # --force over an object in another folder (an alias clash)
+            if e.folder.resolve() != dest.resolve():
+                shutil.rmtree(e.folder, ignore_errors=True)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

@@ -17,7 +17,7 @@ import mujoco
 import numpy as np
 
 from karl.geometry import invert, make_T, quat_to_mat, random_quat, rotvec_to_quat
-from karl.objects.spec import PRIMITIVES, ObjectSpec, primitive_object
+from karl.objects.spec import ObjectSpec
 from karl.perception.camera import WristCamera, object_geom_ids
 from karl.perception.config import PerceptionConfig, load_perception_config
 from karl.perception.metrics import (
@@ -50,6 +50,8 @@ class ScriptedMotion:
     spike_speed: float = 0.0
     spike_start: float = 0.0
     spike_duration: float = 0.0
+    spike_return: float = 0.0
+    """Seconds after the spike's start when an opposite spike brings the object back (0: none)."""
 
 
 PATTERNS: dict[str, ScriptedMotion] = {m.name: m for m in (
@@ -61,21 +63,19 @@ PATTERNS: dict[str, ScriptedMotion] = {m.name: m for m in (
                    camera_moving=True),
     ScriptedMotion("fast_15", "straight line 15 cm/s, camera static", 0.15),
     ScriptedMotion("fast_15_cam", "straight line 15 cm/s, camera slowly moving", 0.15, camera_moving=True),
-    ScriptedMotion("disruptive", "3 cm/s with a 0.4 s spike at 35 cm/s, camera static", 0.03, spike_speed=0.35,
-                   spike_start=1.0, spike_duration=0.4),
+    ScriptedMotion("disruptive", "3 cm/s with 0.8 s spikes at 40 cm/s out of the view and back, camera static",
+                   0.03, spike_speed=0.40, spike_start=1.0, spike_duration=0.8, spike_return=1.6),
 )}
 
 #: Patterns whose object speed is ≤ 5 cm/s (the accuracy targets apply to these).
 SLOW_PATTERNS = tuple(n for n, m in PATTERNS.items() if m.speed <= 0.05 and m.spike_speed == 0)
 
 
-def load_object(name: str) -> ObjectSpec:
-    """A primitive, or a registry object when ``karl.objects.registry`` is installed."""
-    if name in PRIMITIVES:
-        return primitive_object(name)
-    from karl.objects.registry import load_object as registry_load  # type: ignore[import-not-found]
+def load_object(name: str, registry=None) -> ObjectSpec:
+    """A primitive or a registry object (:func:`karl.objects.load_object`)."""
+    from karl.objects import load_object as registry_load
 
-    return registry_load(name)
+    return registry_load(name, registry)
 
 
 class PerceptionSim:
@@ -147,10 +147,16 @@ def scripted_trajectory(sim: PerceptionSim, motion: ScriptedMotion, n_frames: in
     t = np.arange(n_frames) * dt
     if motion.spike_speed > 0:
         a2 = ang + rng.choice([-1, 1]) * np.pi / 2
+        d2 = np.array([np.cos(a2), np.sin(a2), 0.0])
         spike = (t >= motion.spike_start) & (t < motion.spike_start + motion.spike_duration)
-        v[spike] = np.array([np.cos(a2), np.sin(a2), 0.0]) * motion.spike_speed
+        v[spike] = d2 * motion.spike_speed
+        if motion.spike_return > 0:
+            t_back = motion.spike_start + motion.spike_return
+            back = (t >= t_back) & (t < t_back + motion.spike_duration)
+            v[back] = -d2 * motion.spike_speed
     p = np.cumsum(v * dt, axis=0)
-    p = p - p[n_frames // 2] + centre
+    p = p - p[0] + centre - direction * motion.speed * (n_frames * dt / 2) if motion.spike_speed > 0 else (
+        p - p[n_frames // 2] + centre)
     R = np.empty((n_frames, 3, 3))
     R_cur = quat_to_mat(rotvec_to_quat(np.array([0.0, 0.0, rng.uniform(-np.pi, np.pi)])))
     omega = np.zeros(3)

@@ -69,11 +69,21 @@ def se3_exp(xi: np.ndarray) -> np.ndarray:
     return T
 
 
+def orthonormalize(T: np.ndarray) -> np.ndarray:
+    """Project the rotation blocks of poses (..., 4, 4) back onto SO(3) (SVD), in place; returns T.
+
+    Composing many incremental updates (and extrapolating them) lets round-off grow; without this
+    the tracker's constant-velocity prediction doubles the drift every frame."""
+    U, _, Vt = np.linalg.svd(T[..., :3, :3])
+    d = np.sign(np.linalg.det(U @ Vt))
+    U[..., :, 2] *= d[..., None]
+    T[..., :3, :3] = U @ Vt
+    return T
+
+
 def _apply(T: np.ndarray, P: np.ndarray) -> np.ndarray:
     """(H, 4, 4) × (M, 3) → (H, M, 3), or (H, 4, 4) × (H, M, 3)."""
-    if P.ndim == 2:
-        return np.einsum("hij,mj->hmi", T[:, :3, :3], P) + T[:, None, :3, 3]
-    return np.einsum("hij,hmj->hmi", T[:, :3, :3], P) + T[:, None, :3, 3]
+    return np.matmul(P, T[:, :3, :3].transpose(0, 2, 1)) + T[:, None, :3, 3]
 
 
 @dataclass
@@ -87,16 +97,19 @@ class IcpOutput:
 
 
 def correspondences(
-    x: np.ndarray, cam_obj: np.ndarray, cloud: ModelCloud
+    x: np.ndarray, cam_obj: np.ndarray, cloud: ModelCloud, max_dist: float = np.inf
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Nearest model points for (H, M, 3) points; returns (dist, q, n, facing) each (H, M[, 3])."""
+    """Nearest model points for (H, M, 3) points; returns (dist, q, n, facing) each (H, M[, 3]).
+
+    Points farther than ``max_dist`` from the model get ``dist = inf`` (the KD-tree search stops
+    early for them, which makes bad hypotheses cheap)."""
     H, M, _ = x.shape
-    d, idx = cloud.tree.query(x.reshape(-1, 3))
+    d, idx = cloud.tree.query(x.reshape(-1, 3), distance_upper_bound=max_dist)
     d = d.reshape(H, M)
-    idx = idx.reshape(H, M)
+    idx = np.minimum(idx.reshape(H, M), len(cloud.points) - 1)
     q = cloud.points[idx]
     n = cloud.normals[idx]
-    facing = np.einsum("hmi,hmi->hm", n, cam_obj[:, None, :] - q) > 0
+    facing = (n * (cam_obj[:, None, :] - q)).sum(-1) > 0
     return d, q, n, facing
 
 
@@ -125,28 +138,29 @@ def icp(
             break
         Ta = T[idx_h]
         x = _apply(Ta, p_cam)  # (h, M, 3)
-        d, q, n, facing = correspondences(x, Ta[:, :3, 3], cloud)
+        d, q, n, facing = correspondences(x, Ta[:, :3, 3], cloud, sched[it])
         valid = d < sched[it]  # back faces included: overhanging points must pull at the edges
         nv = valid.sum(1)
         n_corr[idx_h] = nv
-        r = np.einsum("hmi,hmi->hm", x - q, n)  # point-to-plane residual
+        e = x - q
+        r = (e * n).sum(-1)  # point-to-plane residual (h, M)
         a = np.abs(r)
         w = np.where(a <= cfg.huber, 1.0, cfg.huber / np.maximum(a, 1e-12)) * valid
         J = np.concatenate([np.cross(x, n), n], axis=-1)  # (h, M, 6)
-        A = np.einsum("hm,hmi,hmj->hij", w, J, J)
-        b = np.einsum("hm,hmi,hm->hi", w, J, r)
-        # point-to-point term: J_pt = [-[x]×, I], e = x − q
+        Jw = J * w[..., None]
+        A = np.matmul(Jw.transpose(0, 2, 1), J)  # Σ w J Jᵀ  (h, 6, 6)
+        b = np.matmul(Jw.transpose(0, 2, 1), r[..., None])[..., 0]  # Σ w J r
+        # point-to-point term, J_pt = [−[x]×, I]:  Σλ[x]×ᵀ[x]× = Σλ(|x|² I − x xᵀ),  Σλ[x]×,  Σλ I
         lam = POINT_TO_POINT_WEIGHT * valid
-        e = x - q
-        S = _skew(x)  # (h, M, 3, 3)
-        SS = np.einsum("hm,hmki,hmkj->hij", lam, S, S)  # Σ λ [x]×ᵀ[x]×
-        Ssum = np.einsum("hm,hmij->hij", lam, S)
-        A[:, :3, :3] += SS
+        xl = x * lam[..., None]
+        sl = lam.sum(1)
+        A[:, :3, :3] += (xl * x).sum((1, 2))[:, None, None] * np.eye(3) - np.matmul(xl.transpose(0, 2, 1), x)
+        Ssum = _skew(xl.sum(1))
         A[:, :3, 3:] += Ssum  # −[x]×ᵀ = [x]×
         A[:, 3:, :3] += np.swapaxes(Ssum, 1, 2)
-        A[:, 3:, 3:] += lam.sum(1)[:, None, None] * np.eye(3)
-        b[:, :3] += np.einsum("hm,hmi->hi", lam, np.cross(x, e))
-        b[:, 3:] += np.einsum("hm,hmi->hi", lam, e)
+        A[:, 3:, 3:] += sl[:, None, None] * np.eye(3)
+        b[:, :3] += np.cross(x, e * lam[..., None]).sum(1)
+        b[:, 3:] += (e * lam[..., None]).sum(1)
         tr = np.trace(A, axis1=1, axis2=2)[:, None, None]
         ok = nv >= cfg.min_correspondences
         A = A + (DAMPING * tr + 1e-12) * eye6
@@ -158,11 +172,12 @@ def icp(
         # keep iterating while the rejection distance still shrinks; stop converged ones late
         if it >= iterations // 2:
             active[idx_h[done]] = False
+    orthonormalize(T)
     # final statistics
     x = _apply(T, p_cam)
-    d, q, n, facing = correspondences(x, T[:, :3, 3], cloud)
+    d, q, n, facing = correspondences(x, T[:, :3, 3], cloud, cfg.inlier_dist)
     inl = (d < cfg.inlier_dist) & facing
-    r = np.einsum("hmi,hmi->hm", x - q, n)
+    r = ((x - q) * n).sum(-1)
     cnt = inl.sum(1)
     rmse = np.sqrt(np.where(cnt > 0, (r**2 * inl).sum(1) / np.maximum(cnt, 1), np.nan))
     return IcpOutput(T_obj_cam=T, fitness=cnt / max(M, 1), rmse=rmse, n_corr=n_corr)

@@ -142,24 +142,12 @@ def _unknown_with_hint(text: str, names: list[str], close: list[str]) -> Unknown
     return err
 
 
-def known_objects() -> dict[str, tuple[str, ...]]:
-    """Names and aliases of the objects karl can load: the registry's when it is installed,
-    else the built-in primitives."""
-    from karl.objects.spec import PRIMITIVES
+def known_objects(registry=None) -> dict[str, tuple[str, ...]]:
+    """Names → aliases of every object karl can load: the primitives plus the object registry's
+    entries (:func:`karl.objects.list_objects`; ``registry`` = its folder, default as there)."""
+    from karl.objects import PRIMITIVES, list_objects
 
     out: dict[str, tuple[str, ...]] = {p: () for p in PRIMITIVES}
-    try:  # the object registry (karl.objects.registry) is optional at this layer
-        from karl.objects import registry  # type: ignore[attr-defined]
-    except ImportError:
-        return out
-    lister = getattr(registry, "known_names", None) or getattr(registry, "list_objects", None)
-    if lister is None:
-        return out
-    listed = lister()
-    if isinstance(listed, Mapping):
-        out.update({str(k): tuple(v) for k, v in listed.items()})
-    else:
-        for entry in listed:
-            name = getattr(entry, "name", entry)
-            out[str(name)] = tuple(getattr(entry, "aliases", ()))
+    for entry in list_objects(registry):
+        out[entry.name] = tuple(entry.meta.aliases)
     return out

@@ -105,14 +105,14 @@ class IcpRegistrar:
         return P[np.linspace(0, len(P) - 1, n).astype(int)]
 
     def centroid_translations(self, R_cam_obj: np.ndarray, P: np.ndarray) -> np.ndarray:
-        """(H, 3) translations putting the centroid of the model surface that faces the camera,
-        for each rotation (H, 3, 3), on the centroid of the observed points."""
+        """(H, 3) translations putting the centroid of the model surface that faces the camera
+        (weighted by projected area), for each rotation (H, 3, 3), on the observed centroid."""
         c_obs = P.mean(0)
         view = c_obs / np.linalg.norm(c_obs)
         nc = np.einsum("hij,sj->hsi", R_cam_obj, self._score_nrm)
-        facing = (nc @ view) < 0  # (H, S)
-        cnt = np.maximum(facing.sum(1), 1)
-        c_vis = (facing[..., None] * self._score_pts[None]).sum(1) / cnt[:, None]  # object frame
+        # pixels sample a surface with density ∝ cos(normal, view ray): weight the model points alike
+        w = np.maximum(-(nc @ view), 0.0)  # (H, S)
+        c_vis = (w[..., None] * self._score_pts[None]).sum(1) / np.maximum(w.sum(1), 1e-12)[:, None]
         return c_obs[None] - np.einsum("hij,hj->hi", R_cam_obj, c_vis)
 
     # ------------------------------------------------------------------ scoring

@@ -22,7 +22,7 @@ from karl.geometry import invert
 from karl.objects.spec import ObjectSpec
 from karl.perception.camera import RgbdFrame
 from karl.perception.config import PerceptionConfig, load_perception_config
-from karl.perception.icp import dilate, icp
+from karl.perception.icp import dilate, icp, orthonormalize
 from karl.perception.protocols import PoseResult, Reason
 from karl.perception.registration import IcpRegistrar
 
@@ -72,6 +72,7 @@ class IcpPoseTracker:
             P = self._T_world_obj_prev
             T[:3, 3] = 2 * T[:3, 3] - P[:3, 3]
             T[:3, :3] = (self._T_world_obj[:3, :3] @ P[:3, :3].T) @ self._T_world_obj[:3, :3]
+            orthonormalize(T)
         return invert(T_world_cam) @ T
 
     def track(self, frame: RgbdFrame, mask: np.ndarray | None,

@@ -208,6 +208,7 @@ class BatchedSim:
         self._is_pad = info.geom_is_pad
         self._is_obj = info.geom_is_object
         self._has_obstacles = info.obstacle_geoms.size > 0
+
         self._ray_group = np.array([1, 0, 0, 0, 0, 0], dtype=np.uint8)  # static world only
 
     # ------------------------------------------------------------------ reset
@@ -342,7 +343,7 @@ class BatchedSim:
         return ok
 
     def _collisions(self) -> np.ndarray:
-        """MuJoCo contacts per env (robot with anything, except finger pads on the object)."""
+        """MuJoCo contacts per env (robot with anything, except the fingers on the object)."""
         m = self.model
         qpos = self._qpos
         ia = self.info.arm_qpos_adr

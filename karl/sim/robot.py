@@ -48,6 +48,21 @@ ARM_JOINTS = (
 )
 FINGER_JOINTS = ("left_finger_slide", "right_finger_slide")
 
+#: Robot body pairs that are not adjacent in the tree but cannot touch: none of them was in
+#: contact in 20,000 uniformly random joint configurations over the full joint ranges (the
+#: wrist housings keep them apart).  Excluding them (as Menagerie does for such pairs) saves
+#: collision work in every env step.
+NEVER_TOUCHING_PAIRS = (
+    ("forearm_link", "wrist_2_link"),
+    ("wrist_1_link", "wrist_3_link"),
+    ("wrist_1_link", "gripper_base"),
+    ("wrist_1_link", "finger_0"),
+    ("wrist_1_link", "finger_1"),
+    ("wrist_2_link", "gripper_base"),
+    ("wrist_2_link", "finger_0"),
+    ("wrist_2_link", "finger_1"),
+)
+
 CONTACT_ROBOT = 1
 CONTACT_STATIC = 2
 CONTACT_OBJECT = 4
@@ -288,6 +303,8 @@ def add_gripper(
         back.rgba = (0.3, 0.3, 0.3, 0.3)
     spec.add_exclude(bodyname1="finger_0", bodyname2="finger_1")
     spec.add_exclude(bodyname1="gripper_base", bodyname2="wrist_3_link")
+    for b1, b2 in NEVER_TOUCHING_PAIRS:
+        spec.add_exclude(bodyname1=b1, bodyname2=b2)
     # One position servo per slide, both driven with the same target (ctrl 0 = open,
     # ctrl = travel = closed).  The real linkage closes both fingers together; two servos with
     # the 2F-85's force limit each reproduce that without a stiff equality constraint, which

@@ -1,0 +1,196 @@
+"""Grasp selection (``SelectBestGrasp`` of the paper): the closest reachable pool grasp, with hysteresis.
+
+Distance between the current TCP pose and a candidate grasp pose (both world frame)::
+
+    D = |p_tcp - p_grasp| + rot_weight * min(angle(R_tcp, R_grasp), angle(R_tcp, R_grasp F))
+
+with ``F`` = rotation of π about the TCP z axis: the 2F-85 is the same gripper after it
+(the fingers swap), so a grasp and its flip are one grasp.  Units: metres, ``rot_weight``
+in m/rad.  The returned target pose is the closer of the two variants.
+
+Reachable (all in the world frame, table top at ``table_height``):
+
+* the approach (TCP z) points at most ``max_approach_up_deg`` above the horizontal: no
+  grasps from below the table;
+* the TCP is at least ``min_tcp_height`` above the table, the gripper base (``tcp_offset``
+  behind the TCP along the approach) at least ``min_palm_height``;
+* the TCP lies within ``reach_radius`` of the robot base (a sphere standing in for the
+  UR5e's joint limits; pass ``reach_fn`` for an exact test, e.g. IK).
+
+Hysteresis: the current grasp is kept while it stays reachable unless another one is
+closer by more than ``hysteresis`` (m-equivalent), so the target does not flicker between
+two nearly equidistant grasps from one control step to the next.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+#: Rotation of π about the TCP z axis (the 2F-85's symmetry).
+FLIP_Z = np.diag([-1.0, -1.0, 1.0, 1.0])
+
+
+@dataclass(frozen=True)
+class GraspSelectionConfig:
+    """Parameters of :func:`select_grasps` (m, m/rad, deg)."""
+
+    rot_weight: float = 0.1  # m per rad: 90° counts like 15.7 cm
+    hysteresis: float = 0.02  # m-equivalent margin before switching grasps
+    max_approach_up_deg: float = 10.0  # approach may point at most this far above horizontal
+    table_height: float = 0.0  # m, world z of the table top
+    min_tcp_height: float = 0.005  # m above the table
+    min_palm_height: float = 0.02  # m above the table, for the gripper base origin
+    tcp_offset: float = 0.137  # m, TCP ahead of the gripper base along the approach (2F-85)
+    robot_base: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    reach_radius: float = 0.85  # m, UR5e reach
+    score_weight: float = 0.0  # m-equivalent bonus per unit of grasp score (0 = distance only)
+
+    def validate(self) -> None:
+        if self.rot_weight < 0 or self.hysteresis < 0 or self.reach_radius <= 0:
+            raise ValueError("rot_weight and hysteresis must be ≥ 0, reach_radius > 0")
+
+
+def _check_T(name: str, T: np.ndarray, lead: tuple[int, ...] | None = None) -> np.ndarray:
+    T = np.asarray(T, float)
+    if T.shape[-2:] != (4, 4) or (lead is not None and T.shape[:-2] != lead):
+        want = "(" + ", ".join(map(str, lead or ("...",))) + ", 4, 4)"
+        raise ValueError(f"{name} must have shape {want}, got {T.shape}")
+    return T
+
+
+def grasp_distances(
+    T_world_tcp: np.ndarray, T_world_grasp: np.ndarray, rot_weight: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Flip-symmetric SE(3) distances.
+
+    Args:
+        T_world_tcp: (N, 4, 4) current TCP poses.
+        T_world_grasp: (N, G, 4, 4) candidate grasp poses.
+        rot_weight: m per rad.
+    Returns:
+        D (N, G) distances and flip (N, G) bool: the flipped variant is the closer one.
+    """
+    dp = np.linalg.norm(T_world_grasp[..., :3, 3] - T_world_tcp[:, None, :3, 3], axis=-1)
+    # c_i = <column i of R_tcp, column i of R_grasp>; trace(R_tcp^T R_grasp) = c0 + c1 + c2
+    c = np.einsum("nki,ngki->ngi", T_world_tcp[:, :3, :3], T_world_grasp[..., :3, :3])
+    tr = c.sum(-1)
+    tr_flip = -c[..., 0] - c[..., 1] + c[..., 2]
+    flip = tr_flip > tr
+    ang = np.arccos(np.clip((np.maximum(tr, tr_flip) - 1.0) / 2.0, -1.0, 1.0))
+    return dp + rot_weight * ang, flip
+
+
+def grasp_reachable(T_world_grasp: np.ndarray, cfg: GraspSelectionConfig) -> np.ndarray:
+    """(…,) bool: approach not from below, TCP and palm above the table, TCP within reach."""
+    z = T_world_grasp[..., :3, 2]
+    p = T_world_grasp[..., :3, 3]
+    ok = z[..., 2] <= np.sin(np.deg2rad(cfg.max_approach_up_deg))
+    ok &= p[..., 2] >= cfg.table_height + cfg.min_tcp_height
+    palm = p - cfg.tcp_offset * z
+    ok &= palm[..., 2] >= cfg.table_height + cfg.min_palm_height
+    ok &= np.linalg.norm(p - np.asarray(cfg.robot_base), axis=-1) <= cfg.reach_radius
+    return ok
+
+
+def select_grasps(
+    T_world_obj: np.ndarray,
+    T_world_tcp: np.ndarray,
+    T_obj_grasp: np.ndarray,
+    current_idx: np.ndarray,
+    cfg: GraspSelectionConfig | None = None,
+    *,
+    scores: np.ndarray | None = None,
+    reach_fn: Callable[[np.ndarray], np.ndarray] | None = None,
+    return_pose: bool = False,
+):
+    """Batched grasp selection for N environments over one pool of G grasps.
+
+    Args:
+        T_world_obj: (N, 4, 4) object poses.
+        T_world_tcp: (N, 4, 4) current TCP poses.
+        T_obj_grasp: (G, 4, 4) grasp pool (object frame).
+        current_idx: (N,) grasp selected at the previous step (-1 = none).
+        cfg: selection parameters.
+        scores: (G,) grasp scores for ``cfg.score_weight``.
+        reach_fn: optional (N, G, 4, 4) -> (N, G) bool extra reachability test.
+        return_pose: also return the selected (flip-resolved) target poses.
+    Returns:
+        idx (N,) selected grasp per env (-1 when no grasp is reachable); with ``return_pose``,
+        also T_world_grasp (N, 4, 4) (identity where idx = -1).
+    """
+    cfg = cfg or GraspSelectionConfig()
+    T_world_obj = _check_T("T_world_obj", T_world_obj)
+    N = T_world_obj.shape[0]
+    T_world_tcp = _check_T("T_world_tcp", T_world_tcp, (N,))
+    T_obj_grasp = _check_T("T_obj_grasp", T_obj_grasp)
+    G = T_obj_grasp.shape[0]
+    cur = np.asarray(current_idx, int).reshape(-1)
+    if cur.shape != (N,):
+        raise ValueError(f"current_idx must have shape ({N},), got {np.shape(current_idx)}")
+    if G == 0:
+        idx = np.full(N, -1)
+        return (idx, np.broadcast_to(np.eye(4), (N, 4, 4)).copy()) if return_pose else idx
+    T_wg = np.einsum("nij,gjk->ngik", T_world_obj, T_obj_grasp)  # (N, G, 4, 4)
+    D, flip = grasp_distances(T_world_tcp, T_wg, cfg.rot_weight)
+    if scores is not None and cfg.score_weight:
+        D = D - cfg.score_weight * np.asarray(scores, float)[None, :]
+    ok = grasp_reachable(T_wg, cfg)
+    if reach_fn is not None:
+        ok &= np.asarray(reach_fn(T_wg), bool)
+    Dm = np.where(ok, D, np.inf)
+    best = np.argmin(Dm, axis=1)
+    rows = np.arange(N)
+    d_best = Dm[rows, best]
+    valid_cur = (cur >= 0) & (cur < G)
+    cur_c = np.clip(cur, 0, G - 1)
+    d_cur = np.where(valid_cur, Dm[rows, cur_c], np.inf)
+    keep = np.isfinite(d_cur) & (d_best >= d_cur - cfg.hysteresis)
+    idx = np.where(keep, cur_c, best)
+    idx = np.where(np.isfinite(Dm[rows, idx]), idx, -1)
+    if not return_pose:
+        return idx
+    sel = np.clip(idx, 0, G - 1)
+    T = T_wg[rows, sel].copy()
+    f = flip[rows, sel]
+    T[f] = T[f] @ FLIP_Z
+    T[idx < 0] = np.eye(4)
+    return idx, T
+
+
+class SelectBestGrasp:
+    """Stateful single-environment grasp selection with hysteresis.
+
+    Args:
+        T_obj_grasp: (G, 4, 4) pool, e.g. ``ObjectSpec.T_obj_grasp``.
+        cfg: selection parameters.
+        scores: (G,) optional grasp scores.
+    """
+
+    def __init__(
+        self,
+        T_obj_grasp: np.ndarray,
+        cfg: GraspSelectionConfig | None = None,
+        scores: np.ndarray | None = None,
+        reach_fn: Callable[[np.ndarray], np.ndarray] | None = None,
+    ) -> None:
+        self.T_obj_grasp = _check_T("T_obj_grasp", T_obj_grasp)
+        self.cfg = cfg or GraspSelectionConfig()
+        self.scores = scores
+        self.reach_fn = reach_fn
+        self.current = -1
+
+    def reset(self) -> None:
+        """Forget the current grasp (new episode)."""
+        self.current = -1
+
+    def __call__(self, T_world_obj: np.ndarray, T_world_tcp: np.ndarray) -> tuple[int, np.ndarray | None]:
+        """Select for one step: (index, T_world_grasp (4, 4)) or (-1, None) when nothing is reachable."""
+        idx, T = select_grasps(
+            np.asarray(T_world_obj, float)[None], np.asarray(T_world_tcp, float)[None], self.T_obj_grasp,
+            np.array([self.current]), self.cfg, scores=self.scores, reach_fn=self.reach_fn, return_pose=True,
+        )
+        self.current = int(idx[0])
+        return (self.current, T[0]) if self.current >= 0 else (-1, None)

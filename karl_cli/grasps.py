@@ -1,0 +1,53 @@
+"""``karl grasps NAME``: sample antipodal grasps and verify them in MuJoCo physics."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from karl.objects.registry import REGISTRY_ENV, find_object
+from karl_cli.common import handle_errors, print_json
+
+out = Console(stderr=True)
+
+
+@handle_errors
+def grasps_command(
+    name: Annotated[str, typer.Argument(help="Object name or alias.")],
+    n: Annotated[int, typer.Option("--n", help="Grasp candidates to sample and verify.")] = 200,
+    seed: Annotated[int, typer.Option("--seed", help="RNG seed.")] = 0,
+    registry: Annotated[
+        Path | None, typer.Option("--registry", envvar=REGISTRY_ENV, help="User registry folder.")
+    ] = None,
+    json: Annotated[bool, typer.Option("--json", help="Print a JSON summary.")] = False,
+) -> None:
+    """Sample N antipodal grasps, verify each (close, lift, shake) and store the pool next to the object."""
+    from karl.grasping.pool import build_grasp_pool
+
+    entry = find_object(name, registry)
+    with Progress(
+        TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+        console=out, transient=json, disable=json,
+    ) as bar:
+        tasks = {
+            "sample": bar.add_task("sampling antipodal grasps", total=n),
+            "verify": bar.add_task("verifying in physics", total=n, visible=False),
+        }
+
+        def progress(stage: str, done: int, total: int) -> None:
+            bar.update(tasks[stage], completed=done, total=total, visible=True)
+
+        pool = build_grasp_pool(entry, n=n, seed=seed, progress=progress)
+    summary = {"name": entry.name, "file": str(entry.grasps_file), **pool.summary()}
+    if json:
+        print_json(summary)
+        return
+    out.print(
+        f"[green]{summary['verified']} of {summary['candidates']} grasps held[/] "
+        f"({summary['robust']} in all {summary['trials_per_grasp']} trials) for {entry.name!r} "
+        f"in {summary['seconds']:.1f} s → {entry.grasps_file}"
+    )

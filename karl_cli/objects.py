@@ -1,0 +1,109 @@
+"""``karl objects list`` / ``karl objects show NAME``: what the registry holds."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from karl.objects.registry import REGISTRY_ENV, ObjectEntry, find_object, list_objects
+from karl_cli.common import handle_errors, print_json
+
+app = typer.Typer(help="List and inspect registered objects.", no_args_is_help=True)
+out = Console()
+
+RegistryOpt = Annotated[
+    Path | None,
+    typer.Option("--registry", envvar=REGISTRY_ENV, help="User registry folder (default: the user data dir)."),
+]
+JsonOpt = Annotated[bool, typer.Option("--json", help="Print a JSON document instead of a table.")]
+
+
+def _pool_status(e: ObjectEntry) -> dict:
+    if not e.has_grasps:
+        return {"status": "none", "verified": 0, "candidates": 0}
+    from karl.grasping.pool import load_grasp_pool
+
+    p = load_grasp_pool(e.grasps_file)
+    return {"status": "verified", **p.summary()}
+
+
+def entry_dict(e: ObjectEntry, *, details: bool = False) -> dict:
+    """JSON-ready description of a registry entry (sizes in m, mass in kg)."""
+    m = e.meta
+    d = {
+        "name": m.name,
+        "aliases": list(m.aliases),
+        "builtin": e.builtin,
+        "size": [round(2 * x, 4) for x in m.extent],
+        "mass": round(m.mass, 4),
+        "grasps": _pool_status(e),
+        "folder": str(e.folder),
+    }
+    if details:
+        d.update(
+            source_file=m.source_file, source_sha256=m.source_sha256, scale=m.scale, up=m.up,
+            rest_height=m.rest_height, com=list(m.com), inertia=list(m.inertia), symmetric=m.symmetric,
+            collision_parts=len(m.collision_parts), decomposition=m.decomposition, watertight=m.watertight,
+            keypoints=len(m.keypoints), created=m.created,
+        )
+    return d
+
+
+def _mm(size) -> str:
+    return " × ".join(f"{1000 * s:.0f}" for s in size)
+
+
+@app.command("list")
+@handle_errors
+def list_command(registry: RegistryOpt = None, json: JsonOpt = False) -> None:
+    """List names, aliases, size, mass and grasp-pool status of every object."""
+    rows = [entry_dict(e) for e in list_objects(registry)]
+    if json:
+        print_json(rows)
+        return
+    t = Table(title="karl objects")
+    for col in ("name", "aliases", "size (mm)", "mass (kg)", "grasps", "where"):
+        t.add_column(col)
+    for r in rows:
+        g = r["grasps"]
+        status = f"{g['verified']} verified / {g['candidates']}" if g["status"] == "verified" else "[yellow]none[/]"
+        t.add_row(r["name"], ", ".join(r["aliases"]), _mm(r["size"]), f"{r['mass']:.3f}", status,
+                  "built-in" if r["builtin"] else "user")
+    out.print(t)
+
+
+@app.command("show")
+@handle_errors
+def show_command(
+    name: Annotated[str, typer.Argument(help="Object name or alias (case-insensitive).")],
+    registry: RegistryOpt = None,
+    json: JsonOpt = False,
+) -> None:
+    """Show one object's metadata and grasp pool."""
+    e = find_object(name, registry)
+    d = entry_dict(e, details=True)
+    if json:
+        print_json(d)
+        return
+    t = Table(show_header=False, title=f"{e.name}")
+    g = d.pop("grasps")
+    for k, v in d.items():
+        if k == "size":
+            v = f"{_mm(v)} mm"
+        elif isinstance(v, list):
+            v = ", ".join(f"{x:.4g}" if isinstance(x, float) else str(x) for x in v)
+        elif isinstance(v, float):
+            v = f"{v:.4g}"
+        t.add_row(k, str(v))
+    if g["status"] == "verified":
+        t.add_row("grasps", f"{g['verified']} verified of {g['candidates']} candidates "
+                  f"({g['robust']} held all {g['trials_per_grasp']} trials), built in {g['seconds']} s")
+    else:
+        t.add_row("grasps", "none yet: run `karl grasps NAME`")
+    out.print(t)
+
+

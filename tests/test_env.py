@@ -1,0 +1,151 @@
+"""The batched env's contracts: gymnasium/SB3 checkers, determinism, resets, truncation."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+from karl.config import from_dict
+from karl.control.observation import OBS_DIM, OBS_TERMS
+from karl.errors import ConfigError, KarlError, UnknownNameError
+from karl.sim.env_config import EnvConfig, load_env_config
+from karl.sim.gym_env import KarlEnv
+from karl.sim.vec_env import KarlVecEnv
+
+
+def test_observation_layout_width():
+    assert OBS_DIM == 49 == sum(n for _, n in OBS_TERMS)
+
+
+def test_gymnasium_and_sb3_checkers_pass():
+    check_env(KarlEnv(), skip_render_check=True)
+    sb3_check_env(KarlEnv())
+
+
+def _rollout(seed: int, n: int = 8, steps: int = 40):
+    env = KarlVecEnv(n, seed=seed)
+    rng = np.random.default_rng(123)
+    obs = [env.reset()]
+    rews, dones = [], []
+    for _ in range(steps):
+        o, r, d, _ = env.step(rng.uniform(-1, 1, (n, 7)).astype(np.float32))
+        obs.append(o)
+        rews.append(r)
+        dones.append(d)
+    return np.array(obs), np.array(rews), np.array(dones)
+
+
+def test_same_seed_same_rollout_and_different_seed_differs():
+    a, b = _rollout(3), _rollout(3)
+    for x, y in zip(a, b):
+        assert np.array_equal(x, y)
+    c = _rollout(4)
+    assert not np.array_equal(a[0], c[0])
+
+
+def test_reset_of_one_env_leaves_the_others_untouched():
+    env = KarlVecEnv(4, seed=0)
+    env.reset()
+    for _ in range(5):
+        env.step(np.zeros((4, 7), np.float32))
+    sim = env.sim
+    q_before = sim.q.copy()
+    p_before = sim.motion.p_world_obj.copy()
+    sim.reset(np.array([2]))
+    keep = [0, 1, 3]
+    assert np.array_equal(sim.q[keep], q_before[keep])
+    assert np.array_equal(sim.motion.p_world_obj[keep], p_before[keep])
+    assert not np.array_equal(sim.motion.p_world_obj[2], p_before[2])
+
+
+def test_time_limit_truncation_sets_terminal_observation_and_timelimit_flag():
+    cfg = load_env_config().replace(episode_time=1.0, terminate_on_collision=False)
+    env = KarlVecEnv(3, cfg, seed=0)
+    env.reset()
+    a = np.zeros((3, 7), np.float32)
+    a[:, 6] = -1  # never close
+    for k in range(cfg.max_steps):
+        obs, r, done, infos = env.step(a)
+    assert done.all()
+    for i, info in enumerate(infos):
+        assert info["TimeLimit.truncated"] is True
+        assert info["outcome"] == "timeout"
+        assert info["terminal_observation"].shape == (OBS_DIM,)
+        # auto-reset: the returned observation is the new episode's first one
+        assert not np.array_equal(info["terminal_observation"], obs[i])
+    assert (env.sim.steps == 0).all()
+
+
+def test_collision_terminates_without_timelimit_flag():
+    env = KarlVecEnv(1, seed=0)
+    env.reset()
+    env.sim.q[0] = env.sim.home + np.array([0.0, 0.9, 0.0, 0.0, 0.0, 0.0])  # drive the arm into the table
+    a = np.zeros((1, 7), np.float32)
+    a[0, 1] = 1.0
+    for _ in range(40):
+        _, _, done, infos = env.step(a)
+        if done[0]:
+            break
+    assert done[0]
+    assert infos[0]["outcome"] == "collision"
+    assert infos[0]["TimeLimit.truncated"] is False
+
+
+def test_grasp_at_the_selected_grasp_pose_succeeds_kinematically():
+    """Place the TCP exactly on the target grasp of a static object and close: success."""
+    from karl.geometry import invert
+    from karl.sim.kinematics import solve_ik
+
+    cfg = load_env_config().replace(motions={"static": 1.0}, pose_noise_pos=0.0, pose_noise_rot_deg=0.0)
+    env = KarlVecEnv(1, cfg, seed=0)
+    env.reset()
+    sim = env.sim
+    T_goal = sim.true_T_world_obj()[0] @ sim.T_obj_grasp[sim.grasp_idx[0]]
+    q, err = solve_ik(T_goal @ invert(sim.T_tool0_tcp), sim.q[0])
+    assert err < 1e-5
+    sim.q[0] = q
+    a = np.zeros((1, 7), np.float32)
+    a[0, 6] = 1.0
+    _, r, done, infos = env.step(a)
+    assert done[0] and infos[0]["outcome"] == "success" and infos[0]["is_success"]
+    assert r[0] > 10  # the grasp bonus dominates
+
+
+def test_visibility_is_true_at_home_and_false_when_looking_away():
+    env = KarlVecEnv(1, load_env_config().replace(motions={"static": 1.0}, object_start="near"), seed=0)
+    env.reset()
+    env.step(np.zeros((1, 7), np.float32))
+    assert env.sim.visible[0]
+    env.sim.q[0, 0] += np.pi  # turn the base around
+    env.step(np.zeros((1, 7), np.float32))
+    assert not env.sim.visible[0]
+
+
+@pytest.mark.parametrize("n", [0, -3])
+def test_non_positive_env_counts_are_rejected(n):
+    with pytest.raises(KarlError, match="positive"):
+        KarlVecEnv(n)
+
+
+def test_bad_config_values_name_the_value_and_the_allowed_ones():
+    base = load_env_config()
+    with pytest.raises(UnknownNameError, match="'swirl'.*allowed"):
+        base.replace(motions={"swirl": 1.0})
+    with pytest.raises(UnknownNameError, match="W_EARL"):
+        base.replace(workspace="W_Z")
+    with pytest.raises(UnknownNameError, match="complex"):
+        base.replace(scene="kitchen")
+    with pytest.raises(ConfigError, match="unknown key"):
+        from_dict(EnvConfig, {"version": 1, "objetc": "box"})
+
+
+def test_malformed_config_file_is_a_clear_error(tmp_path: Path):
+    bad = tmp_path / "env.toml"
+    bad.write_text("version = 1\nmotions = { linear = \n")
+    with pytest.raises(ConfigError, match="malformed TOML"):
+        load_env_config(bad)
+    missing = tmp_path / "nope.toml"
+    with pytest.raises(ConfigError, match="not found"):
+        load_env_config(missing)
