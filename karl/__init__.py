@@ -7,6 +7,12 @@ six-stage curriculum, and the paper's evaluations.  See ``ARCHITECTURE.md``.
 
 from __future__ import annotations
 
+import os
+
+# MuJoCo picks its OpenGL backend when it is first imported; headless EGL is the default here
+# (set MUJOCO_GL=osmesa or glfw before importing karl to override).
+os.environ.setdefault("MUJOCO_GL", "egl")
+
 __version__ = "0.1.0"
 
 __all__ = ["__version__"]

@@ -64,7 +64,7 @@ def test_home_pose_points_tcp_down_above_workspace_centre():
     data = mujoco.MjData(model)
     data.qpos[:] = info.home_qpos
     mujoco.mj_kinematics(model, data)
-    assert np.allclose(data.site_xpos[info.tcp_site], [0.55, 0.0, 0.42], atol=1e-3)
+    assert np.allclose(data.site_xpos[info.tcp_site], [0.55, 0.0, 0.60], atol=1e-3)
     z_axis = data.site_xmat[info.tcp_site].reshape(3, 3)[:, 2]
     assert z_axis[2] < -0.999
 

@@ -177,6 +177,9 @@ class BatchedPoseEKF:
         self._z_last_p = np.zeros((N, 3))
         self._z_last_q = np.tile([1.0, 0.0, 0.0, 0.0], (N, 1))
         self._has_last = np.zeros(N, dtype=bool)
+        self._z_rej_p = np.zeros((N, 3))  # last gated measurement of the current streak
+        self._z_rej_q = np.tile([1.0, 0.0, 0.0, 0.0], (N, 1))
+        self._t_rej = np.full(N, np.inf)  # s since it
         self._combined = None
 
     # ------------------------------------------------------------------ helpers
@@ -264,6 +267,7 @@ class BatchedPoseEKF:
         self.initialized[idx] = True
         self.time_since_update[idx] = 0.0
         self.n_rejected[idx] = 0
+        self._t_rej[idx] = np.inf
         self.status[idx] = STATUS_REINIT
         self._z_last_p[idx] = p
         self._z_last_q[idx] = q
@@ -330,6 +334,7 @@ class BatchedPoseEKF:
         Pa = Fa @ self._Pa @ Ft + self.ang_accel_density[:, None, None] * self._Q_unit
         self._Pa = _sym(Pa)  # P⁻ = F P Fᵀ + Q
         self.time_since_update = np.where(self.initialized, self.time_since_update + dt, np.inf)
+        self._t_rej += dt
         self._combined = None
 
     _F_low = np.hstack([np.zeros((3, 3)), np.eye(3)])  # rows [0 I] of F
@@ -355,7 +360,7 @@ class BatchedPoseEKF:
         z_quat = np.asarray(z_quat, dtype=float)
         if z_pos.shape != (N, 3) or z_quat.shape != (N, 4):
             raise EstimatorStateError(f"z_pos must be ({N}, 3) and z_quat ({N}, 4); got {z_pos.shape}, {z_quat.shape}")
-        ok, zq = valid_pose_measurements(z_pos, z_quat, valid)
+        ok, zq_meas = valid_pose_measurements(z_pos, z_quat, valid)  # zq_meas: unit quaternions
         asked = np.ones(N, dtype=bool) if valid is None else np.asarray(valid, dtype=bool)
         invalid = asked & ~ok
         init_now = ok & ~self.initialized
@@ -364,10 +369,11 @@ class BatchedPoseEKF:
         use = fresh | stale
         all_fresh = bool(fresh.all())
         if all_fresh:
-            zp = z_pos
-        else:
+            zp, zq = z_pos, zq_meas
+        else:  # the pose each row fuses: fresh, stale (last observation) or a harmless placeholder
             zp = np.where(fresh[:, None], z_pos, np.where(stale[:, None], self._z_last_p, 0.0))
-            zq = np.where(fresh[:, None], zq, np.where(stale[:, None], self._z_last_q, np.array([1.0, 0, 0, 0])))
+            zq = np.where(fresh[:, None], zq_meas,
+                          np.where(stale[:, None], self._z_last_q, np.array([1.0, 0.0, 0.0, 0.0])))
         rs = np.where(stale, self._stale_scale, 1.0)  # (N,) R multiplier
         MN = M * N
         use_r, rs_r = self._tile(use), self._tile(rs)
@@ -457,8 +463,13 @@ class BatchedPoseEKF:
         if reinit.any():
             e = np.flatnonzero(reinit)
             self._reinit_blocks(e, zp, zq, d2p[e], d2r[e])  # model 0's block statistics decide
+        streak = gated & ~reinit
+        if streak.any():
+            self._z_rej_p[streak] = zp[streak]
+            self._z_rej_q[streak] = zq[streak]
+            self._t_rej[streak] = 0.0
         if init_now.any():
-            self.reset(init_now, p_world_obj=z_pos[init_now], q_world_obj=zq[init_now])
+            self.reset(init_now, p_world_obj=z_pos[init_now], q_world_obj=zq_meas[init_now])
         return accepted | reinit | init_now
 
     def _reinit_blocks(self, e: NDArray[np.intp], zp: FloatArray, zq: FloatArray, d2p: FloatArray,
@@ -467,7 +478,8 @@ class BatchedPoseEKF:
 
         As ``PoseEKF._reinit_blocks``: the translational block (p, v) restarts when the position
         residual alone fails its χ²(3) gate (``d2p`` (K,)), the rotational block (q, w) when the
-        rotation residual does (``d2r``), both when neither fails alone.  Velocity means are kept.
+        rotation residual does (``d2r``), both when neither fails alone.  Velocities are initiated
+        from the previous rejected measurement of the streak and this one (two-point initiation).
         """
         bad_p, bad_r = ~(d2p <= self._gate3), ~(d2r <= self._gate3)
         both = ~(bad_p | bad_r)
@@ -479,6 +491,15 @@ class BatchedPoseEKF:
         self._Pa[rows] = np.where(br[:, None, None], self._P0_ang, self._Pa[rows])
         self._p[rows] = np.where(bp[:, None], self._tile(zp[e]), self._p[rows])
         self._q[rows] = np.where(br[:, None], self._tile(zq[e]), self._q[rows])
+        tr = self._t_rej[e]
+        two = (tr > 0.0) & np.isfinite(tr)
+        if two.any():
+            tt = np.where(two, tr, 1.0)[:, None]
+            v2 = (zp[e] - self._z_rej_p[e]) / tt
+            w2 = quat_to_rotvec(quat_mul(zq[e], quat_conj(self._z_rej_q[e]))) / tt
+            self._v[rows] = np.where(self._tile(bad_p & two)[:, None], self._tile(v2), self._v[rows])
+            self._w[rows] = np.where(self._tile(bad_r & two)[:, None], self._tile(w2), self._w[rows])
+        self._t_rej[e] = np.inf
         self.mode_probs[e] = self._mu0
         self.time_since_update[e] = 0.0
         self.n_rejected[e] = 0

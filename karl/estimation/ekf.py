@@ -169,6 +169,8 @@ class PoseEKF:
         self.last_status = STATUS_NONE
         self.time_since_update = math.inf
         self.n_rejected = 0
+        self._z_rej: list[float] | None = None  # last gated measurement of the current streak
+        self._t_rej = math.inf  # s since it
         self._z_last: tuple[float, ...] | None = None
         self._snapshot_prior()
         self._snapshot_post()
@@ -208,6 +210,7 @@ class PoseEKF:
         self.initialized = True
         self.time_since_update = 0.0
         self.n_rejected = 0
+        self._z_rej, self._t_rej = None, math.inf
         self.last_status = STATUS_REINIT
         self._z_last = tuple(p.tolist()) + tuple(q.tolist())
         self._snapshot_prior()
@@ -258,6 +261,7 @@ class PoseEKF:
         P = F @ self.P @ F.T + self.Q  # P⁻ = F P Fᵀ + Q
         self.P = 0.5 * (P + P.T)
         self.time_since_update += dt
+        self._t_rej += dt
         self._snapshot_prior()
 
     # ------------------------------------------------------------------ update
@@ -326,6 +330,7 @@ class PoseEKF:
             if self._reinit_after and self.n_rejected > self._reinit_after:
                 self._reinit_blocks(z)
                 return True
+            self._z_rej, self._t_rej = z, 0.0
         return st == STATUS_ACCEPTED
 
     def _reinit_blocks(self, z) -> None:
@@ -334,7 +339,10 @@ class PoseEKF:
         The translational block ``(p, v)`` is restarted when the position residual alone fails its
         χ²(3) gate, the rotational block ``(q, w)`` when the rotation residual does (both when
         neither fails alone): the nominal pose part is set to the measurement, the block's rows and
-        columns of P to ``P0``; velocity means are kept.
+        columns of P to ``P0``.  The block's velocity is initiated from two points, the previous
+        rejected measurement of the streak and this one (``(z − z_prev) / Δt``, and
+        ``log(q ⊗ q_prev⁻¹) / Δt``): an object faster than the velocity prior would otherwise be
+        re-initialised at rest and gated again forever.
         """
         y, S = self.y, self.S
         d2p = float(y[:3] @ np.linalg.solve(S[:3, :3], y[:3]))
@@ -344,15 +352,23 @@ class PoseEKF:
             bad_p = bad_r = True
         x = self.x.copy()
         P = self.P.copy()
+        zr, tr = self._z_rej, self._t_rej
+        two_point = zr is not None and 0.0 < tr < math.inf
         for bad, sl_pose, idx in ((bad_p, slice(0, 3), _IDX_LIN), (bad_r, slice(3, 7), _IDX_ANG)):
             if bad:
                 x[sl_pose] = z[0:3] if sl_pose.start == 0 else z[3:7]
+                if two_point and sl_pose.start == 0:
+                    x[7:10] = [(z[i] - zr[i]) / tr for i in range(3)]
+                elif two_point:
+                    r = _log(*_qmul(z[3], z[4], z[5], z[6], zr[3], -zr[4], -zr[5], -zr[6]))
+                    x[10:13] = [c / tr for c in r]
                 P[idx, :] = 0.0
                 P[:, idx] = 0.0
                 P[idx, idx] = self._P0_diag[idx]
         self.x, self.P = x, P
         self.time_since_update = 0.0
         self.n_rejected = 0
+        self._z_rej, self._t_rej = None, math.inf
         self.last_status = STATUS_REINIT
         self._z_last = tuple(z)
         self._snapshot_post()

@@ -117,7 +117,8 @@ def view_target(
     :param refine_iters: re-centre on the centroid of the in-view samples this many times.
 
     Candidates are evaluated by counting samples inside the rotated frustum; ties go to the
-    smallest camera rotation.  Deterministic (no RNG).
+    smallest camera rotation.  The winner is then re-centred on the centroid of its in-view samples
+    while that keeps the count (margin for the true object).  Deterministic (no RNG).
     """
     P = np.asarray(p_world_samples, dtype=float)
     if P.ndim != 2 or P.shape[1] != 3 or P.shape[0] == 0:
@@ -157,8 +158,11 @@ def view_target(
             break
         centroid = P[inside].mean(0)
         f2, a2, R2 = evaluate(centroid[None])
-        if f2[0] > f_best or (f2[0] == f_best and a2[0] < a_best - 1e-12):
+        if f2[0] >= f_best:  # centre the in-view samples (margin) as long as none are lost
+            moved = np.linalg.norm(centroid - look)
             look, f_best, a_best, R_best = centroid, f2[0], a2[0], R2[0]
+            if moved < 1e-6:
+                break
         else:
             break
     f_cur = float(in_view_mask(P, R0, c0, fov_h, fov_v, near, far, convention).mean())

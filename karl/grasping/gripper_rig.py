@@ -68,6 +68,9 @@ class GripperRig:
         self.geo: GripperGeometry = add_gripper(
             spec, mount, np.eye(4), self.robot_cfg, load_camera_config(), visual=False
         )
+        for ex in list(spec.excludes):  # contact excludes that name arm links absent here
+            if spec.body(ex.bodyname1) is None or spec.body(ex.bodyname2) is None:
+                spec.delete(ex)
         body = world.add_body(name="object")
         body.add_freejoint(name="object_free")
         coll = [p for p in obj.parts if not p.visual_only]

@@ -86,6 +86,7 @@ class SamplerConfig:
     nms_rot_deg: float = 12.0
     torque_length: float = 0.04  # m
     table: bool = True  # reject grasps that hit the table with the object upright
+    max_approach_up_deg: float = 10.0  # object upright: approach at most this far above horizontal
 
     def validate(self) -> None:
         if self.friction <= 0 or self.min_width <= 0 or self.n_surface <= 0 or self.n_approach <= 0:
@@ -340,6 +341,7 @@ class AntipodalSampler:
                                     max_width=max_width, min_width=cfg.min_width,
                                     max_opening=rig.geo.max_opening)
             cand = grasp_frames(pairs, rig, rng, cfg, com)
+            cand = cand.subset(np.where(cand.T_obj_grasp[:, 2, 2] <= np.sin(np.deg2rad(cfg.max_approach_up_deg)))[0])
             if len(cand) == 0:
                 continue
             # weighted sampling without replacement (Efraimidis-Spirakis): key = u^(1/score)

@@ -9,6 +9,8 @@ Conventions:
 * ``T_world_cam`` is the camera pose in the OpenCV convention (x right, y down, z forward).
   MuJoCo cameras look along −z with +y up: ``T_world_camcv = T_world_camgl @ diag(1, −1, −1, 1)``.
 * ``geom_ids`` holds the MuJoCo geom id seen at each pixel, −1 for background / non-geoms.
+* Objects with a visual mesh (registry objects) are seen through it: their convex collision
+  parts (geom group 1) are hidden from the camera; primitives (collision geoms only) stay visible.
 
 Depth and segmentation come from **one** render pass: MuJoCo's segmentation mode fills the colour
 buffer with per-geom id colours while the depth buffer holds the same frame's depth, so both are
@@ -233,6 +235,10 @@ class WristCamera:
         self._con.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
         self._scene = mujoco.MjvScene(model, maxgeom=2000)
         self._opt = mujoco.MjvOption()
+        if _collision_group_duplicates_visuals(model):
+            # registry objects carry a visual mesh (group 2) beside their convex collision parts
+            # (group 1); a camera sees the visual surface only
+            self._opt.geomgroup[OBJECT_COLLISION_GROUP] = 0
         self._cam = mujoco.MjvCamera()
         self._cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
         self._cam.fixedcamid = self.camera
@@ -350,6 +356,21 @@ class WristCamera:
 
     def __del__(self) -> None:
         self._free()
+
+
+#: Geom group of object collision parts in karl scenes (``karl.sim.scene``); robot collision is 3.
+OBJECT_COLLISION_GROUP = 1
+#: Geom group of visual geoms in karl scenes.
+VISUAL_GROUP = 2
+
+
+def _collision_group_duplicates_visuals(model: mujoco.MjModel) -> bool:
+    """True when every body with group-1 (collision) geoms also has group-2 (visual) geoms."""
+    coll = np.where(model.geom_group == OBJECT_COLLISION_GROUP)[0]
+    if len(coll) == 0:
+        return False
+    vis_bodies = set(model.geom_bodyid[model.geom_group == VISUAL_GROUP].tolist())
+    return all(int(b) in vis_bodies for b in model.geom_bodyid[coll])
 
 
 _NO_NOISE = DepthNoiseConfig(enabled=False, base=0.0, quad=0.0, edge_dropout=0.0, edge_jump=1.0)

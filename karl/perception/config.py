@@ -101,7 +101,14 @@ class RegistrationConfig:
     """Observed points per hypothesis in the coarse ICP stage."""
     coarse_iterations: int
     refine_top_k: int
-    """Best coarse hypotheses refined further."""
+    """Best coarse hypotheses refined further (distinct ones, see ``distinct_deg``/``distinct_m``)."""
+    distinct_deg: float
+    """Refined hypotheses differ pairwise by more than this rotation (deg) ..."""
+    distinct_m: float
+    """... or this translation (m)."""
+    cold_axis_sweep: int
+    """Cold start only: the best coarse pose is also refined turned about the object's z axis in this
+    many equal steps (near-symmetric objects such as a cup whose handle is barely visible)."""
     refine_points: int
     refine_iterations: int
     min_score: float

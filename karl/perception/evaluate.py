@@ -283,7 +283,8 @@ def _random_view_pose(sim: PerceptionSim, rng: np.random.Generator, upright: boo
 def registration_trials(sim: PerceptionSim, n: int, seed: int, *, seeded: bool,
                         prior_pos_sigma: float = 0.015, prior_rot_sigma_deg: float = 10.0,
                         cfg: PerceptionConfig | None = None) -> list[dict]:
-    """Registration alone on ``n`` random views (half upright on the table, half arbitrary).
+    """Registration alone on ``n`` random views (half upright on the table, half arbitrary; the arm
+    at home moved by up to the camera-sway amplitude per joint).
 
     Seeded trials use a prior = truth perturbed by N(0, ``prior_pos_sigma``) per axis and a
     rotation of N(0, ``prior_rot_sigma_deg``) per axis: an EKF mean after a short loss.
@@ -296,7 +297,7 @@ def registration_trials(sim: PerceptionSim, n: int, seed: int, *, seeded: bool,
     out = []
     for i in range(n):
         T_w = _random_view_pose(sim, rng, upright=i % 2 == 0)
-        sim.set_state(T_w)
+        sim.set_state(T_w, sim.home + CAMERA_SWAY_AMPLITUDE * rng.uniform(-1, 1, 6))
         frame = sim.render(rng)
         mask = np.isin(frame.geom_ids, sim.geom_ids)
         T_gt = invert(frame.T_world_cam) @ T_w

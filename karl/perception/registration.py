@@ -61,6 +61,25 @@ def seeded_rotations(R_prior: np.ndarray, n: int, spread_rad: float) -> np.ndarr
     return np.concatenate([R_prior[None], dR @ R_prior])
 
 
+def distinct_best(T: np.ndarray, score: np.ndarray, k: int, min_angle: float, min_dist: float) -> np.ndarray:
+    """Indices of up to ``k`` best-scoring poses (H, 4, 4), each differing from those already
+    picked by more than ``min_angle`` (rad) or ``min_dist`` (m): a non-maximum suppression."""
+    order = np.argsort(-score)
+    picked: list[int] = []
+    for i in order:
+        if len(picked) == k:
+            break
+        if picked:
+            Rp = T[picked, :3, :3]
+            c = (np.trace(Rp.transpose(0, 2, 1) @ T[i, :3, :3], axis1=1, axis2=2) - 1) / 2
+            ang = np.arccos(np.clip(c, -1, 1))
+            dist = np.linalg.norm(T[picked, :3, 3] - T[i, :3, 3], axis=1)
+            if np.any((ang < min_angle) & (dist < min_dist)):
+                continue
+        picked.append(int(i))
+    return np.asarray(picked, int)
+
+
 class IcpRegistrar:
     """Hypotheses + ICP + depth/mask scoring: implements :class:`~karl.perception.protocols.PoseRegistrar`.
 
@@ -106,14 +125,20 @@ class IcpRegistrar:
 
     def centroid_translations(self, R_cam_obj: np.ndarray, P: np.ndarray) -> np.ndarray:
         """(H, 3) translations putting the centroid of the model surface that faces the camera
-        (weighted by projected area), for each rotation (H, 3, 3), on the observed centroid."""
+        (weighted by its pixel density cos θ / z²), for each rotation (H, 3, 3), on the centroid of
+        the observed points."""
         c_obs = P.mean(0)
         view = c_obs / np.linalg.norm(c_obs)
         nc = np.einsum("hij,sj->hsi", R_cam_obj, self._score_nrm)
-        # pixels sample a surface with density ∝ cos(normal, view ray): weight the model points alike
-        w = np.maximum(-(nc @ view), 0.0)  # (H, S)
-        c_vis = (w[..., None] * self._score_pts[None]).sum(1) / np.maximum(w.sum(1), 1e-12)[:, None]
-        return c_obs[None] - np.einsum("hij,hj->hi", R_cam_obj, c_vis)
+        pc = np.einsum("hij,sj->hsi", R_cam_obj, self._score_pts)  # rotated model points (H, S, 3)
+        # pixels sample a surface with density ∝ cos(normal, view ray) / z²: weight the model alike
+        cos = np.maximum(-(nc @ view), 0.0)  # (H, S)
+        t = c_obs[None] - (cos[..., None] * pc).sum(1) / np.maximum(cos.sum(1), 1e-12)[:, None]
+        for _ in range(2):  # the 1/z² factor needs the depth, i.e. the translation: fixed point
+            z = np.maximum(pc[..., 2] + t[:, None, 2], 1e-3)
+            w = cos / (z * z)
+            t = c_obs[None] - (w[..., None] * pc).sum(1) / np.maximum(w.sum(1), 1e-12)[:, None]
+        return t
 
     # ------------------------------------------------------------------ scoring
     def score(self, T_cam_obj: np.ndarray, fitness: np.ndarray, frame: RgbdFrame,
@@ -145,8 +170,7 @@ class IcpRegistrar:
         else:
             R = self._cold_R
             t = self.centroid_translations(R, P)
-        H = len(R)
-        T_cam_obj = np.zeros((H, 4, 4))
+        T_cam_obj = np.zeros((len(R), 4, 4))
         T_cam_obj[:, :3, :3] = R
         T_cam_obj[:, :3, 3] = t
         T_cam_obj[:, 3, 3] = 1.0
@@ -156,10 +180,20 @@ class IcpRegistrar:
         out = icp(Pc, invert(T_cam_obj), self.cloud, self.cfg.icp, rc.coarse_iterations)
         T_c = invert(out.T_obj_cam)
         s, _ = self.score(T_c, out.fitness, frame, mask_d)
-        top = np.argsort(-s)[: rc.refine_top_k]
+        top = distinct_best(T_c, s, rc.refine_top_k, np.deg2rad(rc.distinct_deg), rc.distinct_m)
+        T_start = out.T_obj_cam[top]
+        if not seeded and rc.cold_axis_sweep > 1:
+            # near-symmetric objects (a cup whose handle is barely seen) converge to the body at the
+            # wrong angle: also try the best coarse pose turned about the object's z axis
+            ang = 2 * np.pi * np.arange(1, rc.cold_axis_sweep) / rc.cold_axis_sweep
+            Rz = quat_to_mat(rotvec_to_quat(np.column_stack([np.zeros_like(ang), np.zeros_like(ang), ang])))
+            T_sw = np.repeat(T_c[top[:1]], len(ang), axis=0)
+            T_sw[:, :3, :3] = T_sw[:, :3, :3] @ Rz
+            T_sw[:, :3, 3] = self.centroid_translations(T_sw[:, :3, :3], P)
+            T_start = np.concatenate([T_start, invert(T_sw)])
         # refine: best few, more points and iterations
         Pr = self._subsample(P, rc.refine_points)
-        out2 = icp(Pr, out.T_obj_cam[top], self.cloud, self.cfg.icp, rc.refine_iterations)
+        out2 = icp(Pr, T_start, self.cloud, self.cfg.icp, rc.refine_iterations)
         T_r = invert(out2.T_obj_cam)
         s2, cons2 = self.score(T_r, out2.fitness, frame, mask_d)
         b = int(np.argmax(s2))
@@ -167,7 +201,7 @@ class IcpRegistrar:
         extras = {"seeded": seeded, "consistency": float(cons2[b]), "icp_fitness": float(out2.fitness[b]),
                   "coarse_best": float(s.max())}
         res = PoseResult(T_r[b], fitness=float(s2[b]), rmse=float(out2.rmse[b]), n_points=len(P),
-                         n_hypotheses=H, ms=ms, extras=extras)
+                         n_hypotheses=len(R) + len(T_start) - len(top), ms=ms, extras=extras)
         if s2[b] < rc.min_score:
             res.reason = Reason.LOW_SCORE
             res.extras["rejected_T_cam_obj"] = T_r[b].tolist()

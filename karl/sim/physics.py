@@ -7,8 +7,8 @@ Sequence, in a MuJoCo physics model of the same scene (gravity, contacts, actuat
    2F-85's speed.  The object follows its scripted velocity (carried kinematically) until
    both finger pads touch it, then it is released to physics (reference-facts default).
 2. **Stabilise** (``settle_time`` s): the short pause before lifting (KARL §IV-C).
-3. **Lift** (``lift_height`` m at ``lift_speed`` m/s): joint-velocity servos follow
-   ``q̇ = J⁺ v`` for a straight vertical TCP motion (Jacobian of the DH chain).
+3. **Lift** (``lift_height`` m, at most ``lift_speed`` m/s): joint-velocity servos follow
+   damped-least-squares ``q̇ = Jᵀ(JJᵀ + λ²I)⁻¹ v`` for a vertical TCP motion to the goal height.
 4. **Hold** (``hold_time`` s).
 
 The grasp *holds* when, at the end, the object rose by ≥ 70% of the lift height, the finger
@@ -126,14 +126,17 @@ class PhysicsGraspCheck:
             d.ctrl[info.gripper_actuators] = travel
             mujoco.mj_step(m, d)
         z0 = float(d.qpos[oa + 2])
-        # 3. lift along world z, 4. hold
-        n_lift = int(self.lift_height / self.lift_speed / dt)
-        twist = np.array([0.0, 0.0, self.lift_speed, 0.0, 0.0, 0.0])
+        # 3. lift: servo the TCP to lift_height above its start (P-control, speed-limited),
+        #    damped-least-squares joint speeds; 4. hold at the top.
+        z_goal = float(d.site_xpos[info.tcp_site][2]) + self.lift_height
+        n_lift = int(2.0 * self.lift_height / self.lift_speed / dt)
         for k in range(n_lift + int(self.hold_time / dt)):
-            if k % 10 == 0:
+            if k % 5 == 0:
                 qa = d.qpos[info.arm_qpos_adr].copy()
                 J = _jacobian(qa)
-                qd = np.linalg.solve(J.T @ J + 1e-4 * np.eye(6), J.T @ (twist if k < n_lift else 0 * twist))
+                vz = np.clip(4.0 * (z_goal - float(d.site_xpos[info.tcp_site][2])), -self.lift_speed, self.lift_speed)
+                twist = np.array([0.0, 0.0, vz, 0.0, 0.0, 0.0])
+                qd = J.T @ np.linalg.solve(J @ J.T + 0.05**2 * np.eye(6), twist)
             d.ctrl[self._arm_act] = qd
             d.ctrl[info.gripper_actuators] = travel
             mujoco.mj_step(m, d)

@@ -291,6 +291,10 @@ def add_gripper(
         pad.condim = 4
         pad.rgba = (0.2, 0.2, 0.2, 1.0)
         pad.priority = 1
+        # Stiff pad contact (time constant 2 timesteps): with MuJoCo's default softness a 100 N
+        # grip sinks the pads centimetres into light objects.
+        pad.solref = [0.004, 1.0]
+        pad.solimp = [0.95, 0.99, 0.001, 0.5, 2.0]
         # a thin finger body behind the pad (collision only), so fingers cannot pass through objects
         back = finger.add_geom(
             name=f"finger_back_{idx}", type=mujoco.mjtGeom.mjGEOM_BOX,
