@@ -36,6 +36,7 @@ def grasps_command(
         tasks = {
             "sample": bar.add_task("sampling antipodal grasps", total=n),
             "verify": bar.add_task("verifying in physics", total=n, visible=False),
+            "refine": bar.add_task("re-testing the best", total=1, visible=False),
         }
 
         def progress(stage: str, done: int, total: int) -> None:
@@ -48,6 +49,6 @@ def grasps_command(
         return
     out.print(
         f"[green]{summary['verified']} of {summary['candidates']} grasps held[/] "
-        f"({summary['robust']} in all {summary['trials_per_grasp']} trials) for {entry.name!r} "
+        f"({summary['robust']} in every trial, top-10 {100 * summary['top10_trial_hold_rate']:.0f} %) for {entry.name!r} "
         f"in {summary['seconds']:.1f} s → {entry.grasps_file}"
     )

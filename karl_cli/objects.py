@@ -101,7 +101,8 @@ def show_command(
         t.add_row(k, str(v))
     if g["status"] == "verified":
         t.add_row("grasps", f"{g['verified']} verified of {g['candidates']} candidates "
-                  f"({g['robust']} held all {g['trials_per_grasp']} trials), built in {g['seconds']} s")
+                  f"({g['robust']} held in every trial; top-10 held {100 * g['top10_trial_hold_rate']:.0f} % "
+                  f"of their trials), built in {g['seconds']} s")
     else:
         t.add_row("grasps", "none yet: run `karl grasps NAME`")
     out.print(t)

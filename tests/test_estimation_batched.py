@@ -63,7 +63,8 @@ def test_batched_equals_single_filter(mode):
         zq = np.where(rng.random((n, 1)) < 0.5, -zq, zq)  # double cover
         if k == 0:
             acc = b.update(zp, zq, valid)
-            res = [s.update_pq(zp[i], zq[i]) if valid[i] else s.update_pq(None, None) for i, s in enumerate(singles)]
+            res = [s.update_pq(zp[i], zq[i]) if valid[i] else s.update_pq(None, None)
+                   for i, s in enumerate(singles)]
         else:
             b.predict(DT)
             acc = b.update(zp, zq, valid)

@@ -10,7 +10,14 @@ import pytest
 from filterpy.kalman import ExtendedKalmanFilter
 
 from karl.errors import KarlError
-from karl.estimation import STATUS_GATED, STATUS_INVALID, STATUS_REINIT, STATUS_STALE, PoseEKF, load_ekf_config
+from karl.estimation import (
+    STATUS_GATED,
+    STATUS_INVALID,
+    STATUS_REINIT,
+    STATUS_STALE,
+    PoseEKF,
+    load_ekf_config,
+)
 from karl.estimation.ekf import _exp, _log, _qmul, _rot_jl_rows
 from karl.estimation.model import process_noise, rot_and_left_jacobian
 from karl.geometry import (
@@ -50,7 +57,8 @@ def _boxminus(xa, xb):
 
 
 def _boxplus(x, d):
-    return np.r_[x[0:3] + d[0:3], quat_mul(rotvec_to_quat(d[3:6]), x[3:7]), x[7:10] + d[6:9], x[10:13] + d[9:12]]
+    q = quat_mul(rotvec_to_quat(d[3:6]), x[3:7])
+    return np.r_[x[0:3] + d[0:3], q, x[7:10] + d[6:9], x[10:13] + d[9:12]]
 
 
 def _tracking_filter(rng, cfg=CFG, steps=30, v=(0.05, 0.0, 0.0)):
@@ -138,7 +146,8 @@ def test_prior_equals_prediction_and_snapshots():
     p, q, v, w = x[0:3], x[3:7], x[7:10], x[10:13]
     np.testing.assert_allclose(ekf.x_prior[0:3], p + v * DT, atol=1e-15)
     np.testing.assert_allclose(ekf.x_prior[3:7], quat_mul(rotvec_to_quat(w * DT), q), atol=1e-14)
-    np.testing.assert_allclose(ekf.P_prior, ekf.F @ P @ ekf.F.T + process_noise(DT, CFG.noise), rtol=1e-12, atol=1e-18)
+    expected = ekf.F @ P @ ekf.F.T + process_noise(DT, CFG.noise)
+    np.testing.assert_allclose(ekf.P_prior, expected, rtol=1e-12, atol=1e-18)
     np.testing.assert_array_equal(ekf.x_prior, ekf.x)
     prior = ekf.x_prior.copy()
     assert ekf.update_pq(ekf.x[0:3] + 0.002, ekf.x[3:7])
@@ -281,7 +290,8 @@ def test_last_observation_mode_reuses_the_last_pose():
     assert ekf.time_since_update == pytest.approx(5 * DT)
     assert ekf.pos_sigma3 <= s0 * 1.01  # stale updates keep shrinking the covariance
     # the estimate is pulled back towards the last observation (it lags the moving object)
-    assert np.linalg.norm(ekf.x[0:3] - np.array(z_last[:3])) < np.linalg.norm(p + 5 * DT * v - np.array(z_last[:3]))
+    z = np.array(z_last[:3])
+    assert np.linalg.norm(ekf.x[0:3] - z) < np.linalg.norm(p + 5 * DT * v - z)
 
 
 def test_samples_match_the_belief():

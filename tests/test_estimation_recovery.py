@@ -77,8 +77,8 @@ def test_mujoco_convention_gives_the_same_target():
     b = view_target(pts, T_mj, FOV_H, FOV_V, NEAR, FAR, convention="mujoco")
     assert a.frac_in_view == b.frac_in_view
     np.testing.assert_allclose(a.p_world_look, b.p_world_look, atol=1e-12)
-    np.testing.assert_allclose(b.T_world_cam_target[:3, :3], a.T_world_cam_target[:3, :3] @ np.diag([1, -1, -1]),
-                               atol=1e-12)
+    flip = np.diag([1.0, -1.0, -1.0])
+    np.testing.assert_allclose(b.T_world_cam_target[:3, :3], a.T_world_cam_target[:3, :3] @ flip, atol=1e-12)
 
 
 def test_samples_behind_the_camera_and_bad_inputs():
@@ -101,7 +101,8 @@ def test_in_view_mask_frustum_edges():
     R = np.eye(3)
     c = np.zeros(3)
     t = math.tan(FOV_H / 2)
-    pts = np.array([[0, 0, 0.5], [0.99 * t * 0.5, 0, 0.5], [1.01 * t * 0.5, 0, 0.5], [0, 0, 0.05], [0, 0, 2.5],
+    pts = np.array([[0, 0, 0.5], [0.99 * t * 0.5, 0, 0.5], [1.01 * t * 0.5, 0, 0.5], [0, 0, 0.05],
+                    [0, 0, 2.5],
                     [0, 0, -0.5]])
     np.testing.assert_array_equal(in_view_mask(pts, R, c, FOV_H, FOV_V, NEAR, FAR), [1, 1, 0, 0, 0, 0])
 

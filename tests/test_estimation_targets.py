@@ -32,7 +32,8 @@ N_TRIALS = 300
 def _blackout(name, adaptive=False, mode="predict_only", seed=0, n=N_TRIALS):
     rng = np.random.default_rng([seed, SCENARIOS.index(name)])
     tracks = scenario_tracks(name, n, rng)
-    return run_blackout(variant_config(BASE, adaptive, mode), tracks, OBS_STEPS, BLACKOUT_STEPS, rng, SIGMA_P, SIGMA_R)
+    cfg = variant_config(BASE, adaptive, mode)
+    return run_blackout(cfg, tracks, OBS_STEPS, BLACKOUT_STEPS, rng, SIGMA_P, SIGMA_R)
 
 
 @pytest.mark.parametrize(

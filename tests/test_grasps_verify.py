@@ -59,3 +59,22 @@ def test_shipped_pools_meet_the_targets():
         assert np.all(np.diff(pool.score[: pool.n_held]) <= 1e-12)
         assert pool.seconds <= 60.0, (e.name, pool.seconds)
         assert len(pool) == 200
+
+
+@pytest.mark.slow
+def test_200_candidates_within_a_minute(tmp_path):
+    """The issue's target: 200 candidates sampled and physics-verified in ≤ 60 s (2-core machine)."""
+    import time
+
+    from karl.grasping import build_grasp_pool
+    from karl.objects import register_object
+    from karl.objects.builtin import make_soda_can
+
+    src = tmp_path / "can.obj"
+    make_soda_can().export(src)
+    e = register_object(src, "timing can", units="m", mass=0.37, registry=tmp_path / "reg")
+    t0 = time.perf_counter()
+    pool = build_grasp_pool(e, n=200, seed=5, save=False, refine_top=0)
+    seconds = time.perf_counter() - t0
+    assert len(pool) == 200 and pool.n_held >= 150
+    assert seconds <= 60.0

@@ -62,8 +62,8 @@ def test_object_spec_from_registry(name):
     assert coll and all(isinstance(p, GeomPart) and p.kind == "mesh" and p.mesh_file.is_file() for p in coll)
     assert len(vis) == 1 and vis[0].mesh_file.is_file()
     assert sum(p.mass for p in coll) == pytest.approx(obj.mass, rel=1e-6)
-    # origin = bbox centre: the object stands on the table with the origin extent[2] above it
-    assert obj.rest_height == pytest.approx(obj.extent[2])
+    # origin = bbox centre: the object stands on the table with the origin ≈ extent[2] above it
+    assert obj.rest_height == pytest.approx(obj.extent[2], abs=0.002)
     assert obj.keypoints_obj.shape == (9, 3)
     assert np.all(np.abs(obj.keypoints_obj) <= np.asarray(obj.extent) + 1e-6)
     # verified pool, best first; every grasp is a proper rigid transform

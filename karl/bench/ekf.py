@@ -113,7 +113,8 @@ def _view_hits(res, tracks, n_view: int) -> dict[str, float]:
         T[:3, 3] = last_seen + np.array([0.0, 0.0, CAM_HEIGHT])
         vt = view_target(res.p_samples_end[i], T, FOV_H, FOV_V, NEAR, FAR)
         truth = tracks.p_world_obj[i, k_end][None]
-        hit_t += bool(in_view_mask(truth, vt.T_world_cam_target[:3, :3], T[:3, 3], FOV_H, FOV_V, NEAR, FAR)[0])
+        R_t = vt.T_world_cam_target[:3, :3]
+        hit_t += bool(in_view_mask(truth, R_t, T[:3, 3], FOV_H, FOV_V, NEAR, FAR)[0])
         hit_c += bool(in_view_mask(truth, R_down, T[:3, 3], FOV_H, FOV_V, NEAR, FAR)[0])
         frac.append(vt.frac_in_view)
     return {
@@ -164,7 +165,8 @@ def consistency_study(base: EKFConfig, seed: int, n: int = 200, steps: int = 100
         for k in range(1, steps + 1):
             ekf.predict(DT)
             ekf.update(zp[:, k], zq[:, k])
-            vals.append(nees(ekf, tr.p_world_obj[:, k], tr.q_world_obj[:, k], tr.v_world[:, k], tr.w_world[:, k]))
+            truth = (tr.p_world_obj[:, k], tr.q_world_obj[:, k], tr.v_world[:, k], tr.w_world[:, k])
+            vals.append(nees(ekf, *truth))
         v = np.stack(vals, 1)
         out["imm" if adaptive else "fixed"] = {
             "in_band_frac": float(((v >= lo) & (v <= hi)).mean()),
@@ -182,7 +184,11 @@ def _time_calls(fn, n_calls: int, repeats: int) -> dict[str, float]:
             fn()
         wall.append((time.perf_counter() - t0) / n_calls)
         cpu.append((time.process_time() - c0) / n_calls)
-    return {"wall_median": float(np.median(wall)), "wall_min": float(np.min(wall)), "cpu_min": float(np.min(cpu))}
+    return {
+        "wall_median": float(np.median(wall)),
+        "wall_min": float(np.min(wall)),
+        "cpu_min": float(np.min(cpu)),
+    }
 
 
 def speed_study(base: EKFConfig, seed: int, n_env: int = 1024) -> dict:
@@ -230,7 +236,8 @@ def speed_study(base: EKFConfig, seed: int, n_env: int = 1024) -> dict:
         for _ in range(5):
             batched()
         t = _time_calls(batched, 20, 7)
-        out[f"batched_{'imm' if adaptive else 'fixed'}_{n_env}_predict_update_ms"] = {k: v * 1e3 for k, v in t.items()}
+        key = f"batched_{'imm' if adaptive else 'fixed'}_{n_env}_predict_update_ms"
+        out[key] = {k: v * 1e3 for k, v in t.items()}
     return out
 
 
@@ -274,7 +281,8 @@ def bench_ekf(seed: int = 0) -> dict:
     wins_po = sum(po[s]["pos_err_end_m"]["p95"] < lo[s]["pos_err_end_m"]["p95"] for s in SCENARIOS)
     after_po = float(np.mean([po[s]["pos_err_after_mean_m"] for s in SCENARIOS]))
     after_lo = float(np.mean([lo[s]["pos_err_after_mean_m"] for s in SCENARIOS]))
-    better = "predict_only" if (wins_po, -after_po) > (len(SCENARIOS) - wins_po, -after_lo) else "last_observation"
+    po_better = (wins_po, -after_po) > (len(SCENARIOS) - wins_po, -after_lo)
+    better = "predict_only" if po_better else "last_observation"
     return {
         "seed": seed,
         "machine": {

@@ -302,10 +302,13 @@ def train_stages(curriculum: Curriculum, stages: list[int], out: Path, **kwargs:
     results = []
     resume = kwargs.pop("resume", False)
     for k, s in enumerate(stages):
-        done = (stage_dir(out, s) / SUMMARY_FILE).is_file()
-        if resume and done:
-            results.append(json.loads((stage_dir(out, s) / SUMMARY_FILE).read_text()))
-            continue
+        summary_path = stage_dir(out, s) / SUMMARY_FILE
+        if resume and summary_path.is_file():
+            done = json.loads(summary_path.read_text())
+            wanted = kwargs.get("steps")
+            if done.get("promoted") or wanted is None or done["steps"] >= wanted:
+                results.append(done)  # finished: nothing to resume
+                continue
         r = resume and (stage_dir(out, s) / CHECKPOINT_FILE).is_file()
         results.append(train_stage(curriculum, s, out, resume=r, **kwargs))
     return results

@@ -296,9 +296,10 @@ class BatchedPoseEKF:
         """IMM mixing step on the model rows."""
         m = self._models
         MN = self.M * self.n
-        p, q, v, w, C, Pa, c = imm_mix(self.mode_probs, self._Pi, m(self._p), m(self._q), m(self._v), m(self._w),
-                                       m(self._C), m(self._Pa))
-        self._p, self._q, self._v, self._w = p.reshape(MN, 3), q.reshape(MN, 4), v.reshape(MN, 3), w.reshape(MN, 3)
+        p, q, v, w, C, Pa, c = imm_mix(self.mode_probs, self._Pi, m(self._p), m(self._q), m(self._v),
+                                       m(self._w), m(self._C), m(self._Pa))
+        self._p, self._q = p.reshape(MN, 3), q.reshape(MN, 4)
+        self._v, self._w = v.reshape(MN, 3), w.reshape(MN, 3)
         self._C, self._Pa = C.reshape(MN, 3), Pa.reshape(MN, 6, 6)
         self.mode_probs = c
 
@@ -331,8 +332,9 @@ class BatchedPoseEKF:
         Fa[:, 0:3, 3:6] = left_jacobian(phi) * dt
         Fa[:, 3:6] = self._F_low
         Ft = np.ascontiguousarray(np.swapaxes(Fa, 1, 2))  # (matmul is slow on transposed views)
-        Pa = Fa @ self._Pa @ Ft + self.ang_accel_density[:, None, None] * self._Q_unit
-        self._Pa = _sym(Pa)  # P⁻ = F P Fᵀ + Q
+        Pa = Fa @ self._Pa @ Ft  # P⁻ = F P Fᵀ + Q
+        Pa += self.ang_accel_density[:, None, None] * self._Q_unit
+        self._Pa = _sym(Pa)
         self.time_since_update = np.where(self.initialized, self.time_since_update + dt, np.inf)
         self._t_rej += dt
         self._combined = None
@@ -359,7 +361,9 @@ class BatchedPoseEKF:
         z_pos = np.asarray(z_pos, dtype=float)
         z_quat = np.asarray(z_quat, dtype=float)
         if z_pos.shape != (N, 3) or z_quat.shape != (N, 4):
-            raise EstimatorStateError(f"z_pos must be ({N}, 3) and z_quat ({N}, 4); got {z_pos.shape}, {z_quat.shape}")
+            raise EstimatorStateError(
+                f"z_pos must be ({N}, 3) and z_quat ({N}, 4); got {z_pos.shape}, {z_quat.shape}"
+            )
         ok, zq_meas = valid_pose_measurements(z_pos, z_quat, valid)  # zq_meas: unit quaternions
         asked = np.ones(N, dtype=bool) if valid is None else np.asarray(valid, dtype=bool)
         invalid = asked & ~ok
@@ -396,7 +400,8 @@ class BatchedPoseEKF:
         Siy = np.einsum("nij,nj->ni", Si, ya)
         d2r = np.einsum("ni,ni->n", ya, Siy)
         d2 = d2p + d2r  # yᵀ S⁻¹ y (S is block-diagonal)
-        d2_env = np.min(np.where(np.isfinite(d2), d2, np.inf).reshape(M, N), axis=0)
+        d2f = np.where(np.isfinite(d2), d2, np.inf)
+        d2_env = d2f if M == 1 else np.min(d2f.reshape(M, N), axis=0)
         passed = use & (d2_env <= self._gate)  # gated out only when every model rejects it
         passed_r = self._tile(passed) & np.isfinite(d2)
         all_passed = bool(passed_r.all())
@@ -422,9 +427,10 @@ class BatchedPoseEKF:
             K = np.where(passed_r[:, None, None], K, 0.0)
             Kt = np.where(passed_r[:, None, None], Kt, 0.0)
         dxa = np.einsum("nij,nj->ni", K, ya)  # [δθ, δω]
-        # (I − K H) P = P − K P[:3];  (·)(I − K H)ᵀ = (·) − (·)[:, :3] Kᵀ
+        # Joseph form with H = [I₃ 0] and R = r I:  M = (I − K H) P = P − K P[:3],
+        # P⁺ = M (I − K H)ᵀ + K R Kᵀ = M − (M[:, :3] − r K) Kᵀ   (exact for any gain K)
         Mj = Pa - K @ Pa[:, :3, :]
-        Pa = (Mj - Mj[:, :, :3] @ Kt) + (K * ra[:, None, None]) @ Kt
+        Pa = Mj - (Mj[:, :, :3] - ra[:, None, None] * K) @ Kt
         # re-centre q ← exp(δθ) ⊗ q; P_θ· ← G P_θ·, P_·θ ← P_·θ Gᵀ with G = I + ½[δθ]×
         h = 0.5 * dxa[:, 0:3]
         G = np.eye(3) + _skew(h)

@@ -112,7 +112,7 @@ class AdaptiveConfig:
     """
 
     enabled: bool
-    """Use the two-model IMM in :class:`BatchedPoseEKF` / :func:`make_pose_filter`; False: the fixed filter."""
+    """Use the two-model IMM (:class:`BatchedPoseEKF`, :func:`make_pose_filter`); False: the fixed filter."""
     manoeuvre_accel_density: float
     """White linear-acceleration PSD of the manoeuvre model, per axis, m²/s³."""
     manoeuvre_ang_accel_density: float

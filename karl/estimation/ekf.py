@@ -397,10 +397,10 @@ class PoseEKF:
         Kt = X[:, :DIM_DX]  # Kᵀ = S⁻¹ H P  (6, 12)
         K = Kt.T  # K = P Hᵀ S⁻¹   (12, 6)
         dx = Kt.T @ y  # δx = K y
-        # Joseph form P⁺ = (I − K H) P (I − K H)ᵀ + K R Kᵀ, stable for any K; with H = [I₆ 0]:
-        # (I − K H) P = P − K P[:6],   (·)(I − K H)ᵀ = (·) − (·)[:, :6] Kᵀ
+        # Joseph form P⁺ = (I − K H) P (I − K H)ᵀ + K R Kᵀ, valid for any K; with H = [I₆ 0] and
+        # diagonal R:  M = (I − K H) P = P − K P[:6],  P⁺ = M − (M[:, :6] − K R) Kᵀ
         M = P - K @ P[:6]
-        P = (M - M[:, :6] @ Kt) + (K * r_diag) @ Kt
+        P = M - (M[:, :6] - K * r_diag) @ Kt
         # re-centre: q ← exp(δθ) ⊗ q, and the reset Jacobian G = I + ½[δθ]× on the δθ block
         ax, ay, az = (0.5 * dx[3:6]).tolist()
         G = np.array([[1.0, -az, ay], [az, 1.0, -ax], [-ay, ax, 1.0]])
@@ -495,7 +495,7 @@ class PoseEKF:
         return (not self.initialized) or self.pos_sigma3 > self.cfg.loss.lost_pos_sigma3
 
     def grasp_allowed(self) -> bool:
-        """Premature-grasp guard (:func:`karl.estimation.gating.grasp_allowed`); False before initialisation."""
+        """Premature-grasp guard (:func:`karl.estimation.gating.grasp_allowed`); False if uninitialised."""
         from karl.estimation.gating import grasp_allowed_for
 
         return bool(self.initialized and grasp_allowed_for(self))

@@ -93,7 +93,7 @@ class AdaptivePoseEKF:
     is_lost = property(lambda self: bool(self._b.is_lost[0]), doc="3σ position radius above the lost bound.")
 
     def grasp_allowed(self) -> bool:
-        """Premature-grasp guard (:func:`karl.estimation.gating.grasp_allowed`); False before initialisation."""
+        """Premature-grasp guard (:func:`karl.estimation.gating.grasp_allowed`); False if uninitialised."""
         return bool(self.initialized and grasp_allowed_for(self))
 
     def sample(self, n: int, rng: np.random.Generator) -> tuple[FloatArray, FloatArray]:

@@ -77,12 +77,16 @@ def in_view_mask(
     depth = sign * pc[..., 2]
     th, tv = np.tan(0.5 * fov_h), np.tan(0.5 * fov_v)
     return (
-        (depth >= near) & (depth <= far) & (np.abs(pc[..., 0]) <= depth * th) & (np.abs(pc[..., 1]) <= depth * tv)
+        (depth >= near) & (depth <= far)
+        & (np.abs(pc[..., 0]) <= depth * th) & (np.abs(pc[..., 1]) <= depth * tv)
     )
 
 
-def _align_rotations(a: FloatArray, d: FloatArray, fallback_axis: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """Smallest rotations (C, 3, 3) taking unit vector ``a`` (3,) onto unit vectors ``d`` (C, 3); angles (C,)."""
+def _align_rotations(
+    a: FloatArray, d: FloatArray, fallback_axis: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """Smallest rotations (C, 3, 3) taking unit vector ``a`` (3,) onto unit vectors ``d`` (C, 3), and
+    their angles (C,)."""
     c = np.cross(a, d)
     s = np.linalg.norm(c, axis=-1)
     cos = np.clip(d @ a, -1.0, 1.0)

@@ -95,14 +95,16 @@ def random_tracks(
     c2 = np.where(Om[:, None] > 1e-9, t - np.sin(ph) / Omc, Om[:, None] ** 2 * t**3 / 6.0)
     axv = np.cross(a, v0)  # [a]× v0
     aaxv = np.cross(a, axv)  # [a]×² v0
-    p = p0[:, None, :] + t[None, :, None] * v0[:, None, :] + c1[..., None] * axv[:, None] + c2[..., None] * aaxv[:, None]
+    p = (p0[:, None, :] + t[None, :, None] * v0[:, None, :]
+         + c1[..., None] * axv[:, None] + c2[..., None] * aaxv[:, None])
     V = v0[:, None, :] + np.sin(ph)[..., None] * axv[:, None] + (1.0 - np.cos(ph))[..., None] * aaxv[:, None]
     q = _rotate_const(q0, w, t)
     return Tracks(t, p, q, V, np.broadcast_to(w[:, None, :], p.shape).copy())
 
 
 def speed_change_tracks(
-    n: int, speed0: float, speed1: float, t_change: float, duration: float, dt: float, rng: np.random.Generator
+    n: int, speed0: float, speed1: float, t_change: float, duration: float, dt: float,
+    rng: np.random.Generator,
 ) -> Tracks:
     """Linear at ``speed0`` m/s, then from ``t_change`` s at ``speed1`` m/s in a new random direction."""
     t = np.arange(int(round(duration / dt)) + 1) * dt

@@ -35,7 +35,7 @@ def invert(T_a_b: ArrayLike) -> FloatArray:
     Rt = np.swapaxes(R, -1, -2)
     out = np.zeros_like(T)
     out[..., :3, :3] = Rt
-    out[..., :3, 3] = -np.einsum("...ij,...j->...i", Rt, T[..., :3, 3])
+    out[..., :3, 3] = -(Rt @ T[..., :3, 3, None])[..., 0]
     out[..., 3, 3] = 1.0
     return out
 
@@ -60,12 +60,13 @@ def transform_points(T_a_b: ArrayLike, p_b: ArrayLike) -> FloatArray:
     R = T[..., :3, :3]
     t = T[..., :3, 3]
     if p.ndim == 1:
-        return np.einsum("...ij,j->...i", R, p) + t
-    return np.einsum("...ij,...kj->...ki", R, p) + t[..., None, :]
+        return R @ p + t
+    # p R^T + t: batched matmul is several times faster than einsum for these small shapes
+    return p @ np.swapaxes(R, -1, -2) + t[..., None, :]
 
 
 def transform_point(T_a_b: ArrayLike, p_b: ArrayLike) -> FloatArray:
     """One point per pose: ``T_a_b`` ``(..., 4, 4)``, ``p_b`` ``(..., 3)`` → ``(..., 3)``."""
     T = np.asarray(T_a_b, dtype=float)
     p = np.asarray(p_b, dtype=float)
-    return np.einsum("...ij,...j->...i", T[..., :3, :3], p) + T[..., :3, 3]
+    return (T[..., :3, :3] @ p[..., None])[..., 0] + T[..., :3, 3]

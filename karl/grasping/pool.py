@@ -10,15 +10,18 @@ width          (G,)       object width between the contacts (m)
 score          (G,)       final score in [0, 1] (0 for grasps that failed)
 analytic       (G,)       sampler score (friction-cone alignment, torque)
 held           (G,)       bool, nominal physics trial held
-trials_held    (G,)       held trials out of ``n_trials`` (nominal + perturbed)
-n_trials       ()         trials per verified candidate
+trials_held    (G,)       held trials out of ``trials`` (nominal + perturbed)
+trials         (G,)       trials run: 1 (nominal failed), 1 + n_perturbed, + refine_trials for the best
 drift          (G,)       object slip relative to the gripper in the nominal trial (m)
 seed           ()         RNG seed
 seconds        ()         wall time of sampling + verification (s)
 version        ()         file version (1)
 ============== ========== ====================================================
 
-Final score = analytic × held fraction × exp(-drift / 5 mm).
+Final score = analytic × held fraction × exp(-drift / 5 mm).  Ranking runs twice: after the
+first pass (nominal + ``n_perturbed`` trials each) the ``refine_top`` best grasps get
+``refine_trials`` more perturbed trials, so the head of the pool is ordered by a measured
+hold rate rather than by a lucky 5 of 5.
 """
 
 from __future__ import annotations
@@ -50,7 +53,7 @@ class GraspPool:
     analytic: np.ndarray
     held: np.ndarray
     trials_held: np.ndarray
-    n_trials: int
+    trials: np.ndarray
     drift: np.ndarray
     seed: int = 0
     seconds: float = 0.0
@@ -64,13 +67,13 @@ class GraspPool:
 
     def summary(self) -> dict:
         """JSON-ready summary numbers."""
-        top = self.trials_held[self.held][:10]
+        top_held, top_trials = self.trials_held[self.held][:10], self.trials[self.held][:10]
         return {
             "candidates": len(self),
             "verified": self.n_held,
-            "robust": int(np.sum(self.trials_held == self.n_trials)),
-            "trials_per_grasp": self.n_trials,
-            "top10_trial_hold_rate": float(top.sum() / max(1, len(top) * self.n_trials)) if len(top) else 0.0,
+            "robust": int(np.sum(self.held & (self.trials_held == self.trials))),
+            "trials": int(self.trials.sum()),
+            "top10_trial_hold_rate": float(top_held.sum() / max(1, top_trials.sum())),
             "seconds": round(float(self.seconds), 2),
             "seed": int(self.seed),
         }
@@ -82,7 +85,7 @@ def save_grasp_pool(path: Path, pool: GraspPool) -> None:
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp.npz")
     np.savez(
         tmp, T_obj_grasp=pool.T_obj_grasp, width=pool.width, score=pool.score, analytic=pool.analytic,
-        held=pool.held, trials_held=pool.trials_held, n_trials=pool.n_trials, drift=pool.drift,
+        held=pool.held, trials_held=pool.trials_held, trials=pool.trials, drift=pool.drift,
         seed=pool.seed, seconds=pool.seconds, version=POOL_VERSION,
     )
     os.replace(tmp, path)
@@ -96,21 +99,21 @@ def load_grasp_pool(path: Path) -> GraspPool:
                 raise GraspPoolError(f"{path}: grasp pool version {int(z['version'])} is not {POOL_VERSION}")
             return GraspPool(
                 T_obj_grasp=z["T_obj_grasp"], width=z["width"], score=z["score"], analytic=z["analytic"],
-                held=z["held"].astype(bool), trials_held=z["trials_held"], n_trials=int(z["n_trials"]),
+                held=z["held"].astype(bool), trials_held=z["trials_held"], trials=z["trials"],
                 drift=z["drift"], seed=int(z["seed"]), seconds=float(z["seconds"]),
             )
     except (OSError, KeyError, ValueError) as e:
         raise GraspPoolError(f"cannot read grasp pool {path}: {e}") from None
 
 
-def rank(T, width, analytic, held, trials_held, n_trials, drift, seed=0, seconds=0.0) -> GraspPool:
+def rank(T, width, analytic, held, trials_held, trials, drift, seed=0, seconds=0.0) -> GraspPool:
     """Final scores and best-first order (held before failed)."""
-    frac = trials_held / max(1, n_trials)
+    frac = trials_held / np.maximum(1, trials)
     d = np.nan_to_num(drift, nan=1.0)
     score = np.where(held, analytic * frac * np.exp(-d / 0.005), 0.0)
     order = np.lexsort((-score, ~held))
     return GraspPool(T[order], width[order], score[order], analytic[order], held[order], trials_held[order],
-                     n_trials, drift[order], seed, seconds)
+                     trials[order], drift[order], seed, seconds)
 
 
 def build_grasp_pool(
@@ -121,6 +124,8 @@ def build_grasp_pool(
     progress: Callable[[str, int, int], None] | None = None,
     sampler_cfg=None,
     verify_cfg=None,
+    refine_top: int = 30,
+    refine_trials: int = 10,
     save: bool = True,
 ) -> GraspPool:
     """Sample ``n`` antipodal candidates for a registry object, verify them in physics, rank, store.
@@ -129,7 +134,8 @@ def build_grasp_pool(
         entry: :class:`karl.objects.registry.ObjectEntry`.
         n: candidates to sample and verify.
         seed: RNG seed (sampling and perturbations).
-        progress: ``(stage, done, total)`` callback, stage ``"sample"`` or ``"verify"``.
+        progress: ``(stage, done, total)`` callback, stage ``"sample"``, ``"verify"`` or ``"refine"``.
+        refine_top / refine_trials: extra perturbed trials for the best grasps of the first pass.
         save: write ``grasps.npz`` into the object folder.
     Raises:
         GraspPoolError: when no candidate can be sampled.
@@ -138,7 +144,7 @@ def build_grasp_pool(
 
     from karl.grasping.gripper_rig import GripperRig
     from karl.grasping.sampling import AntipodalSampler
-    from karl.grasping.verify import verify_grasps
+    from karl.grasping.verify import VerifyConfig, perturb, run_trial, verify_grasps
     from karl.objects.registry import spec_from_entry
 
     if n <= 0:
@@ -154,9 +160,20 @@ def build_grasp_pool(
         raise GraspPoolError(f"{entry.name}: no collision-free antipodal grasp found for the 2F-85")
     if progress:
         progress("sample", n, n)
-    res = verify_grasps(rig, cand.T_obj_grasp, cand.width, verify_cfg, rng,
+    vcfg = verify_cfg or VerifyConfig()
+    res = verify_grasps(rig, cand.T_obj_grasp, cand.width, vcfg, rng,
                         progress=(lambda k, t: progress("verify", k, t)) if progress else None)
-    pool = rank(cand.T_obj_grasp, cand.width, cand.score, res.held, res.trials_held, res.n_trials, res.drift,
+    first = rank(cand.T_obj_grasp, cand.width, cand.score, res.held, res.trials_held, res.trials, res.drift)
+    trials_held, trials = first.trials_held.copy(), first.trials.copy()
+    k_top = min(refine_top, first.n_held)
+    for k in range(k_top):
+        for _ in range(refine_trials):
+            Tp = perturb(first.T_obj_grasp[k], rng, vcfg.perturb_pos, vcfg.perturb_rot_deg)
+            trials_held[k] += int(run_trial(rig, Tp, float(first.width[k]), vcfg).held)
+        trials[k] += refine_trials
+        if progress:
+            progress("refine", k + 1, k_top)
+    pool = rank(first.T_obj_grasp, first.width, first.analytic, first.held, trials_held, trials, first.drift,
                 seed, time.perf_counter() - t0)
     if save:
         save_grasp_pool(entry.grasps_file, pool)

@@ -70,14 +70,14 @@ class VerifyResult:
     """Per-candidate verification results (G candidates, 1 + n_perturbed trials each)."""
 
     held: np.ndarray  # (G,) bool: nominal trial held
-    trials_held: np.ndarray  # (G,) int: held trials out of n_trials
-    n_trials: int
+    trials_held: np.ndarray  # (G,) int: held trials out of ``trials``
+    trials: np.ndarray  # (G,) int: trials run (1 for a nominal failure, else 1 + n_perturbed)
     drift: np.ndarray  # (G,) m, nominal trial
     opening: np.ndarray  # (G,) m, nominal trial
 
     @property
     def hold_fraction(self) -> np.ndarray:
-        return self.trials_held / max(self.n_trials, 1)
+        return self.trials_held / np.maximum(self.trials, 1)
 
 
 def perturb(T_obj_grasp: np.ndarray, rng: np.random.Generator, pos: float, rot_deg: float) -> np.ndarray:
@@ -160,6 +160,7 @@ def verify_grasps(
     G = len(T_obj_grasp)
     held = np.zeros(G, bool)
     trials = np.zeros(G, int)
+    n_run = np.ones(G, int)
     drift = np.full(G, np.nan)
     opening = np.full(G, np.nan)
     for i in range(G):
@@ -170,9 +171,10 @@ def verify_grasps(
             for _ in range(cfg.n_perturbed):
                 Tp = perturb(T_obj_grasp[i], rng, cfg.perturb_pos, cfg.perturb_rot_deg)
                 trials[i] += int(run_trial(rig, Tp, float(width[i]), cfg).held)
+            n_run[i] += cfg.n_perturbed
         if progress is not None:
             progress(i + 1, G)
-    return VerifyResult(held, trials, 1 + cfg.n_perturbed, drift, opening)
+    return VerifyResult(held, trials, n_run, drift, opening)
 
 
 def hold_rate(

@@ -13,7 +13,7 @@ Pipeline (:func:`import_mesh`):
    has no volume is refused as degenerate.
 4. **frame**: the ``up`` axis of the file becomes +z; the object frame origin is the
    **centre of the axis-aligned bounding box** (as for the simulator's primitives), so
-   ``extent`` is symmetric and ``rest_height = extent[2]`` (the bottom touches the table).
+   ``extent`` is symmetric and ``rest_height ≈ extent[2]`` (measured on the collision parts).
 5. **collision model**: approximate convex decomposition with CoACD for each connected
    component that is not already convex (hull volume within :data:`CONVEX_TOLERANCE` of
    the component's volume); the component's convex hull is the fallback when CoACD
@@ -97,8 +97,12 @@ class ImportedMesh:
 
     @property
     def rest_height(self) -> float:
-        """Height (m) of the object-frame origin (bbox centre) above the table when upright."""
-        return float(self.extent[2])
+        """Height (m) of the object-frame origin (bbox centre) above the table when upright.
+
+        Measured on the collision parts, which the object stands on in MuJoCo (CoACD may
+        shave a millimetre off the visual mesh's bottom); ``≈ extent[2]``.
+        """
+        return float(-min(p.bounds[0, 2] for p in self.parts))
 
 
 def file_sha256(path: Path) -> str:

@@ -16,7 +16,8 @@ One object is one folder named after its slug (``coffee_cup``)::
     grasps.npz           grasp pool (karl grasps), optional
 
 Object frame: origin at the centre of the axis-aligned bounding box, z up when the object
-stands upright, so ``rest_height = extent[2]``.
+stands upright, so ``rest_height ≈ extent[2]`` (exactly: minus the lowest point of the
+collision parts, on which the object stands in MuJoCo).
 
 Lookup (:func:`find_object`, :func:`load_object`) is case-insensitive over names and
 aliases; ``_`` and ``-`` count as spaces.  The simulator primitives ``box``, ``cylinder``

@@ -59,6 +59,8 @@ class IcpConfig:
     """Distance under which an observed point counts as explained by the model (fitness), m."""
     huber: float
     """Huber kernel width of the point-to-plane residual, m."""
+    point_to_point_weight: float
+    """Weight λ of the point-to-point term beside point-to-plane (dimensionless)."""
     min_correspondences: int
     """Fewer valid correspondences than this stop ICP with no update."""
     converge_step: float
@@ -93,6 +95,8 @@ class RegistrationConfig:
     """Fewer back-projected mask points than this: no pose, reason ``too_few_points``."""
     cold_hypotheses: int
     """Rotation hypotheses of a cold start (uniform over SO(3), deterministic)."""
+    cold_upright_yaws: int
+    """Cold start: upright poses (object z = world up) added at this many yaws (0: none)."""
     seeded_hypotheses: int
     """Hypotheses of a start seeded with a prior pose (≤ 60, as in the paper)."""
     seeded_rot_spread_deg: float
@@ -100,6 +104,8 @@ class RegistrationConfig:
     coarse_points: int
     """Observed points per hypothesis in the coarse ICP stage."""
     coarse_iterations: int
+    coarse_corr_dist: float
+    """Correspondence rejection distance at the first coarse iteration, m (hypotheses start far)."""
     refine_top_k: int
     """Best coarse hypotheses refined further (distinct ones, see ``distinct_deg``/``distinct_m``)."""
     distinct_deg: float

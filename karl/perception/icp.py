@@ -9,8 +9,9 @@ ICP aligns the observed points ``p_cam`` (M, 3) with the model: the unknown is `
 2. keep correspondences closer than the (shrinking) rejection distance whose model normal faces
    the camera (``n · (c − q) > 0``, ``c`` = camera centre in the object frame): the back of the
    object cannot be seen;
-3. minimise ``Σ ρ(nᵀ(x + ω×x + t − q))² + λ Σ |x + ω×x + t − q|²`` (Huber ρ; the small
-   point-to-point term λ keeps planar views well posed) by one 6×6 Gauss–Newton step per
+3. minimise ``Σ ρ(nᵀ(x + ω×x + t − q))² + λ Σ |x + ω×x + t − q|²`` (Huber ρ; the
+   point-to-point term λ = ``icp.point_to_point_weight`` keeps planar views well posed and speeds
+   up sliding motions) by one 6×6 Gauss–Newton step per
    hypothesis, ``T_obj_cam ← Exp(ω, t) · T_obj_cam``.
 
 The score of a hypothesis multiplies
@@ -33,8 +34,6 @@ import numpy as np
 from karl.perception.config import IcpConfig, ScoreConfig
 from karl.perception.model_points import ModelCloud
 
-#: Weight of the point-to-point term relative to point-to-plane (dimensionless).
-POINT_TO_POINT_WEIGHT = 0.05
 #: Levenberg damping added to the 6×6 normal equations (relative to their trace).
 DAMPING = 1e-6
 #: Model points that project inside the image needed for a meaningful consistency score.
@@ -151,7 +150,7 @@ def icp(
         A = np.matmul(Jw.transpose(0, 2, 1), J)  # Σ w J Jᵀ  (h, 6, 6)
         b = np.matmul(Jw.transpose(0, 2, 1), r[..., None])[..., 0]  # Σ w J r
         # point-to-point term, J_pt = [−[x]×, I]:  Σλ[x]×ᵀ[x]× = Σλ(|x|² I − x xᵀ),  Σλ[x]×,  Σλ I
-        lam = POINT_TO_POINT_WEIGHT * valid
+        lam = cfg.point_to_point_weight * valid
         xl = x * lam[..., None]
         sl = lam.sum(1)
         A[:, :3, :3] += (xl * x).sum((1, 2))[:, None, None] * np.eye(3) - np.matmul(xl.transpose(0, 2, 1), x)

@@ -6,7 +6,9 @@ refines all of them with batched point-to-plane ICP (:mod:`karl.perception.icp`)
 ICP fitness × depth/mask consistency, refines the best few further, and returns ``T_cam_obj``.
 
 * **cold start** (no prior): ``registration.cold_hypotheses`` rotations spread uniformly over
-  SO(3) (a fixed, seeded set);
+  SO(3) (a fixed, seeded set), plus ``cold_upright_yaws`` upright poses (object z = world up, from
+  the frame's camera pose) because objects usually stand on the table, and after the coarse
+  stage a sweep of the best pose about the object's z axis (near-symmetric objects);
 * **seeded start** (prior = the EKF mean in camera coordinates, after a tracking loss): at most
   ``registration.seeded_hypotheses`` ≤ 60 hypotheses (KARL §IV-B), the prior itself plus
   rotations within ``seeded_rot_spread_deg`` of it.
@@ -17,6 +19,7 @@ Bad input (empty / all-NaN depth, a mask of a few pixels, no mask) returns a
 
 from __future__ import annotations
 
+import dataclasses
 import time
 
 import numpy as np
@@ -46,6 +49,14 @@ def cold_rotations(n: int, seed: int = 0) -> np.ndarray:
     q = random_quat(np.random.default_rng(seed), n)
     q[0] = [1.0, 0.0, 0.0, 0.0]
     return quat_to_mat(q)
+
+
+def upright_rotations(T_world_cam: np.ndarray, n_yaw: int) -> np.ndarray:
+    """(n_yaw, 3, 3) camera-frame rotations of an upright object (object z = world +z) at equally
+    spaced yaws."""
+    yaw = 2 * np.pi * np.arange(n_yaw) / n_yaw
+    R_world_obj = quat_to_mat(rotvec_to_quat(np.column_stack([np.zeros(n_yaw), np.zeros(n_yaw), yaw])))
+    return np.asarray(T_world_cam)[:3, :3].T @ R_world_obj
 
 
 def seeded_rotations(R_prior: np.ndarray, n: int, spread_rad: float) -> np.ndarray:
@@ -169,6 +180,9 @@ class IcpRegistrar:
             t[0] = prior[:3, 3]  # the prior exactly as given
         else:
             R = self._cold_R
+            if frame.T_world_cam is not None and rc.cold_upright_yaws > 0:
+                # objects usually stand on the table: add upright poses (object z = world up)
+                R = np.concatenate([upright_rotations(frame.T_world_cam, rc.cold_upright_yaws), R])
             t = self.centroid_translations(R, P)
         T_cam_obj = np.zeros((len(R), 4, 4))
         T_cam_obj[:, :3, :3] = R
@@ -177,7 +191,8 @@ class IcpRegistrar:
         mask_d = dilate(mask, self.cfg.score.mask_dilate_px)
         # coarse: all hypotheses, few points
         Pc = self._subsample(P, rc.coarse_points)
-        out = icp(Pc, invert(T_cam_obj), self.cloud, self.cfg.icp, rc.coarse_iterations)
+        coarse_icp = dataclasses.replace(self.cfg.icp, corr_dist_start=max(rc.coarse_corr_dist, self.cfg.icp.corr_dist_start))
+        out = icp(Pc, invert(T_cam_obj), self.cloud, coarse_icp, rc.coarse_iterations)
         T_c = invert(out.T_obj_cam)
         s, _ = self.score(T_c, out.fitness, frame, mask_d)
         top = distinct_best(T_c, s, rc.refine_top_k, np.deg2rad(rc.distinct_deg), rc.distinct_m)

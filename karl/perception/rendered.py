@@ -91,6 +91,7 @@ class RenderedPerception:
         self._need_reg = True
         self._registered_once = False
         self._last_T_world_obj: np.ndarray | None = None
+        self._posed_last = False  # the previous frame produced a pose
 
     def start(self, frame: RgbdFrame, text: str) -> Detection:
         """Stage 1 on the first frame; raises for unknown/ambiguous text, returns a failed
@@ -110,6 +111,7 @@ class RenderedPerception:
         m = self.masks.update(frame)
         mask_ms = (time.perf_counter() - t0) * 1e3
         if m.lost:
+            self._posed_last = False
             self._need_reg = True
             self.tracker.reset()
             return PerceptionStep(None, None, MASK_LOST, reason=m.reason, mask_ms=mask_ms)
@@ -131,11 +133,12 @@ class RenderedPerception:
             r = self.registrar.register(frame, m.mask, None)
             results.append(r)
         if not r.ok:
+            self._posed_last = False
             self._need_reg = True
             step = PerceptionStep(None, None, POSE_FAILED, reason=r.reason, track_lost=track_lost, mask_ms=mask_ms,
                                   pose_ms=(time.perf_counter() - t1) * 1e3, results=results)
             return step
-        self.tracker.init(r.T_cam_obj, Twc)
+        self.tracker.init(r.T_cam_obj, Twc, prev_T_world_obj=self._last_T_world_obj if self._posed_last else None)
         self._need_reg = False
         self._registered_once = True
         status = REGISTERED_SEEDED if r.extras.get("seeded") else REGISTERED_COLD
@@ -146,5 +149,6 @@ class RenderedPerception:
     def _done(self, T_cam_obj, Twc, status, mask_ms, t1, results) -> PerceptionStep:
         T_world_obj = Twc @ T_cam_obj
         self._last_T_world_obj = T_world_obj
+        self._posed_last = True
         return PerceptionStep(T_cam_obj, T_world_obj, status, mask_ms=mask_ms,
                               pose_ms=(time.perf_counter() - t1) * 1e3, results=results)

@@ -54,15 +54,20 @@ class IcpPoseTracker:
     def initialised(self) -> bool:
         return self._T_world_obj is not None
 
-    def init(self, T_cam_obj: np.ndarray, T_world_cam: np.ndarray | None = None) -> None:
-        """Start a track at ``T_cam_obj`` (from registration); ``T_world_cam`` of that frame if known."""
+    def init(self, T_cam_obj: np.ndarray, T_world_cam: np.ndarray | None = None,
+             prev_T_world_obj: np.ndarray | None = None) -> None:
+        """Start a track at ``T_cam_obj`` (from registration); ``T_world_cam`` of that frame if known.
+
+        ``prev_T_world_obj``: the object's estimated pose one frame earlier, when there is one (a
+        re-registration right after a collapse), so the constant-velocity prediction keeps working.
+        """
         T_cam_obj = np.asarray(T_cam_obj, float)
         if T_cam_obj.shape != (4, 4) or not np.all(np.isfinite(T_cam_obj)):
             raise ValueError("T_cam_obj must be a finite (4, 4) pose")
         Twc = np.eye(4) if T_world_cam is None else np.asarray(T_world_cam, float)
         self._T_world_cam = Twc
         self._T_world_obj = Twc @ T_cam_obj
-        self._T_world_obj_prev = None
+        self._T_world_obj_prev = None if prev_T_world_obj is None else np.asarray(prev_T_world_obj, float)
         self._fit_mean = None
 
     def predict(self, T_world_cam: np.ndarray) -> np.ndarray:

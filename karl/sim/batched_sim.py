@@ -307,7 +307,7 @@ class BatchedSim:
     def _errors(self, P_g, P_o, T_world_tcp, T_world_obj, gidx) -> tuple[np.ndarray, np.ndarray]:
         dist = np.linalg.norm(P_g - P_o, axis=2).mean(axis=1)
         R_world_grasp = T_world_obj[:, :3, :3] @ self.T_obj_grasp[gidx, :3, :3]
-        tr = np.einsum("nij,nij->n", R_world_grasp, T_world_tcp[:, :3, :3])
+        tr = (R_world_grasp * T_world_tcp[:, :3, :3]).sum(axis=(1, 2))
         rot = np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0))
         return dist, rot
 
