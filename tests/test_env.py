@@ -104,7 +104,7 @@ def test_grasp_at_the_selected_grasp_pose_succeeds_kinematically():
     env = KarlVecEnv(1, cfg, seed=0)
     env.reset()
     sim = env.sim
-    T_goal = sim.true_T_world_obj()[0] @ sim.T_obj_grasp[sim.grasp_idx[0]]
+    T_goal = sim.true_T_world_obj()[0] @ sim.T_obj_target[0]
     q, err = solve_ik(T_goal @ invert(sim.T_tool0_tcp), sim.q[0])
     assert err < 1e-5
     sim.q[0] = q

@@ -89,3 +89,21 @@ def test_batch_equals_single_and_checks_shapes():
         select_grasps(T_obj, tcp[:3], pool, cur)
     with pytest.raises(ValueError, match="current_idx"):
         select_grasps(T_obj, tcp, pool, cur[:3])
+
+
+def test_object_frame_fast_path_equals_world_frame_path():
+    """select_grasps computes costs in the object frame unless a reach_fn needs world poses."""
+    from karl.geometry import make_T, random_quat
+    from karl.grasping.select import select_grasps
+
+    rng = np.random.default_rng(7)
+    N, G = 64, 30
+    T_wo = make_T(rng.uniform([0.3, -0.3, 0.05], [0.7, 0.3, 0.4], (N, 3)), random_quat(rng, N))
+    T_wt = make_T(rng.uniform([0.3, -0.3, 0.1], [0.7, 0.3, 0.6], (N, 3)), random_quat(rng, N))
+    T_og = make_T(rng.normal(0, 0.03, (G, 3)), random_quat(rng, G))
+    cur = rng.integers(-1, G, N)
+    fast, T_fast = select_grasps(T_wo, T_wt, T_og, cur, return_pose=True)
+    slow, T_slow = select_grasps(T_wo, T_wt, T_og, cur, return_pose=True,
+                                 reach_fn=lambda T: np.ones(T.shape[:2], bool))
+    assert np.array_equal(fast, slow)
+    assert np.allclose(T_fast, T_slow)

@@ -37,7 +37,7 @@ class PBVSController:
         """Actions (N, 7) in [−1, 1] for the sim's current state."""
         n = sim.n
         T_tcp = sim.T_world_tcp()
-        T_goal = sim.T_world_obj_est @ sim.T_obj_grasp[sim.grasp_idx]
+        T_goal = sim.T_world_obj_est @ sim.T_obj_target
         # approach from behind the grasp along its z axis when far (avoid sweeping through the object)
         e_p = T_goal[:, :3, 3] - T_tcp[:, :3, 3]
         dist = np.linalg.norm(e_p, axis=1)

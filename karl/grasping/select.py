@@ -133,31 +133,66 @@ def select_grasps(
     if G == 0:
         idx = np.full(N, -1)
         return (idx, np.broadcast_to(np.eye(4), (N, 4, 4)).copy()) if return_pose else idx
-    T_wg = np.einsum("nij,gjk->ngik", T_world_obj, T_obj_grasp)  # (N, G, 4, 4)
-    D, flip = grasp_distances(T_world_tcp, T_wg, cfg.rot_weight)
+    if reach_fn is None:
+        D, flip, ok = _costs_object_frame(T_world_obj, T_world_tcp, T_obj_grasp, cfg)
+    else:  # an external test needs the world poses of every candidate
+        T_wg = np.einsum("nij,gjk->ngik", T_world_obj, T_obj_grasp)  # (N, G, 4, 4)
+        D, flip = grasp_distances(T_world_tcp, T_wg, cfg.rot_weight)
+        ok = grasp_reachable(T_wg, cfg) & np.asarray(reach_fn(T_wg), bool)
     if scores is not None and cfg.score_weight:
         D = D - cfg.score_weight * np.asarray(scores, float)[None, :]
-    ok = grasp_reachable(T_wg, cfg)
-    if reach_fn is not None:
-        ok &= np.asarray(reach_fn(T_wg), bool)
     Dm = np.where(ok, D, np.inf)
     best = np.argmin(Dm, axis=1)
     rows = np.arange(N)
-    d_best = Dm[rows, best]
     valid_cur = (cur >= 0) & (cur < G)
     cur_c = np.clip(cur, 0, G - 1)
     d_cur = np.where(valid_cur, Dm[rows, cur_c], np.inf)
-    keep = np.isfinite(d_cur) & (d_best >= d_cur - cfg.hysteresis)
+    keep = np.isfinite(d_cur) & (Dm[rows, best] >= d_cur - cfg.hysteresis)
     idx = np.where(keep, cur_c, best)
     idx = np.where(np.isfinite(Dm[rows, idx]), idx, -1)
     if not return_pose:
         return idx
     sel = np.clip(idx, 0, G - 1)
-    T = T_wg[rows, sel].copy()
+    T = T_world_obj @ T_obj_grasp[sel]
     f = flip[rows, sel]
     T[f] = T[f] @ FLIP_Z
     T[idx < 0] = np.eye(4)
     return idx, T
+
+
+def _costs_object_frame(
+    T_world_obj: np.ndarray, T_world_tcp: np.ndarray, T_obj_grasp: np.ndarray, cfg: GraspSelectionConfig
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Distances, flips and reachability (N, G) without forming N × G world poses.
+
+    Distances are invariant under the rigid object transform, so they are computed with the
+    TCP expressed in the object frame; the reachability tests need only the world z row and
+    the world positions of the grasps, obtained with (N, 3, 3) @ (3, G) products.
+    """
+    R_wo = T_world_obj[:, :3, :3]
+    t_wo = T_world_obj[:, :3, 3]
+    R_og = T_obj_grasp[:, :3, :3]  # (G, 3, 3)
+    p_og = T_obj_grasp[:, :3, 3]  # (G, 3)
+    # TCP in the object frame
+    R_ot = np.swapaxes(R_wo, 1, 2) @ T_world_tcp[:, :3, :3]
+    p_ot = (np.swapaxes(R_wo, 1, 2) @ (T_world_tcp[:, :3, 3] - t_wo)[..., None])[..., 0]
+    dp = np.linalg.norm(p_ot[:, None, :] - p_og[None], axis=-1)
+    # c_i = <column i of R_ot, column i of R_og>
+    c = np.einsum("nki,gki->ngi", R_ot, R_og)
+    tr = c.sum(-1)
+    tr_flip = -c[..., 0] - c[..., 1] + c[..., 2]
+    flip = tr_flip > tr
+    ang = np.arccos(np.clip((np.maximum(tr, tr_flip) - 1.0) / 2.0, -1.0, 1.0))
+    D = dp + cfg.rot_weight * ang
+    # reachability in the world frame
+    z_world_z = R_wo[:, 2, :] @ R_og[:, :, 2].T  # (N, G): world z of each approach axis
+    p_world = R_wo @ p_og.T + t_wo[..., None]  # (N, 3, G)
+    ok = z_world_z <= np.sin(np.deg2rad(cfg.max_approach_up_deg))
+    ok &= p_world[:, 2] >= cfg.table_height + cfg.min_tcp_height
+    ok &= p_world[:, 2] - cfg.tcp_offset * z_world_z >= cfg.table_height + cfg.min_palm_height
+    base = np.asarray(cfg.robot_base, float)[None, :, None]
+    ok &= np.linalg.norm(p_world - base, axis=1) <= cfg.reach_radius
+    return D, flip, ok
 
 
 class SelectBestGrasp:

@@ -63,8 +63,8 @@ PATTERNS: dict[str, ScriptedMotion] = {m.name: m for m in (
                    camera_moving=True),
     ScriptedMotion("fast_15", "straight line 15 cm/s, camera static", 0.15),
     ScriptedMotion("fast_15_cam", "straight line 15 cm/s, camera slowly moving", 0.15, camera_moving=True),
-    ScriptedMotion("disruptive", "3 cm/s with 0.8 s spikes at 40 cm/s out of the view and back, camera static",
-                   0.03, spike_speed=0.40, spike_start=1.0, spike_duration=0.8, spike_return=1.6),
+    ScriptedMotion("disruptive", "3 cm/s; a 1 s spike at 50 cm/s out of the view, 0.6 s later one back; camera static",
+                   0.03, spike_speed=0.50, spike_start=0.8, spike_duration=1.0, spike_return=1.6),
 )}
 
 #: Patterns whose object speed is ≤ 5 cm/s (the accuracy targets apply to these).

@@ -42,7 +42,7 @@ from karl.geometry import invert, make_T, quat_mul, rotvec_to_quat, transform_po
 from karl.objects.spec import ObjectSpec
 from karl.sim.config import SceneConfig, get_motion, get_workspace, load_camera_config, load_robot_config
 from karl.sim.env_config import EnvConfig
-from karl.sim.grasp_target import select_target_grasps
+from karl.grasping.select import select_grasps
 from karl.sim.kinematics import dh_fk
 from karl.sim.motion import ObjectMotion
 from karl.sim.scene import build_scene
@@ -62,10 +62,6 @@ OUTCOME_NAMES = {
     OUTCOME_TRACKING: "tracking_failure",
     OUTCOME_GRASP_FAIL: "grasp_failure",
 }
-
-#: Rotation by π about the TCP z axis (the 2F-85 is symmetric under it).
-_FLIP = make_T(np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0]))
-
 
 def _resolve_object(name: str) -> ObjectSpec:
     """Object by registry name or alias (primitives ``box``/``cylinder``/``sphere`` always exist)."""
@@ -148,7 +144,8 @@ class BatchedSim:
         self.blackout = np.zeros((n, 2))  # start, end (s)
         self.motion = ObjectMotion(n, self.workspace, self.obj.rest_height)
         self.motion_id = np.zeros(n, int)
-        self.grasp_idx = np.zeros(n, int)
+        self.grasp_idx = np.full(n, -1)
+        self.T_obj_target = np.tile(np.eye(4), (n, 1, 1))  # selected grasp (flip resolved), object frame
         self.T_world_obj_est = np.tile(np.eye(4), (n, 1, 1))
         self.P_o = np.zeros((n, 4, 3))
         self.P_o_prev = np.zeros((n, 4, 3))
@@ -195,8 +192,7 @@ class BatchedSim:
         kp_world = d.site_xpos[self.info.keypoint_sites]
         self.kp_tool0 = transform_points(T_tool0_world, kp_world)  # (4, 3)
         self.kp_tcp = transform_points(invert(self.T_tool0_tcp), self.kp_tool0)  # (4, 3)
-        G = np.asarray(self.obj.T_obj_grasp)
-        self.T_obj_grasp = np.concatenate([G, G @ _FLIP], axis=0)  # both flips of every grasp
+        self.T_obj_grasp = np.asarray(self.obj.T_obj_grasp, float)  # (G, 4, 4) grasp pool
         self.kp_obj = np.asarray(self.obj.keypoints_obj, float)
         c = self.cam_cfg
         self._tan_x = np.tan(np.deg2rad(c.fovx_deg) / 2)
@@ -256,14 +252,16 @@ class BatchedSim:
         self.ekf.reset(idx, p_world_obj=z_p, q_world_obj=z_q)
         self.T_world_obj_est[idx] = make_T(z_p, z_q)
         T_world_tcp = T_world_tool0 @ self.T_tool0_tcp
-        self.grasp_idx[idx] = self._select_grasp(self.T_world_obj_est[idx], T_world_tcp, None)
-        P_o = self._grasp_keypoints(self.T_world_obj_est[idx], self.grasp_idx[idx])
+        self.grasp_idx[idx] = -1
+        self.T_obj_target[idx] = self.T_obj_grasp[0]  # until a reachable grasp exists
+        self._select_grasp(idx, T_world_tcp)
+        P_o = self._grasp_keypoints(self.T_world_obj_est[idx], self.T_obj_target[idx])
         self.P_o[idx] = P_o
         self.P_o_prev[idx] = P_o
         P_g = transform_points(T_world_tool0, self.kp_tool0)
         self._P_g_cache = getattr(self, "_P_g_cache", np.zeros((self.n, 4, 3)))
         self._P_g_cache[idx] = P_g
-        self.dist[idx], self.rot_err[idx] = self._errors(P_g, P_o, T_world_tcp, self.T_world_obj_est[idx], self.grasp_idx[idx])
+        self.dist[idx], self.rot_err[idx] = self._errors(P_g, P_o, T_world_tcp, self.T_world_obj_est[idx], self.T_obj_target[idx])
         self.visible[idx] = True
         self._write_obs(idx)
         return self._obs
@@ -296,17 +294,25 @@ class BatchedSim:
         dq = rotvec_to_quat(self.rng.normal(0.0, np.deg2rad(self.cfg.pose_noise_rot_deg), (k, 3)))
         return p, quat_mul(dq, q)
 
-    def _grasp_keypoints(self, T_world_obj: np.ndarray, gidx: np.ndarray) -> np.ndarray:
-        T_world_grasp = T_world_obj @ self.T_obj_grasp[gidx]
-        return transform_points(T_world_grasp, self.kp_tcp)
+    def _grasp_keypoints(self, T_world_obj: np.ndarray, T_obj_target: np.ndarray) -> np.ndarray:
+        """The four gripper keypoints placed at the target grasp: (N, 4, 3), world."""
+        return transform_points(T_world_obj @ T_obj_target, self.kp_tcp)
 
-    def _select_grasp(self, T_world_obj: np.ndarray, T_world_tcp: np.ndarray, current: np.ndarray | None) -> np.ndarray:
-        """Nearest reachable grasp in SE(3) with hysteresis (:mod:`karl.sim.grasp_target`)."""
-        return select_target_grasps(T_world_obj, T_world_tcp, self.T_obj_grasp, current)
+    def _select_grasp(self, idx: np.ndarray | slice, T_world_tcp: np.ndarray) -> None:
+        """``SelectBestGrasp`` on the estimated object pose (:func:`karl.grasping.select_grasps`):
+        nearest reachable pool grasp, flip-symmetric, with hysteresis.  Envs where no grasp is
+        reachable keep their previous target."""
+        T_est = self.T_world_obj_est[idx]
+        gi, T_world_grasp = select_grasps(T_est, T_world_tcp, self.T_obj_grasp, self.grasp_idx[idx], return_pose=True)
+        ok = gi >= 0
+        target = self.T_obj_target[idx]
+        target[ok] = invert(T_est[ok]) @ T_world_grasp[ok]
+        self.T_obj_target[idx] = target
+        self.grasp_idx[idx] = np.where(ok, gi, self.grasp_idx[idx])
 
-    def _errors(self, P_g, P_o, T_world_tcp, T_world_obj, gidx) -> tuple[np.ndarray, np.ndarray]:
+    def _errors(self, P_g, P_o, T_world_tcp, T_world_obj, T_obj_target) -> tuple[np.ndarray, np.ndarray]:
         dist = np.linalg.norm(P_g - P_o, axis=2).mean(axis=1)
-        R_world_grasp = T_world_obj[:, :3, :3] @ self.T_obj_grasp[gidx, :3, :3]
+        R_world_grasp = T_world_obj[:, :3, :3] @ T_obj_target[:, :3, :3]
         tr = (R_world_grasp * T_world_tcp[:, :3, :3]).sum(axis=(1, 2))
         rot = np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0))
         return dist, rot
@@ -420,13 +426,13 @@ class BatchedSim:
         self.lost_time = np.where(visible, 0.0, self.lost_time + dt)
         self.ever_lost |= ~visible
         # grasp target on the estimate
-        self.grasp_idx = self._select_grasp(self.T_world_obj_est, T_world_tcp, self.grasp_idx)
+        self._select_grasp(slice(None), T_world_tcp)
         self.P_o_prev = self.P_o
-        self.P_o = self._grasp_keypoints(self.T_world_obj_est, self.grasp_idx)
+        self.P_o = self._grasp_keypoints(self.T_world_obj_est, self.T_obj_target)
         dist_prev, rot_prev = self.dist, self.rot_err
-        self.dist, self.rot_err = self._errors(P_g, self.P_o, T_world_tcp, self.T_world_obj_est, self.grasp_idx)
+        self.dist, self.rot_err = self._errors(P_g, self.P_o, T_world_tcp, self.T_world_obj_est, self.T_obj_target)
         # closure test against the true object pose
-        P_true = self._grasp_keypoints(T_world_obj, self.grasp_idx)
+        P_true = self._grasp_keypoints(T_world_obj, self.T_obj_target)
         err_true = np.linalg.norm(P_g - P_true, axis=2).max(axis=1)
         still = np.abs(self.qvel).max(axis=1) < cfg.close_max_joint_speed
         close_ok = close_now & (err_true < cfg.close_distance) & still

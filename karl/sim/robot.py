@@ -276,7 +276,10 @@ def add_gripper(
         j.range = (0.0, geo.slide_travel)
         j.limited = mujoco.mjtLimited.mjLIMITED_TRUE
         j.damping = [20.0, 0.0, 0.0]
-        j.armature = 0.01
+        # The 2F-85's drive is not back-drivable: a heavy reflected inertia and stiff joint
+        # limits keep a squeezed object from pushing a finger open or past its stop.
+        j.armature = 0.1
+        j.solref_limit = [0.004, 1.0]
         for ln in finger_links[side]:
             place(finger, ln, np.eye(4), collide=False)
         # pad: box with its thin side along the closing axis x

@@ -1,0 +1,89 @@
+"""Reward terms, the weighted table and curriculum config validation."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from karl.config import from_dict
+from karl.control.curriculum import load_curriculum
+from karl.control.rewards import TERM_NAMES, RewardInputs, RewardParams, RewardTable, RewardWeights, TERMS
+from karl.errors import ConfigError, UnknownNameError
+
+
+def _inputs(**kw):
+    n = 3
+    base = dict(
+        dist=np.array([0.1, 0.5, 0.02]), dist_prev=np.array([0.2, 0.4, 0.02]),
+        rot_err=np.array([0.1, 1.0, 0.0]), rot_err_prev=np.array([0.2, 1.0, 0.0]),
+        collision=np.array([False, True, False]), visible=np.array([True, False, True]),
+        closed=np.array([False, True, True]), close_ok=np.array([False, False, True]),
+        grasp_success=np.array([False, False, True]), qvel=np.zeros((n, 6)),
+    )
+    base.update(kw)
+    return RewardInputs(**base)
+
+
+def test_eight_named_terms():
+    assert TERM_NAMES == ("grasp", "dist", "dist_over", "align", "collision", "view", "gripper_penalty", "move")
+    assert set(TERMS) == set(TERM_NAMES)
+
+
+def test_term_signs_and_values():
+    x, p = _inputs(), RewardParams()
+    assert np.array_equal(TERMS["grasp"](x, p), [0, 0, 1])
+    d = TERMS["dist"](x, p)
+    assert d[0] > 0 and d[1] < 0 and d[2] == 0  # approaching rewarded, receding penalised
+    assert d[0] == pytest.approx(np.tanh(1.0) - np.tanh(0.5))
+    assert np.array_equal(TERMS["dist_over"](x, p), [0, -1, 0])
+    assert TERMS["align"](x, p)[0] > 0
+    assert np.array_equal(TERMS["collision"](x, p), [0, -1, 0])
+    assert np.array_equal(TERMS["view"](x, p), [0, -1, 0])
+    assert np.array_equal(TERMS["gripper_penalty"](x, p), [0, -1, 0])
+    x2 = _inputs(qvel=np.full((3, 6), 0.5))
+    assert np.allclose(TERMS["move"](x2, p), [-0.25, 0.0, -0.25])  # only near the grasp
+
+
+def test_hovering_earns_nothing_from_progress_terms():
+    x = _inputs(dist_prev=np.array([0.1, 0.5, 0.02]), rot_err_prev=np.array([0.1, 1.0, 0.0]))
+    p = RewardParams()
+    assert np.allclose(TERMS["dist"](x, p), 0) and np.allclose(TERMS["align"](x, p), 0)
+
+
+def test_table_sums_weighted_terms_and_reports_each():
+    w = RewardWeights(grasp=10, dist=2, dist_over=0, align=0, collision=5, view=1, gripper_penalty=1, move=0)
+    total, parts = RewardTable(w)(_inputs())
+    assert set(parts) == set(TERM_NAMES)
+    assert np.allclose(total, sum(parts.values()))
+    assert parts["grasp"][2] == 10 and parts["collision"][1] == -5 and np.all(parts["align"] == 0)
+
+
+def test_weights_need_every_term():
+    with pytest.raises(ConfigError, match="missing key 'move'"):
+        from_dict(RewardWeights, {k: 1.0 for k in TERM_NAMES if k != "move"})
+    with pytest.raises(ConfigError, match="unknown key"):
+        from_dict(RewardWeights, {**{k: 1.0 for k in TERM_NAMES}, "speed": 1.0})
+
+
+def test_curricula_have_six_and_three_stages_with_karl_rules():
+    karl, earl = load_curriculum("karl"), load_curriculum("earl")
+    assert len(karl.stages) == 6 and len(earl.stages) == 3
+    envs = [s.env_config() for s in karl.stages]
+    # SE(2) motion until stage 3, view loss resets from stage 1, 20 Hz from stage 4
+    for i, e in enumerate(envs):
+        planar = all(m.endswith("_se2") for m in e.motions)
+        assert planar == (i < 3)
+    assert envs[0].view_loss_reset_after < 0 and all(e.view_loss_reset_after >= 0 for e in envs[1:])
+    assert envs[0].object_start == "near"
+    assert [e.control_hz for e in envs] == [10, 10, 10, 10, 20, 20]
+    assert all(e.lost_pose_source == "last" for e in (s.env_config() for s in earl.stages))
+    with pytest.raises(UnknownNameError):
+        load_curriculum("gap-rl")
+
+
+def test_curriculum_with_bad_stage_override_fails_at_load(tmp_path: Path):
+    src = (Path(__file__).resolve().parents[1] / "karl/config/curriculum_earl.toml").read_text()
+    bad = tmp_path / "c.toml"
+    bad.write_text(src.replace('workspace = "W_EARL"', 'workspace = "W_Q"', 1))
+    with pytest.raises(UnknownNameError, match="W_Q"):
+        load_curriculum(path=bad)
