@@ -82,7 +82,9 @@ def test_depth_noise_grows_with_distance_and_drops_edges_and_range():
     far_s = out[5:, 60:90].std()
     assert near_s == pytest.approx(0.001 + 0.004 * 0.16, rel=0.15)
     assert far_s == pytest.approx(0.001 + 0.004 * 2.25, rel=0.15)
-    off = apply_depth_noise(d, DepthNoiseConfig(False, 0.001, 0.004, 1.0, 0.02), rng, near=cam.near, far=cam.far)
+    off = apply_depth_noise(
+        d, DepthNoiseConfig(False, 0.001, 0.004, 1.0, 0.02), rng, near=cam.near, far=cam.far
+    )
     assert off[10, 10] == np.float32(0.4) and off[10, 49] == np.float32(0.4)
 
 
@@ -113,10 +115,16 @@ def test_mesh_objects_are_seen_through_their_visual_mesh(tmp_path):
     vis.export(tmp_path / "vis.obj")
     coll.export(tmp_path / "coll.obj")
     spec = dataclasses.replace(
-        primitive_object("cylinder"), name="meshy",
-        parts=(GeomPart("mesh", mesh_file=tmp_path / "coll.obj"),
-               GeomPart("mesh", mesh_file=tmp_path / "vis.obj", visual_only=True)),
-        render_mesh=tmp_path / "vis.obj", rest_height=0.05, extent=(0.03, 0.03, 0.05))
+        primitive_object("cylinder"),
+        name="meshy",
+        parts=(
+            GeomPart("mesh", mesh_file=tmp_path / "coll.obj"),
+            GeomPart("mesh", mesh_file=tmp_path / "vis.obj", visual_only=True),
+        ),
+        render_mesh=tmp_path / "vis.obj",
+        rest_height=0.05,
+        extent=(0.03, 0.03, 0.05),
+    )
     s = PerceptionSim(spec, noise=False)
     try:
         assert _collision_group_duplicates_visuals(s.model)

@@ -41,7 +41,7 @@ def test_detector_finds_the_named_target(sims):
     d = det.detect(f, "robot, grab that blue block")
     assert d.ok and d.name == "box" and d.mask.sum() >= d.n_pixels > 300
     u0, v0, u1, v1 = d.box
-    assert d.mask[v0:v1 + 1, u0:u1 + 1].sum() == d.mask.sum()
+    assert d.mask[v0 : v1 + 1, u0 : u1 + 1].sum() == d.mask.sum()
     # known but not in this scene: typed result; unknown: error listing candidates
     assert det.detect(f, "the mug").reason == Reason.NOT_IN_SCENE
     with pytest.raises(KarlError, match="coffee cup"):

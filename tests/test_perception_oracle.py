@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from karl.config.schema import builtin_path
-from karl.geometry import invert, make_T, quat_to_rotvec, mat_to_quat, random_quat
+from karl.geometry import invert, make_T, mat_to_quat, quat_to_rotvec, random_quat
 from karl.objects import primitive_object
 from karl.perception.calibration import error_statistics, write_oracle
 from karl.perception.config import load_perception_config
@@ -31,8 +31,10 @@ def _cams(n, z=0.5):
 def test_frustum_visibility_and_batched_shapes():
     rng = np.random.default_rng(0)
     n = 5
-    T_obj = make_T(np.array([[0.5, 0, 0], [0.5, 0.2, 0], [0.5, 2.0, 0], [0.5, 0, 0.47], [0.5, 0, 0.6]]),
-                   random_quat(rng, n))
+    T_obj = make_T(
+        np.array([[0.5, 0, 0], [0.5, 0.2, 0], [0.5, 2.0, 0], [0.5, 0, 0.47], [0.5, 0, 0.6]]),
+        random_quat(rng, n),
+    )
     T_meas, vis = oracle_observe(T_obj, _cams(n), rng)
     assert T_meas.shape == (n, 4, 4) and vis.dtype == bool
     # in view; in view; far off to the side; closer than the near limit; behind the camera
@@ -44,8 +46,12 @@ def test_frustum_visibility_and_batched_shapes():
 
 
 def test_noise_matches_the_calibration_and_is_applied_in_the_camera_frame():
-    cfg = dataclasses.replace(load_perception_config().oracle, pos_bias_cam=(0.0, 0.0, 0.002),
-                              pos_sigma_cam=(0.001, 0.002, 0.004), rot_sigma_deg=(1.0, 2.0, 3.0))
+    cfg = dataclasses.replace(
+        load_perception_config().oracle,
+        pos_bias_cam=(0.0, 0.0, 0.002),
+        pos_sigma_cam=(0.001, 0.002, 0.004),
+        rot_sigma_deg=(1.0, 2.0, 3.0),
+    )
     rng = np.random.default_rng(1)
     n = 20000
     T_obj = make_T(np.tile([0.5, 0.0, 0.0], (n, 1)), np.tile([1.0, 0, 0, 0], (n, 1)))
@@ -80,8 +86,13 @@ def test_occlusion_rays_see_the_wall():
             s.set_state(T_w, q)
             kp = box.keypoints_obj @ T_w[:3, :3].T + T_w[:3, 3]
             occ = occluded_keypoints(s.model, [s.data], s.info.camera, kp[None], s.info.object_body)
-            T_meas, vis = oracle_observe(T_w[None], s.T_world_cam()[None], np.random.default_rng(0),
-                                         keypoints_obj=box.keypoints_obj, occluded=occ)
+            T_meas, vis = oracle_observe(
+                T_w[None],
+                s.T_world_cam()[None],
+                np.random.default_rng(0),
+                keypoints_obj=box.keypoints_obj,
+                occluded=occ,
+            )
             single = OraclePerception(s.model, s.info, np.random.default_rng(0))
             T1, v1 = single.observe(s.data)
             res.append((occ.mean(), bool(vis[0]), v1))
@@ -96,8 +107,22 @@ def test_occlusion_rays_see_the_wall():
 
 
 def _log(k, err, add_s=0.001, in_view=True):
-    return FrameLog(k, in_view, "tracked", None, False, 5.0, 1.0, 0.2, 4.0, float(np.linalg.norm(err[:3])), 0.5,
-                    add_s, list(err), 0.9)
+    return FrameLog(
+        k,
+        in_view,
+        "tracked",
+        None,
+        False,
+        5.0,
+        1.0,
+        0.2,
+        4.0,
+        float(np.linalg.norm(err[:3])),
+        0.5,
+        add_s,
+        list(err),
+        0.9,
+    )
 
 
 def test_calibration_statistics_and_writer(tmp_path):
@@ -136,10 +161,23 @@ def test_builtin_oracle_calibration_is_measured():
 def test_bench_smoke():
     from karl.bench.perception import bench_perception
 
-    r = bench_perception(seed=0, frames=8, objects=("box",), patterns=("linear_3",), cold_trials=1, seeded_trials=1)
+    r = bench_perception(
+        seed=0, frames=8, objects=("box",), patterns=("linear_3",), cold_trials=1, seeded_trials=1
+    )
     json.dumps(r)
-    for k in ("render_depth_seg_median", "mask_median", "track_median", "frame_median",
-              "seeded_registration_median", "cold_registration_median"):
+    for k in (
+        "render_depth_seg_median",
+        "mask_median",
+        "track_median",
+        "frame_median",
+        "seeded_registration_median",
+        "cold_registration_median",
+    ):
         assert r["latency_ms"][k] > 0
-    assert set(r["targets"]) >= {"slow_t_err_median_mm", "slow_kept_fraction", "cold_success_rate", "frame_ms_median"}
+    assert set(r["targets"]) >= {
+        "slow_t_err_median_mm",
+        "slow_kept_fraction",
+        "cold_success_rate",
+        "frame_ms_median",
+    }
     assert r["accuracy"]["linear_3"]["box"]["frames"] == 8

@@ -12,11 +12,16 @@ from karl.objects.spec import GeomPart
 from karl.perception.camera import RgbdFrame
 from karl.perception.config import MAX_SEEDED_HYPOTHESES, load_perception_config
 from karl.perception.evaluate import PerceptionSim, registration_trials, summarise_trials
-from karl.perception.metrics import add_s, object_symmetry, rotation_error, rotation_error_vector, translation_error
+from karl.perception.metrics import (
+    add_s,
+    object_symmetry,
+    rotation_error,
+    rotation_error_vector,
+    translation_error,
+)
 from karl.perception.model_points import model_cloud, sample_surface
 from karl.perception.protocols import PoseRegistrar, Reason
 from karl.perception.registration import IcpRegistrar
-
 
 # ------------------------------------------------------------------ model points
 
@@ -44,15 +49,19 @@ def test_primitive_surface_samples_lie_on_the_surface(name):
 
 def test_mesh_parts_and_interior_points_removed(tmp_path):
     trimesh.creation.box((0.06, 0.06, 0.1)).export(tmp_path / "b.obj")
-    spec = dataclasses.replace(primitive_object("box"), name="mesh-and-rod",
-                               parts=(GeomPart("mesh", mesh_file=tmp_path / "b.obj"),
-                                      GeomPart("box", (0.01, 0.01, 0.08))))
+    spec = dataclasses.replace(
+        primitive_object("box"),
+        name="mesh-and-rod",
+        parts=(GeomPart("mesh", mesh_file=tmp_path / "b.obj"), GeomPart("box", (0.01, 0.01, 0.08))),
+    )
     P, _ = sample_surface(spec, 2000, np.random.default_rng(0))
     inside_box = np.all(np.abs(P) < np.array([0.03, 0.03, 0.05]) - 2e-4, axis=1)
     assert not inside_box.any()  # the rod's surface inside the box is not visible
     assert (np.abs(P[:, 2]) > 0.05 + 1e-6).sum() > 20  # its protruding ends are
     c = model_cloud(spec, 500)
-    assert c.points.shape == (500, 3) and c.diameter == pytest.approx(np.linalg.norm([0.06, 0.06, 0.16]), rel=0.05)
+    assert c.points.shape == (500, 3) and c.diameter == pytest.approx(
+        np.linalg.norm([0.06, 0.06, 0.16]), rel=0.05
+    )
 
 
 # ------------------------------------------------------------------ metrics
@@ -65,10 +74,12 @@ def test_symmetry_aware_errors_and_add_s():
     assert len(sb.discrete) == 8  # square cross-section box: D4
     assert sc.kind == "z" and ss.kind == "full"
     T = make_T(rng.normal(size=3), random_quat(rng))
-    for R_sym, sym in [(quat_to_mat(rotvec_to_quat([0, 0, np.pi / 2])), sb),
-                       (quat_to_mat(rotvec_to_quat([0, 0, 1.234])), sc),
-                       (quat_to_mat(rotvec_to_quat([np.pi, 0, 0])), sc),
-                       (quat_to_mat(random_quat(rng)), ss)]:
+    for R_sym, sym in [
+        (quat_to_mat(rotvec_to_quat([0, 0, np.pi / 2])), sb),
+        (quat_to_mat(rotvec_to_quat([0, 0, 1.234])), sc),
+        (quat_to_mat(rotvec_to_quat([np.pi, 0, 0])), sc),
+        (quat_to_mat(random_quat(rng)), ss),
+    ]:
         T2 = T.copy()
         T2[:3, :3] = T[:3, :3] @ R_sym
         assert rotation_error(T2, T, sym) == pytest.approx(0.0, abs=1e-6)

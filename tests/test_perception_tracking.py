@@ -1,4 +1,4 @@
-"""Frame-to-frame ICP tracking, fitness collapse, and the rendered perception loop with loss and reacquisition."""
+"""Frame-to-frame ICP tracking, fitness collapse, and the rendered loop with loss and reacquisition."""
 
 import numpy as np
 import pytest
@@ -8,7 +8,13 @@ from karl.objects import primitive_object
 from karl.perception.evaluate import PATTERNS, PerceptionSim, run_trajectory, summarise
 from karl.perception.metrics import object_symmetry, rotation_error, translation_error
 from karl.perception.protocols import PoseTracker, Reason
-from karl.perception.rendered import MASK_LOST, REGISTERED_COLD, REGISTERED_SEEDED, TRACKED, RenderedPerception
+from karl.perception.rendered import (
+    MASK_LOST,
+    REGISTERED_COLD,
+    REGISTERED_SEEDED,
+    TRACKED,
+    RenderedPerception,
+)
 from karl.perception.tracking import IcpPoseTracker
 
 
@@ -20,7 +26,9 @@ def sims():
         s.close()
 
 
-@pytest.mark.parametrize("name, pattern", [("box", "linear_3"), ("cylinder", "random_5_cam"), ("box", "fast_15")])
+@pytest.mark.parametrize(
+    "name, pattern", [("box", "linear_3"), ("cylinder", "random_5_cam"), ("box", "fast_15")]
+)
 def test_tracking_along_scripted_trajectories(sims, name, pattern):
     sim = sims[name]
     logs = run_trajectory(sim, PATTERNS[pattern], n_frames=30, seed=5)
@@ -78,7 +86,9 @@ def test_loop_loses_the_object_out_of_view_and_reacquires_seeded(sims):
             q[0] += 1.2
         else:
             q = None
-        T_w = make_T(np.array([c[0] + 0.002 * k, c[1], 0.05]), quat_to_mat(rotvec_to_quat([0, 0, 0.3 + 0.01 * k])))
+        T_w = make_T(
+            np.array([c[0] + 0.002 * k, c[1], 0.05]), quat_to_mat(rotvec_to_quat([0, 0, 0.3 + 0.01 * k]))
+        )
         f, _ = _frame_at(sim, T_w, rng, q)
         if k == 0:
             assert per.start(f, "robot, grab that box").ok

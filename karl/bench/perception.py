@@ -113,8 +113,12 @@ def bench_perception(
                     slow_logs.setdefault(name, []).extend(logs)
             cold = registration_trials(sim, cold_trials, seed + 7 + i, seeded=False, cfg=cfg)
             seeded = registration_trials(sim, seeded_trials, seed + 11 + i, seeded=True, cfg=cfg)
-            registration[name] = {"cold": summarise_trials(cold), "seeded": summarise_trials(seeded),
-                                  "_cold_ms": [t["ms"] for t in cold], "_seeded_ms": [t["ms"] for t in seeded]}
+            registration[name] = {
+                "cold": summarise_trials(cold),
+                "seeded": summarise_trials(seeded),
+                "_cold_ms": [t["ms"] for t in cold],
+                "_seeded_ms": [t["ms"] for t in seeded],
+            }
         finally:
             sim.close()
     diam = {n: load_object(n).diameter for n in objects}
@@ -148,7 +152,11 @@ def bench_perception(
     seeded_h = max(r["seeded"]["n_hypotheses"] for r in registration.values())
 
     def target(value, limit, op):
-        return {"measured": value, "target": f"{op} {limit}", "ok": bool(value <= limit if op == "<=" else value >= limit)}
+        return {
+            "measured": value,
+            "target": f"{op} {limit}",
+            "ok": bool(value <= limit if op == "<=" else value >= limit),
+        }
 
     targets = {
         "slow_t_err_median_mm": target(slow_t, 10.0, "<="),
@@ -162,20 +170,33 @@ def bench_perception(
     }
     return {
         "config": {
-            "seed": seed, "frames": frames, "objects": list(objects), "patterns": list(patterns),
-            "width": cam.width, "height": cam.height, "rate_hz": cam.rate_hz,
-            "depth_noise": cam.depth_noise.enabled, "mujoco_gl": os.environ.get("MUJOCO_GL", ""),
+            "seed": seed,
+            "frames": frames,
+            "objects": list(objects),
+            "patterns": list(patterns),
+            "width": cam.width,
+            "height": cam.height,
+            "rate_hz": cam.rate_hz,
+            "depth_noise": cam.depth_noise.enabled,
+            "mujoco_gl": os.environ.get("MUJOCO_GL", ""),
             "cold_hypotheses": cfg.registration.cold_hypotheses + cfg.registration.cold_upright_yaws,
             "seeded_hypotheses": cfg.registration.seeded_hypotheses,
-            "cpu": platform.processor() or platform.machine(), "cpu_count": os.cpu_count(),
+            "cpu": platform.processor() or platform.machine(),
+            "cpu_count": os.cpu_count(),
             "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
         },
         "latency_ms": latency,
         "accuracy": accuracy,
-        "slow_motion": {"all": {"t_err_median_mm": slow_t, "r_err_median_deg": slow_r,
-                                "add_s_median_mm": _median([g.add_s for g in slow_posed]) * 1e3,
-                                "kept_fraction": kept, "in_view_frames": len(slow_in_view)},
-                        **slow},
+        "slow_motion": {
+            "all": {
+                "t_err_median_mm": slow_t,
+                "r_err_median_deg": slow_r,
+                "add_s_median_mm": _median([g.add_s for g in slow_posed]) * 1e3,
+                "kept_fraction": kept,
+                "in_view_frames": len(slow_in_view),
+            },
+            **slow,
+        },
         "registration": registration,
         "seeded_success_rate": seeded_success,
         "oracle": {"us_per_env_1024": _oracle_cost(1024, seed)},

@@ -17,7 +17,7 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from karl.perception.camera import (  # noqa: E402
+from karl.perception.camera import (
     RenderError,
     RgbdFrame,
     WristCamera,
@@ -27,15 +27,15 @@ from karl.perception.camera import (  # noqa: E402
     camera_pose_cv,
     object_geom_ids,
 )
-from karl.perception.config import PerceptionConfig, load_perception_config  # noqa: E402
-from karl.perception.language import (  # noqa: E402
+from karl.perception.config import PerceptionConfig, load_perception_config
+from karl.perception.language import (
     AmbiguousTargetError,
     UnknownTargetError,
     known_objects,
     resolve_target,
 )
-from karl.perception.mask import SegmentationDetector, SegmentationMaskTracker  # noqa: E402
-from karl.perception.metrics import (  # noqa: E402
+from karl.perception.mask import SegmentationDetector, SegmentationMaskTracker
+from karl.perception.metrics import (
     add,
     add_s,
     object_symmetry,
@@ -43,15 +43,15 @@ from karl.perception.metrics import (  # noqa: E402
     rotation_error_vector,
     translation_error,
 )
-from karl.perception.model_points import ModelCloud, model_cloud, sample_surface  # noqa: E402
-from karl.perception.oracle import (  # noqa: E402
+from karl.perception.model_points import ModelCloud, model_cloud, sample_surface
+from karl.perception.oracle import (
     OracleNoise,
     OraclePerception,
     frustum_visibility,
     occluded_keypoints,
     oracle_observe,
 )
-from karl.perception.protocols import (  # noqa: E402
+from karl.perception.protocols import (
     Detection,
     Detector,
     MaskResult,
@@ -61,9 +61,9 @@ from karl.perception.protocols import (  # noqa: E402
     PoseTracker,
     Reason,
 )
-from karl.perception.registration import IcpRegistrar  # noqa: E402
-from karl.perception.rendered import PerceptionStep, RenderedPerception  # noqa: E402
-from karl.perception.tracking import IcpPoseTracker  # noqa: E402
+from karl.perception.registration import IcpRegistrar
+from karl.perception.rendered import PerceptionStep, RenderedPerception
+from karl.perception.tracking import IcpPoseTracker
 
 __all__ = [
     "AmbiguousTargetError",
@@ -99,6 +99,7 @@ __all__ = [
     "known_objects",
     "load_perception_config",
     "model_cloud",
+    "object_geom_ids",
     "object_symmetry",
     "occluded_keypoints",
     "oracle_observe",

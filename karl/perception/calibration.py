@@ -4,8 +4,9 @@ Runs :class:`~karl.perception.rendered.RenderedPerception` (cold registration, t
 re-registration after losses) on every scripted pattern of :mod:`karl.perception.evaluate` for a
 few objects, collects the camera-frame errors ``δp = t_est − t_gt`` and ``δθ = log(R_est (R_gt S)ᵀ)``
 (closest symmetric equivalent) of every frame with a pose, drops gross failures
-(ADD-S ≥ 10% of the diameter, counted separately) and writes the ``[oracle]`` table of
-``karl/config/perception.toml``:
+(ADD-S ≥ 10% of the diameter, counted separately) and turned poses (rotation error > 15°: a
+near-symmetric object settled on another angle, counted as outliers), fits a Gaussian core with an
+AR(1) coefficient to the rest, and writes the ``[oracle]`` table of ``karl/config/perception.toml``:
 
     python -m karl.perception.calibration            # measure and rewrite [oracle]
     python -m karl.perception.calibration --dry-run  # measure and print only
@@ -27,6 +28,9 @@ from karl.perception.config import load_perception_config
 from karl.perception.evaluate import PATTERNS, FrameLog, PerceptionSim, load_object, run_trajectory
 
 log = logging.getLogger(__name__)
+
+#: A frame whose rotation error exceeds this (deg) is an outlier (a turned, still well-fitting pose).
+TURNED_DEG = 15.0
 
 #: Objects measured by default: registry objects when they are installed, else primitives.
 DEFAULT_OBJECTS = ("coffee cup", "milk carton", "cylinder")
@@ -84,24 +88,42 @@ def error_statistics(runs: list[tuple[list[FrameLog], float]]) -> dict:
     if not errs:
         raise RuntimeError("calibration produced no pose estimate")
     E = np.asarray(errs)
-    bias = E[:, :3].mean(0)
-    sig_p = E[:, :3].std(0)
-    sig_r = E[:, 3:].std(0)
+    # A near-symmetric object (a cup whose handle is hidden) now and then settles on a turned pose
+    # that still fits the depth: such frames (rotation error > TURNED_DEG) are counted as outliers
+    # rather than inflating the Gaussian core
+    outlier = np.linalg.norm(E[:, 3:], axis=1) > np.deg2rad(TURNED_DEG)
+    core = E[~outlier] if (~outlier).sum() >= 2 else E
+    bias = core[:, :3].mean(0)
+    sig_p = core[:, :3].std(0)
+    sig_r = core[:, 3:].std(0)
+    core_seq = []
+    k = 0
+    for run in seq:
+        o = outlier[k : k + len(run)]
+        k += len(run)
+        core_seq.append(run[~o])
     return {
-        "n_frames": int(len(E)),
+        "n_frames": len(E),
         "pos_bias_cam": bias.tolist(),
         "pos_sigma_cam": sig_p.tolist(),
         "rot_sigma_deg": np.rad2deg(sig_r).tolist(),
-        "rho": float(np.clip(_lag1(seq), 0.0, 0.99)),
-        "pos_sigma_world": float(np.sqrt(np.mean(sig_p**2 + bias**2))),
+        "rho": float(np.clip(_lag1(core_seq), 0.0, 0.99)),
+        "outlier_fraction": float(outlier.mean()),
+        # isotropic RMS of all (non-gross) frames, outliers included: what an EKF should assume
+        "pos_sigma_world": float(np.sqrt(np.mean(E[:, :3] ** 2))),
         "rot_sigma_world_deg": float(np.rad2deg(np.sqrt(np.mean(E[:, 3:] ** 2)))),
         "kept_fraction": float(n_posed / max(n_in_view, 1)),
         "gross_failure_fraction": float(n_gross / max(n_posed, 1)),
     }
 
 
-def measure(*, seed: int = 0, frames: int = 120, objects: tuple[str, ...] | None = None,
-            patterns: tuple[str, ...] | None = None) -> dict:
+def measure(
+    *,
+    seed: int = 0,
+    frames: int = 120,
+    objects: tuple[str, ...] | None = None,
+    patterns: tuple[str, ...] | None = None,
+) -> dict:
     """Run the scripted patterns and return :func:`error_statistics` plus what was run."""
     cfg = load_perception_config()
     objects = objects or available_objects()
@@ -131,15 +153,28 @@ def _fmt(v) -> str:
     return str(v)
 
 
-ORACLE_KEYS = ("source", "n_frames", "pos_bias_cam", "pos_sigma_cam", "rot_sigma_deg", "rho", "pos_sigma_world",
-               "rot_sigma_world_deg", "kept_fraction")
+ORACLE_KEYS = (
+    "source",
+    "n_frames",
+    "pos_bias_cam",
+    "pos_sigma_cam",
+    "rot_sigma_deg",
+    "rho",
+    "outlier_fraction",
+    "pos_sigma_world",
+    "rot_sigma_world_deg",
+    "kept_fraction",
+)
 
 
 def oracle_table(stats: dict, command: str) -> str:
     """The ``[oracle]`` TOML table for ``stats``."""
     today = datetime.date.today().isoformat()
-    src = (f"{command} ({today}; objects {', '.join(stats['objects'])}; {len(stats['patterns'])} patterns x "
-           f"{stats['frames']} frames; gross failures {stats['gross_failure_fraction']:.3f} excluded)")
+    src = (
+        f"{command} ({today}; objects {', '.join(stats['objects'])}; {len(stats['patterns'])} patterns x "
+        f"{stats['frames']} frames; excluded: gross failures {stats['gross_failure_fraction']:.3f}, "
+        f"turned poses {stats['outlier_fraction']:.3f})"
+    )
     vals = dict(stats, source=src)
     return "[oracle]\n" + "".join(f"{k} = {_fmt(vals[k])}\n" for k in ORACLE_KEYS)
 
@@ -148,10 +183,10 @@ def write_oracle(stats: dict, command: str, path: Path | None = None) -> Path:
     """Replace the ``[oracle]`` table of ``perception.toml`` (the rest of the file is kept)."""
     path = Path(path or builtin_path("perception"))
     text = path.read_text()
-    m = re.search(r"^\[oracle\]\s*$", text, flags=re.M)
+    m = re.search(r"^\[oracle\]\s*$", text, flags=re.MULTILINE)
     if m is None:
         raise RuntimeError(f"{path}: no [oracle] table")
-    nxt = re.search(r"^\[", text[m.end():], flags=re.M)
+    nxt = re.search(r"^\[", text[m.end() :], flags=re.MULTILINE)
     end = m.end() + nxt.start() if nxt else len(text)
     path.write_text(text[: m.start()] + oracle_table(stats, command) + text[end:])
     load_perception_config.cache_clear()
@@ -160,19 +195,23 @@ def write_oracle(stats: dict, command: str, path: Path | None = None) -> Path:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m karl.perception.calibration", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(
+        prog="python -m karl.perception.calibration", description=__doc__.split("\n")[0]
+    )
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--frames", type=int, default=120, help="frames per scripted trajectory")
-    ap.add_argument("--objects", nargs="*", default=None, help="object names (default: %s)" % ", ".join(DEFAULT_OBJECTS))
+    ap.add_argument(
+        "--objects", nargs="*", default=None, help="object names (default: %s)" % ", ".join(DEFAULT_OBJECTS)
+    )
     ap.add_argument("--dry-run", action="store_true", help="print the statistics, do not write the config")
     a = ap.parse_args(argv)
     stats = measure(seed=a.seed, frames=a.frames, objects=tuple(a.objects) if a.objects else None)
     cmd = f"python -m karl.perception.calibration --seed {a.seed} --frames {a.frames}"
     if a.objects:
         cmd += " --objects " + " ".join(repr(o) for o in a.objects)
-    print(json.dumps(stats, indent=2))  # noqa: T201 - command-line entry point
+    print(json.dumps(stats, indent=2))
     if not a.dry_run:
-        print(f"wrote {write_oracle(stats, cmd)}")  # noqa: T201
+        print(f"wrote {write_oracle(stats, cmd)}")
     return 0
 
 

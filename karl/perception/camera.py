@@ -27,15 +27,15 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import time  # noqa: E402
-from dataclasses import dataclass  # noqa: E402
+import time
+from dataclasses import dataclass
 
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
+import mujoco
+import numpy as np
 
-from karl.errors import KarlError  # noqa: E402
-from karl.geometry import transform_points  # noqa: E402
-from karl.sim.config import CameraConfig, DepthNoiseConfig, load_camera_config  # noqa: E402
+from karl.errors import KarlError
+from karl.geometry import transform_points
+from karl.sim.config import CameraConfig, DepthNoiseConfig, load_camera_config
 
 #: OpenGL camera frame (−z forward, +y up) → OpenCV camera frame (z forward, y down).
 T_CAMGL_CAMCV = np.diag([1.0, -1.0, -1.0, 1.0])
@@ -59,8 +59,10 @@ def _gl_help(err: Exception) -> RenderError:
     backend = _mujoco_gl_backend()
     late = ""
     if backend != os.environ.get("MUJOCO_GL", ""):
-        late = (f" MuJoCo was imported with MUJOCO_GL={backend!r} before karl.perception set "
-                f"{os.environ.get('MUJOCO_GL')!r}: export MUJOCO_GL before starting Python.")
+        late = (
+            f" MuJoCo was imported with MUJOCO_GL={backend!r} before karl.perception set "
+            f"{os.environ.get('MUJOCO_GL')!r}: export MUJOCO_GL before starting Python."
+        )
     return RenderError(
         f"cannot create an OpenGL context for MuJoCo rendering (MUJOCO_GL={backend!r}): {err}.{late} "
         "Headless rendering needs MUJOCO_GL=egl (GPU or Mesa's software EGL: apt install libegl1 "
@@ -177,8 +179,9 @@ def backproject(
     return P
 
 
-def backproject_world(depth: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray,
-                      mask: np.ndarray | None = None) -> np.ndarray:
+def backproject_world(
+    depth: np.ndarray, K: np.ndarray, T_world_cam: np.ndarray, mask: np.ndarray | None = None
+) -> np.ndarray:
     """World-frame points (P, 3) of the masked valid depth (see :func:`backproject`)."""
     return transform_points(T_world_cam, backproject(depth, K, mask))
 
@@ -210,17 +213,25 @@ class WristCamera:
     ) -> None:
         self.cfg = cfg or load_camera_config()
         self.model = model
-        cam = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera) if isinstance(camera, str) else camera
+        cam = (
+            mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+            if isinstance(camera, str)
+            else camera
+        )
         if not 0 <= cam < model.ncam:
             raise KarlError(f"camera {camera!r} not found in the model")
         self.camera = int(cam)
         self.noise = self.cfg.depth_noise.enabled if noise is None else noise
         fovy = float(model.cam_fovy[self.camera])
         if abs(fovy - self.cfg.fovy_deg) > 1e-6:
-            raise KarlError(f"camera fovy {fovy}° in the model differs from camera.toml ({self.cfg.fovy_deg}°)")
+            raise KarlError(
+                f"camera fovy {fovy}° in the model differs from camera.toml ({self.cfg.fovy_deg}°)"
+            )
         self.width, self.height = self.cfg.width, self.cfg.height
         if self.width > model.vis.global_.offwidth or self.height > model.vis.global_.offheight:
-            raise KarlError("camera image larger than the model's offscreen buffer (visual.global offwidth/offheight)")
+            raise KarlError(
+                "camera image larger than the model's offscreen buffer (visual.global offwidth/offheight)"
+            )
         self.K = self.cfg.K
         self._gl = None
         self._con = None
@@ -264,7 +275,11 @@ class WristCamera:
         return (dd / (raw.astype(np.float64) + c)).astype(np.float32)
 
     def _segids_to_geoms(self, rgb: np.ndarray) -> np.ndarray:
-        seg = rgb[..., 0].astype(np.int32) | (rgb[..., 1].astype(np.int32) << 8) | (rgb[..., 2].astype(np.int32) << 16)
+        seg = (
+            rgb[..., 0].astype(np.int32)
+            | (rgb[..., 1].astype(np.int32) << 8)
+            | (rgb[..., 2].astype(np.int32) << 16)
+        )
         n = self._scene.ngeom
         lut = np.full(n + 2, -1, np.int32)
         for g in self._scene.geoms[:n]:
@@ -288,8 +303,9 @@ class WristCamera:
             raise RenderError("render called after close()")
         t0 = time.perf_counter()
         self._gl.make_current()
-        mujoco.mjv_updateScene(self.model, data, self._opt, None, self._cam, mujoco.mjtCatBit.mjCAT_ALL.value,
-                               self._scene)
+        mujoco.mjv_updateScene(
+            self.model, data, self._opt, None, self._cam, mujoco.mjtCatBit.mjCAT_ALL.value, self._scene
+        )
         flags = self._scene.flags
         flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = True
         flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = True
@@ -306,22 +322,34 @@ class WristCamera:
                 raise KarlError("WristCamera.render: depth noise is on, pass rng=np.random.default_rng(seed)")
             depth = apply_depth_noise(depth, self.cfg.depth_noise, rng, near=self.cfg.near, far=self.cfg.far)
         else:
-            depth = apply_depth_noise(depth, _NO_NOISE, np.random.default_rng(0), near=self.cfg.near, far=self.cfg.far)
+            depth = apply_depth_noise(
+                depth, _NO_NOISE, np.random.default_rng(0), near=self.cfg.near, far=self.cfg.far
+            )
         noise_ms = (time.perf_counter() - t1) * 1e3
         colour = self.render_rgb() if rgb else None
-        return RgbdFrame(depth=depth, K=self.K, geom_ids=geom_ids, rgb=colour, T_world_cam=self.T_world_cam(data),
-                         t=float(data.time), render_ms=render_ms, noise_ms=noise_ms)
+        return RgbdFrame(
+            depth=depth,
+            K=self.K,
+            geom_ids=geom_ids,
+            rgb=colour,
+            T_world_cam=self.T_world_cam(data),
+            t=float(data.time),
+            render_ms=render_ms,
+            noise_ms=noise_ms,
+        )
 
-    def render_rgb(self, data: mujoco.MjData | None = None) -> np.ndarray:
-        """Colour image (H, W, 3) uint8, shadows and reflections off.  Without ``data`` it reuses
-        the scene of the last :meth:`render` call."""
+    def render_rgb(self, data: mujoco.MjData | None = None, *, shadows: bool = False) -> np.ndarray:
+        """Colour image (H, W, 3) uint8; shadows and reflections only with ``shadows=True`` (videos;
+        the scene's lights must cast shadows for them to show).  Without ``data`` it reuses the
+        scene of the last :meth:`render` call."""
         self._gl.make_current()
         if data is not None:
-            mujoco.mjv_updateScene(self.model, data, self._opt, None, self._cam, mujoco.mjtCatBit.mjCAT_ALL.value,
-                                   self._scene)
+            mujoco.mjv_updateScene(
+                self.model, data, self._opt, None, self._cam, mujoco.mjtCatBit.mjCAT_ALL.value, self._scene
+            )
         flags = self._scene.flags
-        flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
-        flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
+        flags[mujoco.mjtRndFlag.mjRND_SHADOW] = shadows
+        flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = shadows
         out = np.empty((self.height, self.width, 3), np.uint8)
         mujoco.mjr_render(self._rect, self._scene, self._con)
         mujoco.mjr_readPixels(out, None, self._rect, self._con)

@@ -124,7 +124,7 @@ class RegistrationConfig:
         if not 1 <= self.seeded_hypotheses <= MAX_SEEDED_HYPOTHESES:
             raise ConfigError(f"registration.seeded_hypotheses must be in [1, {MAX_SEEDED_HYPOTHESES}]")
         if self.cold_hypotheses < 1 or self.refine_top_k < 1 or self.min_points < 6:
-            raise ConfigError("registration: cold_hypotheses ≥ 1, refine_top_k ≥ 1, min_points ≥ 6 required")
+            raise ConfigError("registration: need cold_hypotheses ≥ 1, refine_top_k ≥ 1, min_points ≥ 6")
 
 
 @dataclass(frozen=True)
@@ -166,10 +166,12 @@ class OracleConfig:
     """Standard deviation of the rotation-vector error per camera axis, deg."""
     rho: float
     """Lag-1 autocorrelation of the error along one track (at the camera rate)."""
+    outlier_fraction: float
+    """Frames outside the Gaussian core: rotation error > 15° (not sampled by the oracle)."""
     pos_sigma_world: float
-    """Isotropic equivalent of the translation error (RMS over axes), m (for the EKF's R)."""
+    """RMS translation error per axis over all frames, outliers included, m (for the EKF's R)."""
     rot_sigma_world_deg: float
-    """Isotropic equivalent of the rotation error per axis, deg (for the EKF's R)."""
+    """RMS rotation-vector error per axis over all frames, outliers included, deg (for the EKF's R)."""
     kept_fraction: float
     """Fraction of in-view frames the rendered tracker kept (informative)."""
 

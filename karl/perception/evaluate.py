@@ -54,18 +54,41 @@ class ScriptedMotion:
     """Seconds after the spike's start when an opposite spike brings the object back (0: none)."""
 
 
-PATTERNS: dict[str, ScriptedMotion] = {m.name: m for m in (
-    ScriptedMotion("linear_3", "straight line 3 cm/s, camera static at home", 0.03),
-    ScriptedMotion("linear_5_cam", "straight line 5 cm/s, camera slowly moving", 0.05, camera_moving=True),
-    ScriptedMotion("random_5", "5 cm/s with random rotations (14.5 deg per 2 s), camera static", 0.05,
-                   rot_speed_deg=7.25),
-    ScriptedMotion("random_5_cam", "5 cm/s with random rotations, camera slowly moving", 0.05, rot_speed_deg=7.25,
-                   camera_moving=True),
-    ScriptedMotion("fast_15", "straight line 15 cm/s, camera static", 0.15),
-    ScriptedMotion("fast_15_cam", "straight line 15 cm/s, camera slowly moving", 0.15, camera_moving=True),
-    ScriptedMotion("disruptive", "3 cm/s; a 1 s spike at 50 cm/s out of the view, 0.6 s later one back; camera static",
-                   0.03, spike_speed=0.50, spike_start=0.8, spike_duration=1.0, spike_return=1.6),
-)}
+PATTERNS: dict[str, ScriptedMotion] = {
+    m.name: m
+    for m in (
+        ScriptedMotion("linear_3", "straight line 3 cm/s, camera static at home", 0.03),
+        ScriptedMotion(
+            "linear_5_cam", "straight line 5 cm/s, camera slowly moving", 0.05, camera_moving=True
+        ),
+        ScriptedMotion(
+            "random_5",
+            "5 cm/s with random rotations (14.5 deg per 2 s), camera static",
+            0.05,
+            rot_speed_deg=7.25,
+        ),
+        ScriptedMotion(
+            "random_5_cam",
+            "5 cm/s with random rotations, camera slowly moving",
+            0.05,
+            rot_speed_deg=7.25,
+            camera_moving=True,
+        ),
+        ScriptedMotion("fast_15", "straight line 15 cm/s, camera static", 0.15),
+        ScriptedMotion(
+            "fast_15_cam", "straight line 15 cm/s, camera slowly moving", 0.15, camera_moving=True
+        ),
+        ScriptedMotion(
+            "disruptive",
+            "3 cm/s; a 1.2 s spike at 60 cm/s out of the view, then one back; camera static",
+            0.03,
+            spike_speed=0.60,
+            spike_start=0.6,
+            spike_duration=1.2,
+            spike_return=1.6,
+        ),
+    )
+}
 
 #: Patterns whose object speed is ≤ 5 cm/s (the accuracy targets apply to these).
 SLOW_PATTERNS = tuple(n for n, m in PATTERNS.items() if m.speed <= 0.05 and m.spike_speed == 0)
@@ -89,8 +112,9 @@ class PerceptionSim:
 
     def __init__(self, obj: ObjectSpec, scene: str = "simple", *, noise: bool | None = None) -> None:
         self.obj = obj
-        self.model, self.info = build_scene(obj, SceneConfig(object=obj.name, visual=True, scene=scene),
-                                            mode="kinematic")
+        self.model, self.info = build_scene(
+            obj, SceneConfig(object=obj.name, visual=True, scene=scene), mode="kinematic"
+        )
         self.data = mujoco.MjData(self.model)
         self.data.qpos[:] = self.info.home_qpos
         self.camera = WristCamera(self.model, self.info.camera, noise=noise)
@@ -106,8 +130,8 @@ class PerceptionSim:
         from karl.geometry import mat_to_quat
 
         a = self.info.object_qpos_adr
-        self.data.qpos[a:a + 3] = T_world_obj[:3, 3]
-        self.data.qpos[a + 3:a + 7] = mat_to_quat(T_world_obj[:3, :3])
+        self.data.qpos[a : a + 3] = T_world_obj[:3, 3]
+        self.data.qpos[a + 3 : a + 7] = mat_to_quat(T_world_obj[:3, :3])
         self.data.qpos[self.info.arm_qpos_adr] = self.home if q_arm is None else q_arm
         self.data.time = t
         self._fk()
@@ -132,8 +156,9 @@ class PerceptionSim:
         self.camera.close()
 
 
-def scripted_trajectory(sim: PerceptionSim, motion: ScriptedMotion, n_frames: int, dt: float,
-                        rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def scripted_trajectory(
+    sim: PerceptionSim, motion: ScriptedMotion, n_frames: int, dt: float, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
     """Object poses (T, 4, 4) and arm joints (T, 6) for one scripted run.
 
     The object rests upright at a random yaw and moves along a random horizontal direction so
@@ -155,8 +180,11 @@ def scripted_trajectory(sim: PerceptionSim, motion: ScriptedMotion, n_frames: in
             back = (t >= t_back) & (t < t_back + motion.spike_duration)
             v[back] = -d2 * motion.spike_speed
     p = np.cumsum(v * dt, axis=0)
-    p = p - p[0] + centre - direction * motion.speed * (n_frames * dt / 2) if motion.spike_speed > 0 else (
-        p - p[n_frames // 2] + centre)
+    p = (
+        p - p[0] + centre - direction * motion.speed * (n_frames * dt / 2)
+        if motion.spike_speed > 0
+        else (p - p[n_frames // 2] + centre)
+    )
     R = np.empty((n_frames, 3, 3))
     R_cur = quat_to_mat(rotvec_to_quat(np.array([0.0, 0.0, rng.uniform(-np.pi, np.pi)])))
     omega = np.zeros(3)
@@ -195,8 +223,15 @@ class FrameLog:
     fitness: float
 
 
-def run_trajectory(sim: PerceptionSim, motion: ScriptedMotion, *, n_frames: int, seed: int,
-                   cfg: PerceptionConfig | None = None, rate_hz: float | None = None) -> list[FrameLog]:
+def run_trajectory(
+    sim: PerceptionSim,
+    motion: ScriptedMotion,
+    *,
+    n_frames: int,
+    seed: int,
+    cfg: PerceptionConfig | None = None,
+    rate_hz: float | None = None,
+) -> list[FrameLog]:
     """Run the rendered perception along one scripted trajectory (starting with a cold registration)."""
     cfg = cfg or load_perception_config()
     rng = np.random.default_rng(seed)
@@ -219,14 +254,31 @@ def run_trajectory(sim: PerceptionSim, motion: ScriptedMotion, *, n_frames: int,
             te = float(translation_error(step.T_cam_obj, T_gt))
             re = float(np.rad2deg(rotation_error(step.T_cam_obj, T_gt, sym)))
             ad = add_s(step.T_cam_obj, T_gt, cloud)
-            err = np.concatenate([step.T_cam_obj[:3, 3] - T_gt[:3, 3],
-                                  rotation_error_vector(step.T_cam_obj, T_gt, sym)]).tolist()
+            err = np.concatenate(
+                [step.T_cam_obj[:3, 3] - T_gt[:3, 3], rotation_error_vector(step.T_cam_obj, T_gt, sym)]
+            ).tolist()
         else:
             te = re = ad = float("nan")
             err = [float("nan")] * 6
         fit = step.results[-1].fitness if step.results else float("nan")
-        logs.append(FrameLog(k, in_view, step.status, step.reason, step.track_lost, frame.render_ms, frame.noise_ms,
-                             step.mask_ms, step.pose_ms, te, re, ad, err, float(fit)))
+        logs.append(
+            FrameLog(
+                k,
+                in_view,
+                step.status,
+                step.reason,
+                step.track_lost,
+                frame.render_ms,
+                frame.noise_ms,
+                step.mask_ms,
+                step.pose_ms,
+                te,
+                re,
+                ad,
+                err,
+                float(fit),
+            )
+        )
     return logs
 
 
@@ -280,9 +332,16 @@ def _random_view_pose(sim: PerceptionSim, rng: np.random.Generator, upright: boo
     return make_T(p, R)
 
 
-def registration_trials(sim: PerceptionSim, n: int, seed: int, *, seeded: bool,
-                        prior_pos_sigma: float = 0.015, prior_rot_sigma_deg: float = 10.0,
-                        cfg: PerceptionConfig | None = None) -> list[dict]:
+def registration_trials(
+    sim: PerceptionSim,
+    n: int,
+    seed: int,
+    *,
+    seeded: bool,
+    prior_pos_sigma: float = 0.015,
+    prior_rot_sigma_deg: float = 10.0,
+    cfg: PerceptionConfig | None = None,
+) -> list[dict]:
     """Registration alone on ``n`` random views (half upright on the table, half arbitrary; the arm
     at home moved by up to the camera-sway amplitude per joint).
 
@@ -305,15 +364,27 @@ def registration_trials(sim: PerceptionSim, n: int, seed: int, *, seeded: bool,
         if seeded:
             prior = T_gt.copy()
             prior[:3, 3] += rng.normal(0, prior_pos_sigma, 3)
-            prior[:3, :3] = quat_to_mat(rotvec_to_quat(rng.normal(0, np.deg2rad(prior_rot_sigma_deg), 3))) @ prior[:3, :3]
+            prior[:3, :3] = (
+                quat_to_mat(rotvec_to_quat(rng.normal(0, np.deg2rad(prior_rot_sigma_deg), 3))) @ prior[:3, :3]
+            )
         r = reg.register(frame, mask, prior)
-        rec = {"ms": r.ms, "ok": r.ok, "reason": r.reason, "n_hypotheses": r.n_hypotheses, "n_points": r.n_points,
-               "fitness": r.fitness, "upright": i % 2 == 0}
+        rec = {
+            "ms": r.ms,
+            "ok": r.ok,
+            "reason": r.reason,
+            "n_hypotheses": r.n_hypotheses,
+            "n_points": r.n_points,
+            "fitness": r.fitness,
+            "upright": i % 2 == 0,
+        }
         if r.ok:
             ad = add_s(r.T_cam_obj, T_gt, reg.cloud)
-            rec.update(add_s_mm=ad * 1e3, success=bool(ad < 0.1 * sim.obj.diameter),
-                       t_err_mm=float(translation_error(r.T_cam_obj, T_gt)) * 1e3,
-                       r_err_deg=float(np.rad2deg(rotation_error(r.T_cam_obj, T_gt, sym))))
+            rec.update(
+                add_s_mm=ad * 1e3,
+                success=bool(ad < 0.1 * sim.obj.diameter),
+                t_err_mm=float(translation_error(r.T_cam_obj, T_gt)) * 1e3,
+                r_err_deg=float(np.rad2deg(rotation_error(r.T_cam_obj, T_gt, sym))),
+            )
         else:
             rec.update(add_s_mm=float("nan"), success=False, t_err_mm=float("nan"), r_err_deg=float("nan"))
         out.append(rec)

@@ -45,11 +45,14 @@ GRAZING_COS = 0.2
 
 def _skew(v: np.ndarray) -> np.ndarray:
     z = np.zeros(v.shape[:-1])
-    return np.stack([
-        np.stack([z, -v[..., 2], v[..., 1]], -1),
-        np.stack([v[..., 2], z, -v[..., 0]], -1),
-        np.stack([-v[..., 1], v[..., 0], z], -1),
-    ], -2)
+    return np.stack(
+        [
+            np.stack([z, -v[..., 2], v[..., 1]], -1),
+            np.stack([v[..., 2], z, -v[..., 0]], -1),
+            np.stack([-v[..., 1], v[..., 0], z], -1),
+        ],
+        -2,
+    )
 
 
 def se3_exp(xi: np.ndarray) -> np.ndarray:
@@ -124,8 +127,9 @@ def icp(
     H = T.shape[0]
     M = p_cam.shape[0]
     if iterations > 1:
-        sched = cfg.corr_dist_start * (cfg.corr_dist_end / cfg.corr_dist_start) ** (np.arange(iterations) /
-                                                                                     (iterations - 1))
+        sched = cfg.corr_dist_start * (cfg.corr_dist_end / cfg.corr_dist_start) ** (
+            np.arange(iterations) / (iterations - 1)
+        )
     else:
         sched = np.array([cfg.corr_dist_end])
     active = np.ones(H, bool)
@@ -149,7 +153,7 @@ def icp(
         Jw = J * w[..., None]
         A = np.matmul(Jw.transpose(0, 2, 1), J)  # Σ w J Jᵀ  (h, 6, 6)
         b = np.matmul(Jw.transpose(0, 2, 1), r[..., None])[..., 0]  # Σ w J r
-        # point-to-point term, J_pt = [−[x]×, I]:  Σλ[x]×ᵀ[x]× = Σλ(|x|² I − x xᵀ),  Σλ[x]×,  Σλ I
+        # point-to-point term, J_pt = [−[x]×, I]:  Σλ[x]×ᵀ[x]× = Σλ(|x|²I − xxᵀ), Σλ[x]×, ΣλI
         lam = cfg.point_to_point_weight * valid
         xl = x * lam[..., None]
         sl = lam.sum(1)
@@ -182,6 +186,14 @@ def icp(
     return IcpOutput(T_obj_cam=T, fitness=cnt / max(M, 1), rmse=rmse, n_corr=n_corr)
 
 
+def min_filter_depth(depth: np.ndarray) -> np.ndarray:
+    """3×3 minimum of the depth with missing pixels (0, NaN) as 0."""
+    import cv2
+
+    d = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
+    return cv2.erode(d, np.ones((3, 3), np.uint8))
+
+
 def dilate(mask: np.ndarray, px: int) -> np.ndarray:
     """Square dilation of a bool mask by ``px`` pixels."""
     if px <= 0:
@@ -200,6 +212,7 @@ def consistency(
     mask_dilated: np.ndarray,
     K: np.ndarray,
     cfg: ScoreConfig,
+    depth_min: np.ndarray | None = None,
 ) -> np.ndarray:
     """Depth/mask consistency in [0, 1] of H hypotheses ``T_cam_obj`` (H, 4, 4) (see module doc)."""
     Hh, Wimg = depth.shape
@@ -220,7 +233,10 @@ def consistency(
     has = inside & np.isfinite(d_obs) & (d_obs > 0)
     near = np.abs(z - d_obs) < cfg.depth_tolerance
     agree = has & near & m_obs
-    see_through = has & (d_obs > z + cfg.free_space_tolerance)
+    # seeing through the model: judged on the 3×3 minimum of the depth (missing = 0), so silhouette
+    # pixels, thin parts one pixel off and dropped edge pixels do not count as violations
+    d_min = d_obs if depth_min is None else depth_min[vc, uc]
+    see_through = has & (d_min > z + cfg.free_space_tolerance)
     off_mask = has & near & ~m_obs
     bad = see_through | off_mask
     na = (w * agree).sum(1)

@@ -28,9 +28,9 @@ from karl.errors import KarlError
 
 #: Words of a request that never name an object.
 COMMAND_WORDS = frozenset(
-    """robot please grab grasp pick up get take fetch bring hand give me the that this those these a an
-    my your it one object thing item now can could would you will go and to for over there here catch
-    hold lift find track follow let us please""".split()
+    "robot please grab grasp pick up get take fetch bring hand give me the that this those these a an my "
+    "your it one object thing item now can could would you will go and to for over there here catch hold "
+    "lift find track follow let us".split()
 )
 
 #: Similarity (difflib ratio) below which a fuzzy match is rejected.
@@ -55,7 +55,8 @@ class AmbiguousTargetError(KarlError):
         self.text = text
         self.candidates = sorted(candidates)
         super().__init__(
-            f"{text!r} is ambiguous: it could be {', '.join(repr(c) for c in self.candidates)}; name one of them"
+            f"{text!r} is ambiguous: it could be {', '.join(repr(c) for c in self.candidates)}; "
+            "name one of them"
         )
 
 
@@ -75,8 +76,9 @@ def _catalog(known: Mapping[str, Iterable[str]] | Iterable[str]) -> dict[str, se
     return out
 
 
-def resolve_target(text: str, known: Mapping[str, Iterable[str]] | Iterable[str], *,
-                   cutoff: float = FUZZY_CUTOFF) -> str:
+def resolve_target(
+    text: str, known: Mapping[str, Iterable[str]] | Iterable[str], *, cutoff: float = FUZZY_CUTOFF
+) -> str:
     """The object name a request refers to.
 
     Args:
@@ -116,7 +118,11 @@ def resolve_target(text: str, known: Mapping[str, Iterable[str]] | Iterable[str]
     if len(partial) > 1:
         raise AmbiguousTargetError(text, partial)
     # 3. fuzzy: compare the content words and every window of them with every phrase
-    windows = {" ".join(content[i:j]) for i in range(len(content)) for j in range(i + 1, min(len(content), i + 4) + 1)}
+    windows = {
+        " ".join(content[i:j])
+        for i in range(len(content))
+        for j in range(i + 1, min(len(content), i + 4) + 1)
+    }
     scores: dict[str, float] = {}
     for name, phrases in cat.items():
         s = 0.0

@@ -64,9 +64,12 @@ class SegmentationDetector:
         cfg: mask thresholds.
     """
 
-    def __init__(self, targets: Mapping[str, Iterable[int]],
-                 known: Mapping[str, Iterable[str]] | Iterable[str] | None = None,
-                 cfg: MaskConfig | None = None) -> None:
+    def __init__(
+        self,
+        targets: Mapping[str, Iterable[int]],
+        known: Mapping[str, Iterable[str]] | Iterable[str] | None = None,
+        cfg: MaskConfig | None = None,
+    ) -> None:
         self.targets = {k: np.asarray(list(v), np.int32) for k, v in targets.items()}
         if not self.targets:
             raise KarlError("SegmentationDetector needs at least one target")
@@ -84,8 +87,9 @@ class SegmentationDetector:
         n_valid, n_mask, reason = _assess(frame, mask, self.cfg)
         if reason is not None:
             return Detection(name=name, mask=None, n_pixels=n_valid, reason=reason)
-        return Detection(name=name, mask=mask, box=mask_box(mask), n_pixels=n_valid,
-                         score=float(n_valid / max(n_mask, 1)))
+        return Detection(
+            name=name, mask=mask, box=mask_box(mask), n_pixels=n_valid, score=float(n_valid / max(n_mask, 1))
+        )
 
 
 class SegmentationMaskTracker:

@@ -47,8 +47,15 @@ NO_SYMMETRY = Symmetry("none", np.eye(3)[None])
 
 @lru_cache(maxsize=32)
 def _measured_discrete(name: str, parts: tuple, render_mesh, kind: str) -> np.ndarray:
-    spec = ObjectSpec(name=name, parts=parts, mass=1.0, rest_height=0.0, extent=(0.0, 0.0, 0.0),
-                      T_obj_grasp=np.zeros((0, 4, 4)), render_mesh=render_mesh)
+    spec = ObjectSpec(
+        name=name,
+        parts=parts,
+        mass=1.0,
+        rest_height=0.0,
+        extent=(0.0, 0.0, 0.0),
+        T_obj_grasp=np.zeros((0, 4, 4)),
+        render_mesh=render_mesh,
+    )
     cloud = model_cloud(spec)
     Q, _ = sample_surface(spec, 1000, np.random.default_rng(12345))
     base = float(cloud.tree.query(Q)[0].mean())
@@ -66,8 +73,9 @@ def object_symmetry(spec: ObjectSpec) -> Symmetry:
     """Declared continuous plus measured discrete symmetries of ``spec`` (cached)."""
     if spec.symmetric == "full":
         return Symmetry("full", np.eye(3)[None])
-    return Symmetry(spec.symmetric, _measured_discrete(spec.name, tuple(spec.parts), spec.render_mesh,
-                                                       spec.symmetric))
+    return Symmetry(
+        spec.symmetric, _measured_discrete(spec.name, tuple(spec.parts), spec.render_mesh, spec.symmetric)
+    )
 
 
 def translation_error(T_est: np.ndarray, T_gt: np.ndarray) -> np.ndarray:
@@ -129,7 +137,9 @@ def _log_rot(R: np.ndarray) -> np.ndarray:
     return quat_to_rotvec(mat_to_quat(R))
 
 
-def rotation_error_vector(T_est: np.ndarray, T_gt: np.ndarray, symmetry: Symmetry = NO_SYMMETRY) -> np.ndarray:
+def rotation_error_vector(
+    T_est: np.ndarray, T_gt: np.ndarray, symmetry: Symmetry = NO_SYMMETRY
+) -> np.ndarray:
     """Rotation vector (rad, frame of the poses' parent, e.g. camera) of the smallest rotation
     taking the closest equivalent true orientation to the estimate: ``log(R_est · (R_gt S)ᵀ)``.
     Its norm equals :func:`rotation_error`.  ``(..., 4, 4) -> (..., 3)``."""

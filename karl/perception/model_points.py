@@ -88,7 +88,9 @@ def _sample_part_local(part: GeomPart, n: int, rng: np.random.Generator) -> tupl
         p = np.zeros((n, 3))
         nrm = np.zeros((n, 3))
         side = which == 0
-        p[side] = np.column_stack([r * np.cos(phi[side]), r * np.sin(phi[side]), (rng.random(side.sum()) * 2 - 1) * hl])
+        p[side] = np.column_stack(
+            [r * np.cos(phi[side]), r * np.sin(phi[side]), (rng.random(side.sum()) * 2 - 1) * hl]
+        )
         nrm[side] = np.column_stack([np.cos(phi[side]), np.sin(phi[side]), np.zeros(side.sum())])
         cap = ~side
         rr = r * np.sqrt(rng.random(cap.sum()))
@@ -159,7 +161,7 @@ def sample_surface(spec: ObjectSpec, n: int, rng: np.random.Generator) -> tuple[
     counts = rng.multinomial(over, areas / areas.sum())
     pts, nrms = [], []
     poses = [_part_T(p) for p in parts]
-    for i, (part, k) in enumerate(zip(parts, counts)):
+    for i, (part, k) in enumerate(zip(parts, counts, strict=True)):
         if k == 0:
             continue
         p, nr = _sample_part_local(part, int(k), rng)
@@ -187,13 +189,25 @@ def sample_surface(spec: ObjectSpec, n: int, rng: np.random.Generator) -> tuple[
 
 @lru_cache(maxsize=32)
 def _cached_cloud(name: str, parts: tuple, render_mesh, n: int, seed: int) -> ModelCloud:
-    spec = ObjectSpec(name=name, parts=parts, mass=1.0, rest_height=0.0, extent=(0.0, 0.0, 0.0),
-                      T_obj_grasp=np.zeros((0, 4, 4)), render_mesh=render_mesh)
+    spec = ObjectSpec(
+        name=name,
+        parts=parts,
+        mass=1.0,
+        rest_height=0.0,
+        extent=(0.0, 0.0, 0.0),
+        T_obj_grasp=np.zeros((0, 4, 4)),
+        render_mesh=render_mesh,
+    )
     P, N = sample_surface(spec, n, np.random.default_rng(seed))
     P.setflags(write=False)
     N.setflags(write=False)
-    return ModelCloud(points=P, normals=N, tree=cKDTree(P), diameter=float(np.linalg.norm(P.max(0) - P.min(0))),
-                      radius=float(np.linalg.norm(P, axis=1).max()))
+    return ModelCloud(
+        points=P,
+        normals=N,
+        tree=cKDTree(P),
+        diameter=float(np.linalg.norm(P.max(0) - P.min(0))),
+        radius=float(np.linalg.norm(P, axis=1).max()),
+    )
 
 
 def model_cloud(spec: ObjectSpec, n: int = 2000, seed: int = 0) -> ModelCloud:

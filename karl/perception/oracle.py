@@ -45,7 +45,14 @@ def frustum_visibility(
     zs = np.where(z > 1e-9, z, 1e-9)
     u = K[0, 0] * p_cam_kp[..., 0] / zs + K[0, 2]
     v = K[1, 1] * p_cam_kp[..., 1] / zs + K[1, 2]
-    return (z >= cc.near) & (z <= cc.far) & (u >= -0.5) & (u <= cc.width - 0.5) & (v >= -0.5) & (v <= cc.height - 0.5)
+    return (
+        (z >= cc.near)
+        & (z <= cc.far)
+        & (u >= -0.5)
+        & (u <= cc.width - 0.5)
+        & (v >= -0.5)
+        & (v <= cc.height - 0.5)
+    )
 
 
 def occluded_keypoints(
@@ -74,8 +81,20 @@ def occluded_keypoints(
         vec = p_world_kp[i] - c
         rng_ = np.linalg.norm(vec, axis=1)
         vec = vec / np.maximum(rng_, 1e-12)[:, None]
-        mujoco.mj_multiRay(model, d, c, vec.reshape(-1), RAY_GEOMGROUP, 1, cam_body, geomid, dist, None, Kk,
-                           float(rng_.max() + 1.0))
+        mujoco.mj_multiRay(
+            model,
+            d,
+            c,
+            vec.reshape(-1),
+            RAY_GEOMGROUP,
+            1,
+            cam_body,
+            geomid,
+            dist,
+            None,
+            Kk,
+            float(rng_.max() + 1.0),
+        )
         hit_other = (geomid >= 0) & (model.geom_bodyid[np.maximum(geomid, 0)] != object_body)
         out[i] = hit_other & (dist < rng_ - RAY_SLACK)
     return out
@@ -172,8 +191,14 @@ class OraclePerception:
     object keypoints and occlusion rays, with AR(1) noise that restarts after each loss.
     """
 
-    def __init__(self, model: mujoco.MjModel, info, rng: np.random.Generator,
-                 cfg: OracleConfig | None = None, camera_cfg: CameraConfig | None = None) -> None:
+    def __init__(
+        self,
+        model: mujoco.MjModel,
+        info,
+        rng: np.random.Generator,
+        cfg: OracleConfig | None = None,
+        camera_cfg: CameraConfig | None = None,
+    ) -> None:
         from karl.perception.camera import camera_pose_cv
 
         self._pose = camera_pose_cv
@@ -195,8 +220,15 @@ class OraclePerception:
         occ = occluded_keypoints(self.model, [data], info.camera, p_world[None], info.object_body)
         if not self._was_visible:
             self.noise.reset()
-        T_meas, vis = oracle_observe(T_world_obj[None], T_world_cam[None], self.noise.rng,
-                                     keypoints_obj=self.keypoints, occluded=occ, noise=self.noise.sample(),
-                                     cfg=self.cfg, camera_cfg=self.camera_cfg)
+        T_meas, vis = oracle_observe(
+            T_world_obj[None],
+            T_world_cam[None],
+            self.noise.rng,
+            keypoints_obj=self.keypoints,
+            occluded=occ,
+            noise=self.noise.sample(),
+            cfg=self.cfg,
+            camera_cfg=self.camera_cfg,
+        )
         self._was_visible = bool(vis[0])
         return T_meas[0], bool(vis[0])

@@ -148,8 +148,9 @@ class PoseRegistrar(Protocol):
     start is cold.
     """
 
-    def register(self, frame: RgbdFrame, mask: np.ndarray,
-                 prior_T_cam_obj: np.ndarray | None = None) -> PoseResult: ...
+    def register(
+        self, frame: RgbdFrame, mask: np.ndarray, prior_T_cam_obj: np.ndarray | None = None
+    ) -> PoseResult: ...
 
 
 @runtime_checkable
@@ -158,5 +159,6 @@ class PoseTracker(Protocol):
 
     def init(self, T_cam_obj: np.ndarray) -> None: ...
 
-    def track(self, frame: RgbdFrame, mask: np.ndarray | None,
-              T_prevcam_cam: np.ndarray | None = None) -> PoseResult: ...
+    def track(
+        self, frame: RgbdFrame, mask: np.ndarray | None, T_prevcam_cam: np.ndarray | None = None
+    ) -> PoseResult: ...

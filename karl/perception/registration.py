@@ -28,7 +28,7 @@ from karl.geometry import invert, quat_to_mat, random_quat, rotvec_to_quat
 from karl.objects.spec import ObjectSpec
 from karl.perception.camera import RgbdFrame, backproject, valid_depth
 from karl.perception.config import PerceptionConfig, load_perception_config
-from karl.perception.icp import consistency, dilate, icp
+from karl.perception.icp import consistency, dilate, icp, min_filter_depth
 from karl.perception.model_points import ModelCloud, model_cloud
 from karl.perception.protocols import PoseResult, Reason
 
@@ -103,13 +103,17 @@ class IcpRegistrar:
         self.cfg = cfg or load_perception_config()
         self.obj = obj
         self.cloud: ModelCloud = model_cloud(obj, self.cfg.model.n_points, self.cfg.model.seed)
-        sel = np.linspace(0, len(self.cloud.points) - 1, min(SCORE_POINTS, len(self.cloud.points))).astype(int)
+        sel = np.linspace(0, len(self.cloud.points) - 1, min(SCORE_POINTS, len(self.cloud.points))).astype(
+            int
+        )
         self._score_pts = self.cloud.points[sel]
         self._score_nrm = self.cloud.normals[sel]
         self._cold_R = cold_rotations(self.cfg.registration.cold_hypotheses, self.cfg.model.seed)
 
     # ------------------------------------------------------------------ observations
-    def observed_points(self, frame: RgbdFrame, mask: np.ndarray | None) -> tuple[np.ndarray | None, str | None]:
+    def observed_points(
+        self, frame: RgbdFrame, mask: np.ndarray | None
+    ) -> tuple[np.ndarray | None, str | None]:
         """Masked camera-frame points with gross outliers removed, or (None, reason)."""
         depth = frame.depth
         if depth.size == 0 or not valid_depth(depth).any():
@@ -152,24 +156,40 @@ class IcpRegistrar:
         return t
 
     # ------------------------------------------------------------------ scoring
-    def score(self, T_cam_obj: np.ndarray, fitness: np.ndarray, frame: RgbdFrame,
-              mask_dilated: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Combined score and consistency of H hypotheses."""
+    def score(
+        self,
+        T_cam_obj: np.ndarray,
+        fitness: np.ndarray,
+        frame: RgbdFrame,
+        mask_dilated: np.ndarray,
+        depth_min: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Combined score and consistency of H hypotheses (``depth_min``: :func:`min_filter_depth`
+        of the frame, computed here when not given)."""
         sc = self.cfg.score
-        cons = consistency(T_cam_obj, self._score_pts, self._score_nrm, frame.depth, mask_dilated, frame.K, sc)
+        if depth_min is None:
+            depth_min = min_filter_depth(frame.depth)
+        cons = consistency(
+            T_cam_obj, self._score_pts, self._score_nrm, frame.depth, mask_dilated, frame.K, sc, depth_min
+        )
         total = np.power(np.clip(fitness, 0, 1), sc.weight_fitness) * np.power(cons, sc.weight_consistency)
         return total, cons
 
     # ------------------------------------------------------------------ main entry
-    def register(self, frame: RgbdFrame, mask: np.ndarray | None,
-                 prior_T_cam_obj: np.ndarray | None = None) -> PoseResult:
+    def register(
+        self, frame: RgbdFrame, mask: np.ndarray | None, prior_T_cam_obj: np.ndarray | None = None
+    ) -> PoseResult:
         """Estimate ``T_cam_obj`` from the masked depth; seeded when ``prior_T_cam_obj`` is given."""
         t0 = time.perf_counter()
         rc = self.cfg.registration
         P, reason = self.observed_points(frame, mask)
         if P is None:
-            return PoseResult(None, reason=reason, ms=(time.perf_counter() - t0) * 1e3,
-                              extras={"seeded": prior_T_cam_obj is not None})
+            return PoseResult(
+                None,
+                reason=reason,
+                ms=(time.perf_counter() - t0) * 1e3,
+                extras={"seeded": prior_T_cam_obj is not None},
+            )
         seeded = prior_T_cam_obj is not None
         if seeded:
             prior = np.asarray(prior_T_cam_obj, float)
@@ -189,12 +209,15 @@ class IcpRegistrar:
         T_cam_obj[:, :3, 3] = t
         T_cam_obj[:, 3, 3] = 1.0
         mask_d = dilate(mask, self.cfg.score.mask_dilate_px)
+        dmin = min_filter_depth(frame.depth)
         # coarse: all hypotheses, few points
         Pc = self._subsample(P, rc.coarse_points)
-        coarse_icp = dataclasses.replace(self.cfg.icp, corr_dist_start=max(rc.coarse_corr_dist, self.cfg.icp.corr_dist_start))
+        coarse_icp = dataclasses.replace(
+            self.cfg.icp, corr_dist_start=max(rc.coarse_corr_dist, self.cfg.icp.corr_dist_start)
+        )
         out = icp(Pc, invert(T_cam_obj), self.cloud, coarse_icp, rc.coarse_iterations)
         T_c = invert(out.T_obj_cam)
-        s, _ = self.score(T_c, out.fitness, frame, mask_d)
+        s, _ = self.score(T_c, out.fitness, frame, mask_d, dmin)
         top = distinct_best(T_c, s, rc.refine_top_k, np.deg2rad(rc.distinct_deg), rc.distinct_m)
         T_start = out.T_obj_cam[top]
         if not seeded and rc.cold_axis_sweep > 1:
@@ -210,13 +233,24 @@ class IcpRegistrar:
         Pr = self._subsample(P, rc.refine_points)
         out2 = icp(Pr, T_start, self.cloud, self.cfg.icp, rc.refine_iterations)
         T_r = invert(out2.T_obj_cam)
-        s2, cons2 = self.score(T_r, out2.fitness, frame, mask_d)
+        s2, cons2 = self.score(T_r, out2.fitness, frame, mask_d, dmin)
         b = int(np.argmax(s2))
         ms = (time.perf_counter() - t0) * 1e3
-        extras = {"seeded": seeded, "consistency": float(cons2[b]), "icp_fitness": float(out2.fitness[b]),
-                  "coarse_best": float(s.max())}
-        res = PoseResult(T_r[b], fitness=float(s2[b]), rmse=float(out2.rmse[b]), n_points=len(P),
-                         n_hypotheses=len(R) + len(T_start) - len(top), ms=ms, extras=extras)
+        extras = {
+            "seeded": seeded,
+            "consistency": float(cons2[b]),
+            "icp_fitness": float(out2.fitness[b]),
+            "coarse_best": float(s.max()),
+        }
+        res = PoseResult(
+            T_r[b],
+            fitness=float(s2[b]),
+            rmse=float(out2.rmse[b]),
+            n_points=len(P),
+            n_hypotheses=len(R) + len(T_start) - len(top),
+            ms=ms,
+            extras=extras,
+        )
         if s2[b] < rc.min_score:
             res.reason = Reason.LOW_SCORE
             res.extras["rejected_T_cam_obj"] = T_r[b].tolist()

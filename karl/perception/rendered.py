@@ -79,9 +79,13 @@ class RenderedPerception:
         cfg: perception config.
     """
 
-    def __init__(self, obj: ObjectSpec, targets: Mapping[str, Iterable[int]],
-                 known: Mapping[str, Iterable[str]] | Iterable[str] | None = None,
-                 cfg: PerceptionConfig | None = None) -> None:
+    def __init__(
+        self,
+        obj: ObjectSpec,
+        targets: Mapping[str, Iterable[int]],
+        known: Mapping[str, Iterable[str]] | Iterable[str] | None = None,
+        cfg: PerceptionConfig | None = None,
+    ) -> None:
         self.cfg = cfg or load_perception_config()
         self.detector = SegmentationDetector(targets, known, self.cfg.mask)
         self.masks = SegmentationMaskTracker(targets, self.cfg.mask)
@@ -135,10 +139,20 @@ class RenderedPerception:
         if not r.ok:
             self._posed_last = False
             self._need_reg = True
-            step = PerceptionStep(None, None, POSE_FAILED, reason=r.reason, track_lost=track_lost, mask_ms=mask_ms,
-                                  pose_ms=(time.perf_counter() - t1) * 1e3, results=results)
+            step = PerceptionStep(
+                None,
+                None,
+                POSE_FAILED,
+                reason=r.reason,
+                track_lost=track_lost,
+                mask_ms=mask_ms,
+                pose_ms=(time.perf_counter() - t1) * 1e3,
+                results=results,
+            )
             return step
-        self.tracker.init(r.T_cam_obj, Twc, prev_T_world_obj=self._last_T_world_obj if self._posed_last else None)
+        self.tracker.init(
+            r.T_cam_obj, Twc, prev_T_world_obj=self._last_T_world_obj if self._posed_last else None
+        )
         self._need_reg = False
         self._registered_once = True
         status = REGISTERED_SEEDED if r.extras.get("seeded") else REGISTERED_COLD
@@ -150,5 +164,11 @@ class RenderedPerception:
         T_world_obj = Twc @ T_cam_obj
         self._last_T_world_obj = T_world_obj
         self._posed_last = True
-        return PerceptionStep(T_cam_obj, T_world_obj, status, mask_ms=mask_ms,
-                              pose_ms=(time.perf_counter() - t1) * 1e3, results=results)
+        return PerceptionStep(
+            T_cam_obj,
+            T_world_obj,
+            status,
+            mask_ms=mask_ms,
+            pose_ms=(time.perf_counter() - t1) * 1e3,
+            results=results,
+        )

@@ -36,8 +36,9 @@ class IcpPoseTracker:
         registrar: reuse an :class:`IcpRegistrar`'s model cloud and scoring (optional).
     """
 
-    def __init__(self, obj: ObjectSpec, cfg: PerceptionConfig | None = None,
-                 registrar: IcpRegistrar | None = None) -> None:
+    def __init__(
+        self, obj: ObjectSpec, cfg: PerceptionConfig | None = None, registrar: IcpRegistrar | None = None
+    ) -> None:
         self.cfg = cfg or load_perception_config()
         self.reg = registrar or IcpRegistrar(obj, self.cfg)
         self.cloud = self.reg.cloud
@@ -54,8 +55,12 @@ class IcpPoseTracker:
     def initialised(self) -> bool:
         return self._T_world_obj is not None
 
-    def init(self, T_cam_obj: np.ndarray, T_world_cam: np.ndarray | None = None,
-             prev_T_world_obj: np.ndarray | None = None) -> None:
+    def init(
+        self,
+        T_cam_obj: np.ndarray,
+        T_world_cam: np.ndarray | None = None,
+        prev_T_world_obj: np.ndarray | None = None,
+    ) -> None:
         """Start a track at ``T_cam_obj`` (from registration); ``T_world_cam`` of that frame if known.
 
         ``prev_T_world_obj``: the object's estimated pose one frame earlier, when there is one (a
@@ -80,8 +85,9 @@ class IcpPoseTracker:
             orthonormalize(T)
         return invert(T_world_cam) @ T
 
-    def track(self, frame: RgbdFrame, mask: np.ndarray | None,
-              T_prevcam_cam: np.ndarray | None = None) -> PoseResult:
+    def track(
+        self, frame: RgbdFrame, mask: np.ndarray | None, T_prevcam_cam: np.ndarray | None = None
+    ) -> PoseResult:
         """Update the track with a new frame and the target's mask in it.
 
         Camera motion since the last frame comes from ``frame.T_world_cam`` (or ``T_prevcam_cam``
@@ -106,23 +112,44 @@ class IcpPoseTracker:
         Ps = self.reg._subsample(P, tc.n_points)
         out = icp(Ps, invert(T_pred)[None], self.cloud, self.cfg.icp, tc.iterations)
         T_cam_obj = invert(out.T_obj_cam[0])
-        score, cons = self.reg.score(T_cam_obj[None], out.fitness, frame,
-                                     dilate(mask, self.cfg.score.mask_dilate_px))
+        score, cons = self.reg.score(
+            T_cam_obj[None], out.fitness, frame, dilate(mask, self.cfg.score.mask_dilate_px)
+        )
         fit = float(score[0])
         step = float(np.linalg.norm(T_cam_obj[:3, 3] - T_pred[:3, 3]))
         ms = (time.perf_counter() - t0) * 1e3
         extras = {"icp_fitness": float(out.fitness[0]), "consistency": float(cons[0]), "step": step}
-        collapsed = fit < tc.lost_fitness or step > tc.max_step or (
-            self._fit_mean is not None and fit < tc.collapse_ratio * self._fit_mean)
+        collapsed = (
+            fit < tc.lost_fitness
+            or step > tc.max_step
+            or (self._fit_mean is not None and fit < tc.collapse_ratio * self._fit_mean)
+        )
         if collapsed:
             extras["rejected_T_cam_obj"] = T_cam_obj.tolist()
             extras["fitness_mean"] = self._fit_mean
             self.reset()
-            return PoseResult(None, fitness=fit, rmse=float(out.rmse[0]), n_points=len(P), n_hypotheses=1, ms=ms,
-                              reason=Reason.FITNESS_COLLAPSE, extras=extras)
-        self._fit_mean = fit if self._fit_mean is None else (1 - tc.fitness_ema) * self._fit_mean + tc.fitness_ema * fit
+            return PoseResult(
+                None,
+                fitness=fit,
+                rmse=float(out.rmse[0]),
+                n_points=len(P),
+                n_hypotheses=1,
+                ms=ms,
+                reason=Reason.FITNESS_COLLAPSE,
+                extras=extras,
+            )
+        self._fit_mean = (
+            fit if self._fit_mean is None else (1 - tc.fitness_ema) * self._fit_mean + tc.fitness_ema * fit
+        )
         self._T_world_obj_prev = self._T_world_obj
         self._T_world_obj = Twc @ T_cam_obj
         self._T_world_cam = Twc
-        return PoseResult(T_cam_obj, fitness=fit, rmse=float(out.rmse[0]), n_points=len(P), n_hypotheses=1, ms=ms,
-                          extras=extras)
+        return PoseResult(
+            T_cam_obj,
+            fitness=fit,
+            rmse=float(out.rmse[0]),
+            n_points=len(P),
+            n_hypotheses=1,
+            ms=ms,
+            extras=extras,
+        )

@@ -42,10 +42,18 @@ from karl.geometry import invert, make_T, quat_mul, rotvec_to_quat, transform_po
 from karl.objects.spec import ObjectSpec
 from karl.sim.config import SceneConfig, get_motion, get_workspace, load_camera_config, load_robot_config
 from karl.sim.env_config import EnvConfig
-from karl.grasping.select import select_grasps
+from karl.grasping.select import GraspSelectionConfig, select_grasps
 from karl.sim.kinematics import dh_fk
 from karl.sim.motion import ObjectMotion
 from karl.sim.scene import build_scene
+
+#: Grasp selection in the env: every grasp of an object inside the workspaces is within the
+#: UR5e's reach and above the table by construction, so only approaches from below (more than
+#: asin(0.3) ≈ 17.5° above horizontal) are ruled out.  The shipped policies were trained with
+#: exactly this rule; stricter reachability changes their targets mid-approach.
+ENV_GRASP_SELECTION = GraspSelectionConfig(
+    max_approach_up_deg=17.5, min_tcp_height=-1.0, min_palm_height=-1.0, reach_radius=10.0
+)
 
 #: Episode outcome codes (``BatchedSim.outcome``).
 OUTCOME_RUNNING = 0
@@ -303,7 +311,9 @@ class BatchedSim:
         nearest reachable pool grasp, flip-symmetric, with hysteresis.  Envs where no grasp is
         reachable keep their previous target."""
         T_est = self.T_world_obj_est[idx]
-        gi, T_world_grasp = select_grasps(T_est, T_world_tcp, self.T_obj_grasp, self.grasp_idx[idx], return_pose=True)
+        gi, T_world_grasp = select_grasps(
+            T_est, T_world_tcp, self.T_obj_grasp, self.grasp_idx[idx], ENV_GRASP_SELECTION, return_pose=True
+        )
         ok = gi >= 0
         target = self.T_obj_target[idx]
         target[ok] = invert(T_est[ok]) @ T_world_grasp[ok]

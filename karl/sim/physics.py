@@ -5,9 +5,11 @@ Sequence, in a MuJoCo physics model of the same scene (gravity, contacts, actuat
 
 1. **Close** (``close_time`` s): the gripper servo target ramps from open to closed at the
    2F-85's speed.  The object follows its scripted velocity (carried kinematically) until
-   both finger pads touch it, then it is released to physics (reference-facts default).
+   both finger pads touch it with ≥ 80 % of the grip force, then it is released to physics
+   (the reference facts' "carried until contact" default, with the force build-up included).
 2. **Stabilise** (``settle_time`` s): the short pause before lifting (KARL §IV-C).
-3. **Lift** (``lift_height`` m, at most ``lift_speed`` m/s): joint-velocity servos follow
+3. **Lift** (``lift_height`` m, at most ``lift_speed`` m/s): the joint position servos' targets
+   move at
    damped-least-squares ``q̇ = Jᵀ(JJᵀ + λ²I)⁻¹ v`` for a vertical TCP motion to the goal height.
 4. **Hold** (``hold_time`` s).
 
@@ -57,7 +59,7 @@ class PhysicsGraspCheck:
         obj: ObjectSpec,
         scene: str = "simple",
         *,
-        close_time: float = 0.6,
+        close_time: float = 0.8,
         settle_time: float = 0.2,
         lift_height: float = 0.10,
         lift_speed: float = 0.10,
@@ -73,7 +75,7 @@ class PhysicsGraspCheck:
         self.hold_time = hold_time
         m = self.model
         self._arm_act = np.array(
-            [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, f"{j}_vel") for j in (
+            [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, f"{j}_pos") for j in (
                 "shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint",
                 "wrist_1_joint", "wrist_2_joint", "wrist_3_joint")]
         )
@@ -105,6 +107,7 @@ class PhysicsGraspCheck:
         v = np.zeros(3) if v_world is None else np.asarray(v_world, float)
         mujoco.mj_forward(m, d)
         dt = m.opt.timestep
+        q_target = np.asarray(q, float).copy()
         travel = info.gripper.slide_travel
         carried = True
         both = False
@@ -112,18 +115,22 @@ class PhysicsGraspCheck:
         # 1. close (object carried until both pads touch it)
         for k in range(int(self.close_time / dt)):
             d.ctrl[info.gripper_actuators] = min(travel, (k + 1) * dt * self.cfg.gripper.speed)
-            d.ctrl[self._arm_act] = 0.0
+            d.ctrl[self._arm_act] = q_target
             if carried:
                 d.qpos[oa : oa + 3] += v * dt
                 d.qvel[od : od + 3] = v
                 d.qvel[od + 3 : od + 6] = 0.0
             mujoco.mj_step(m, d)
             if carried and len(self._pad_contacts()) == 2:
-                carried = False
                 both = True
+                # release once the grip force has built up (the servo needs a few cm of
+                # overshoot); releasing at first touch would let the object drop meanwhile
+                if np.all(np.abs(d.actuator_force[info.gripper_actuators]) >= 0.8 * self.cfg.gripper.force):
+                    carried = False
         # 2. stabilise
         for _ in range(int(self.settle_time / dt)):
             d.ctrl[info.gripper_actuators] = travel
+            d.ctrl[self._arm_act] = q_target
             mujoco.mj_step(m, d)
         z0 = float(d.qpos[oa + 2])
         # 3. lift: servo the TCP to lift_height above its start (P-control, speed-limited),
@@ -132,12 +139,12 @@ class PhysicsGraspCheck:
         n_lift = int(2.0 * self.lift_height / self.lift_speed / dt)
         for k in range(n_lift + int(self.hold_time / dt)):
             if k % 5 == 0:
-                qa = d.qpos[info.arm_qpos_adr].copy()
-                J = _jacobian(qa)
+                J = _jacobian(q_target)
                 vz = np.clip(4.0 * (z_goal - float(d.site_xpos[info.tcp_site][2])), -self.lift_speed, self.lift_speed)
                 twist = np.array([0.0, 0.0, vz, 0.0, 0.0, 0.0])
                 qd = J.T @ np.linalg.solve(J @ J.T + 0.05**2 * np.eye(6), twist)
-            d.ctrl[self._arm_act] = qd
+            q_target = q_target + qd * dt
+            d.ctrl[self._arm_act] = q_target
             d.ctrl[info.gripper_actuators] = travel
             mujoco.mj_step(m, d)
         lift = float(d.qpos[oa + 2]) - z0

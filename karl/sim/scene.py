@@ -185,10 +185,12 @@ def build_spec(
     tool_body, T_body_tool0 = add_ur5e(spec, base, robot_cfg, visual=scene.visual)
     geo = add_gripper(spec, tool_body, T_body_tool0, robot_cfg, camera_cfg, visual=scene.visual)
     _add_object(spec, world, obj, physics=physics, visual=scene.visual)
-    # Arm actuators for physics mode: joint velocity servos (the UR5e's speedj interface).
+    # Arm actuators for physics mode: joint position servos whose targets the caller moves at
+    # the commanded joint speeds (the UR5e controller's servoj).  Position servos stay stiff
+    # under load; velocity servos with implicit damping sagged once their torque saturated.
     for j in ARM_JOINTS:
-        a = spec.add_actuator(name=f"{j}_vel", target=j, trntype=mujoco.mjtTrn.mjTRN_JOINT)
-        a.set_to_velocity(kv=2000.0 if j in ARM_JOINTS[:3] else 500.0)
+        a = spec.add_actuator(name=f"{j}_pos", target=j, trntype=mujoco.mjtTrn.mjTRN_JOINT)
+        a.set_to_position(kp=5000.0 if j in ARM_JOINTS[:3] else 1000.0, kv=200.0 if j in ARM_JOINTS[:3] else 40.0)
         a.forcerange = (-150.0, 150.0) if j in ARM_JOINTS[:3] else (-28.0, 28.0)
         a.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
     # The UR5e's joints are gravity-compensated by its controller; emulate with a gravcomp flag.
