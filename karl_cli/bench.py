@@ -56,6 +56,20 @@ def ekf_command(seed: Annotated[int, typer.Option(help="Random seed.")] = 0, jso
     _show(bench_ekf(seed=seed), json_out)
 
 
+@app.command("grasps")
+@handle_errors
+def grasps_command(
+    name: Annotated[str, typer.Option("--object", help="Built-in or registered object.")] = "soda can",
+    n: Annotated[int, typer.Option(help="Candidates to sample and verify.")] = 200,
+    seed: Annotated[int, typer.Option(help="Random seed.")] = 0,
+    json_out: JSON = False,
+) -> None:
+    """Seconds to sample and physics-verify a grasp pool (target: 200 candidates in ≤ 60 s)."""
+    from karl.bench.grasps import bench_grasps
+
+    _show(bench_grasps(name, n, seed), json_out)
+
+
 @app.command("perception")
 @handle_errors
 def perception_command(seed: Annotated[int, typer.Option(help="Random seed.")] = 0, json_out: JSON = False) -> None:

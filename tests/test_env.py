@@ -99,7 +99,7 @@ def test_grasp_at_the_selected_grasp_pose_succeeds_kinematically():
     from karl.sim.kinematics import solve_ik
 
     cfg = load_env_config().replace(
-        motions={"static": 1.0}, pose_noise_pos=0.0, pose_noise_rot_deg=0.0, object_start="near"
+        motions={"static": 1.0}, oracle_noise=False, object_start="near"
     )
     env = KarlVecEnv(1, cfg, seed=0)
     env.reset()

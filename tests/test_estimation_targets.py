@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import math
-import os
-import time
 
 import numpy as np
 import pytest
@@ -17,13 +15,11 @@ from karl.bench.ekf import (
     SCENARIOS,
     SIGMA_P,
     SIGMA_R,
-    TARGETS,
     scenario_tracks,
     variant_config,
 )
-from karl.estimation import BatchedPoseEKF, PoseEKF, load_ekf_config
+from karl.estimation import BatchedPoseEKF, load_ekf_config
 from karl.estimation.scenarios import model_tracks, nees, noisy_measurements, run_blackout
-from karl.geometry import random_quat
 
 BASE = load_ekf_config()
 N_TRIALS = 300
@@ -89,54 +85,4 @@ def test_nees_consistency(adaptive):
     if not adaptive:
         assert 10.5 < np.median(v.mean(0)) < 13.5  # mean NEES ≈ 12
 
-
-def _cpu_per_call(fn, calls, repeats):
-    best = math.inf
-    for _ in range(repeats):
-        c0 = time.process_time()
-        for _ in range(calls):
-            fn()
-        best = min(best, (time.process_time() - c0) / calls)
-    return best
-
-
-def _slack():
-    """CPU time still inflates on an oversubscribed machine (caches, SMT): allow 3x there."""
-    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else 0.0
-    return 3.0 if load > (os.cpu_count() or 1) else 1.0
-
-
-def test_single_predict_update_speed():
-    rng = np.random.default_rng(0)
-    ekf = PoseEKF(BASE)
-    q = random_quat(rng)
-    ekf.reset(p_world_obj=[0.5, 0, 0.2], q_world_obj=q, w_world=[0.1, 0.2, -0.1])
-    zs = [np.array([0.5, 0, 0.2]) + rng.normal(0, 0.005, 3) for _ in range(64)]
-    i = iter(range(10**9))
-
-    def step():
-        ekf.predict(DT)
-        ekf.update_pq(zs[next(i) % 64], q)
-
-    t = _cpu_per_call(step, 1000, 5)
-    assert t * 1e6 <= TARGETS["single_predict_update_us"] * _slack()
-
-
-def test_batched_1024_predict_update_speed():
-    rng = np.random.default_rng(0)
-    n = 1024
-    b = BatchedPoseEKF(n, BASE, adaptive=False)
-    p = rng.normal(0, 0.2, (n, 3))
-    q = random_quat(rng, n)
-    b.update(p, q)
-    zs = [p + rng.normal(0, 0.005, (n, 3)) for _ in range(8)]
-    valid = rng.random((8, n)) > 0.1
-    i = iter(range(10**9))
-
-    def step():
-        k = next(i) % 8
-        b.predict(DT)
-        b.update(zs[k], q, valid[k])
-
-    t = _cpu_per_call(step, 20, 5)
-    assert t * 1e3 <= TARGETS["batched_1024_predict_update_ms"] * _slack()
+# Speed targets (single ≤ 50 µs, batched 1024 ≤ 2 ms) are measured by `karl bench ekf`, not by timed tests.

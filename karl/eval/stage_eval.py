@@ -16,6 +16,17 @@ def default_policy_path(curriculum: str) -> Path:
     return policy_path(curriculum)
 
 
+def method_settings(cfg, meta: dict[str, Any]):
+    """Keep what belongs to the *method* a policy was trained with: its control rate and its
+    pose source while the object is out of view (EKF for KARL, last seen pose for EARL).
+    The task distribution (motions, workspace, time limit, blackouts) stays the stage's."""
+    name, stage = meta.get("curriculum"), meta.get("stage")
+    if name is None or stage is None:
+        return cfg
+    trained = load_curriculum(name).stage(int(stage)).env_config()
+    return cfg.replace(control_hz=trained.control_hz, lost_pose_source=trained.lost_pose_source)
+
+
 def evaluate_stage(
     stage: int,
     *,
@@ -29,9 +40,9 @@ def evaluate_stage(
 ) -> dict[str, Any]:
     cur = load_curriculum(curriculum)
     st = cur.stage(stage)
-    cfg = st.env_config().replace(physics_check=physics_check)
     path = Path(policy) if policy else default_policy_path(curriculum)
     pol = KarlPolicy.load(path)
+    cfg = method_settings(st.env_config(), pol.meta).replace(physics_check=physics_check)
     res = run_episodes(
         policy_controller(pol), cfg, episodes, n_envs=n_envs, seed=seed, reward_weights=st.reward,
         on_progress=on_progress,

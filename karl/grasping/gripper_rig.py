@@ -28,19 +28,8 @@ from karl.sim.robot import CONTACT_OBJECT, CONTACT_ROBOT, CONTACT_STATIC, FINGER
 _PARKED = np.array([0.0, 0.0, -50.0])
 #: Penetration (m) tolerated before a kinematic check counts as a collision.
 COLLISION_TOLERANCE = 5e-4
-#: Pad contact softness.  MuJoCo's default (solref 0.02 s, solimp 0.9-0.95) lets the light
-#: fingers sink ~8 mm per side into the object at the 2F-85's 100 N, which wraps the pads
-#: round it and makes every grasp look good; 4 ms (= 2 steps) and 0.95-0.99 keep the total
-#: penetration under 1 mm at 2 ms steps (measured on the soda can).
-PAD_SOLREF = (0.004, 1.0)
-PAD_SOLIMP = (0.95, 0.99, 0.001)
-#: Reflected inertia (kg) of each finger slide.  The 2F-85's drive is self-locking: the object
-#: cannot back-drive the fingers.  With the model's 0.01 kg, contact forces of the squeezed
-#: object pushed a 16 g finger tens of mm past its joint limit and out of the grasp (soda can,
-#: ±5 mm / ±5° trials: 56 % held); 0.1 kg: 100 % held, and the trial runs faster.
-FINGER_ARMATURE = 0.1
-#: Joint-limit softness of the finger slides (s, damping ratio), 2 steps at 2 ms.
-FINGER_LIMIT_SOLREF = (0.004, 1.0)
+# Pad contact stiffness, finger drive inertia and finger limit stiffness come from the gripper
+# model itself (karl.sim.robot.add_gripper), so verification and the simulator share one physics.
 
 
 class GripperRig:
@@ -127,10 +116,6 @@ class GripperRig:
         )
         self.pad_geoms = np.array([mujoco.mj_name2id(m, J.mjOBJ_GEOM, f"pad_{i}") for i in range(2)])
         self.table_geom = mujoco.mj_name2id(m, J.mjOBJ_GEOM, "table_top")
-        m.geom_solref[self.pad_geoms] = PAD_SOLREF
-        m.geom_solimp[self.pad_geoms, :3] = PAD_SOLIMP
-        m.dof_armature[m.jnt_dofadr[finger_jids]] = FINGER_ARMATURE
-        m.jnt_solref[finger_jids] = FINGER_LIMIT_SOLREF
         self.table_mocap = int(m.body_mocapid[mujoco.mj_name2id(m, J.mjOBJ_BODY, "table")])
         gb = m.geom_bodyid
         collide = (m.geom_contype > 0) | (m.geom_conaffinity > 0)

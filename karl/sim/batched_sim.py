@@ -16,11 +16,13 @@ One control step (``dt = 1 / control_hz``):
 3. Object: the scripted motion advances.
 4. Kinematics: flange poses from the UR5e DH chain for all envs at once (numpy); TCP,
    keypoints and camera are fixed offsets read from the MuJoCo model.
-5. Perception (oracle): visibility from the camera frustum, depth range and, with
-   obstacles, occlusion rays; a noisy pose when visible; otherwise the EKF belief (KARL)
-   or the last seen pose (EARL), per ``lost_pose_source``.
-6. Collisions: MuJoCo ``mj_kinematics`` + ``mj_collision`` per env; any robot contact other
+5. Collisions: MuJoCo ``mj_kinematics`` + ``mj_collision`` per env; any robot contact other
    than the fingers touching the object counts (fingers are tested at their open position).
+6. Perception (oracle, :mod:`karl.perception.oracle`): visibility from the camera frustum,
+   depth range and, with obstacles, occlusion rays; the pose with the noise calibrated from
+   the rendered pipeline; the EKF is updated with it.  While the object is out of view the
+   observation uses the EKF belief (KARL) or the last seen pose (EARL), per
+   ``lost_pose_source``.
 7. Reward (the eight terms), termination, truncation at ``episode_time``.
 
 Termination vs truncation: success, collision (if ``terminate_on_collision``), view lost
@@ -30,6 +32,7 @@ of time *truncates* (PPO bootstraps on it).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import mujoco
@@ -38,12 +41,13 @@ import numpy as np
 from karl.control.observation import OBS_DIM, build_observation
 from karl.control.rewards import DEFAULT_WEIGHTS, TERM_NAMES, RewardInputs, RewardTable, RewardWeights
 from karl.errors import KarlError
-from karl.geometry import invert, make_T, quat_mul, rotvec_to_quat, transform_points
+from karl.geometry import invert, make_T, mat_to_quat, transform_points
 from karl.objects.spec import ObjectSpec
 from karl.sim.config import SceneConfig, get_motion, get_workspace, load_camera_config, load_robot_config
 from karl.sim.env_config import EnvConfig
 from karl.grasping.select import GraspSelectionConfig, select_grasps
 from karl.sim.kinematics import dh_fk
+from karl.perception.oracle import OracleNoise, occluded_keypoints, oracle_observe
 from karl.sim.motion import ObjectMotion
 from karl.sim.scene import build_scene
 
@@ -170,6 +174,10 @@ class BatchedSim:
         from karl.estimation.batched import BatchedPoseEKF
 
         self.ekf = BatchedPoseEKF(n)
+        self.oracle_noise = OracleNoise(n, self.rng)
+        oc = self.oracle_noise.cfg
+        # noise-free oracle for ``oracle_noise = false``: no bias either
+        self._oracle_cfg = oc if self.cfg.oracle_noise else dataclasses.replace(oc, pos_bias_cam=(0.0, 0.0, 0.0))
         self._physics = None
         self.reset(np.arange(n))
 
@@ -215,6 +223,11 @@ class BatchedSim:
 
         self._ray_group = np.array([1, 0, 0, 0, 0, 0], dtype=np.uint8)  # static world only
 
+    def seed(self, seed: int | None) -> None:
+        """Re-seed every random stream the sim owns (motions, starts, oracle noise)."""
+        self.rng = np.random.default_rng(seed)
+        self.oracle_noise.rng = self.rng
+
     # ------------------------------------------------------------------ reset
     def reset(self, idx: np.ndarray) -> np.ndarray:
         """Reset envs ``idx`` (others untouched); returns the full (N, 49) observation."""
@@ -256,9 +269,10 @@ class BatchedSim:
         # kinematics + initial registration
         T_world_tool0 = self._fk(idx)
         T_world_obj = make_T(self.motion.p_world_obj[idx], self.motion.q_world_obj[idx])
-        z_p, z_q = self._noisy_pose(T_world_obj)
-        self.ekf.reset(idx, p_world_obj=z_p, q_world_obj=z_q)
-        self.T_world_obj_est[idx] = make_T(z_p, z_q)
+        self.oracle_noise.reset(idx)
+        T_meas, _ = self._observe(idx, T_world_obj, T_world_tool0 @ self.T_tool0_cam, None)
+        self.ekf.reset(idx, T_meas)
+        self.T_world_obj_est[idx] = T_meas
         T_world_tcp = T_world_tool0 @ self.T_tool0_tcp
         self.grasp_idx[idx] = -1
         self.T_obj_target[idx] = self.T_obj_grasp[0]  # until a reachable grasp exists
@@ -293,15 +307,6 @@ class BatchedSim:
         T[:, :3, 3] += self.base_pos
         return T
 
-    def _noisy_pose(self, T_world_obj: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        k = T_world_obj.shape[0]
-        p = T_world_obj[:, :3, 3] + self.rng.normal(0.0, self.cfg.pose_noise_pos, (k, 3))
-        from karl.geometry import mat_to_quat
-
-        q = mat_to_quat(T_world_obj[:, :3, :3])
-        dq = rotvec_to_quat(self.rng.normal(0.0, np.deg2rad(self.cfg.pose_noise_rot_deg), (k, 3)))
-        return p, quat_mul(dq, q)
-
     def _grasp_keypoints(self, T_world_obj: np.ndarray, T_obj_target: np.ndarray) -> np.ndarray:
         """The four gripper keypoints placed at the target grasp: (N, 4, 3), world."""
         return transform_points(T_world_obj @ T_obj_target, self.kp_tcp)
@@ -327,39 +332,21 @@ class BatchedSim:
         rot = np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0))
         return dist, rot
 
-    def _visibility(self, T_world_cam: np.ndarray, T_world_obj: np.ndarray) -> np.ndarray:
-        """Fraction test: keypoints inside the frustum and depth range, not occluded."""
-        kp_world = transform_points(T_world_obj, self.kp_obj)  # (N, K, 3)
-        T_cam_world = invert(T_world_cam)
-        kp_cam = transform_points(T_cam_world, kp_world)
-        z = kp_cam[..., 2]
-        c = self.cam_cfg
-        ok = (z > c.near) & (z < c.far)
-        zs = np.where(ok, z, 1.0)
-        ok &= (np.abs(kp_cam[..., 0] / zs) < self._tan_x) & (np.abs(kp_cam[..., 1] / zs) < self._tan_y)
-        if self._has_obstacles:
-            ok = self._occlusion(T_world_cam, kp_world, ok)
-        return ok.mean(axis=1) >= c.min_visible_fraction
+    def _observe(
+        self, idx: np.ndarray | slice, T_world_obj: np.ndarray, T_world_cam: np.ndarray, occluded: np.ndarray | None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Oracle perception (:func:`karl.perception.oracle.oracle_observe`): the true pose with
+        the calibrated, temporally correlated camera-frame noise, and the visibility flag."""
+        noise = self.oracle_noise.e[idx] if self.cfg.oracle_noise else np.zeros((len(T_world_obj), 6))
+        return oracle_observe(
+            T_world_obj, T_world_cam, self.rng, keypoints_obj=self.kp_obj, occluded=occluded, noise=noise,
+            cfg=self._oracle_cfg, camera_cfg=self.cam_cfg,
+        )
 
-    def _occlusion(self, T_world_cam: np.ndarray, kp_world: np.ndarray, ok: np.ndarray) -> np.ndarray:
-        """Clear keypoints hidden behind static geometry (ray casts from the camera centre)."""
-        m = self.model
-        K = kp_world.shape[1]
-        geomid = np.zeros(K, np.int32)
-        dist = np.zeros(K)
-        for i in np.where(ok.any(axis=1))[0]:
-            d = self.datas[i]
-            origin = T_world_cam[i, :3, 3]
-            vec = kp_world[i] - origin
-            L = np.linalg.norm(vec, axis=1)
-            dirs = (vec / L[:, None]).reshape(-1)
-            mujoco.mj_multiRay(m, d, origin, dirs, self._ray_group, 1, -1, geomid, dist, None, K, 10.0)
-            hidden = (geomid >= 0) & (dist < L - 0.01)
-            ok[i] &= ~hidden
-        return ok
-
-    def _collisions(self) -> np.ndarray:
-        """MuJoCo contacts per env (robot with anything, except the fingers on the object)."""
+    def _mujoco_pass(self) -> np.ndarray:
+        """Per env: set the state, ``mj_kinematics`` + ``mj_collision`` (and ``mj_camlight`` when
+        obstacles need occlusion rays).  Returns collisions: robot contacts with anything except
+        the fingers touching the object."""
         m = self.model
         qpos = self._qpos
         ia = self.info.arm_qpos_adr
@@ -371,11 +358,14 @@ class BatchedSim:
         # decided by the grasp test, and closed kinematic fingers would overlap the object.
         out = np.zeros(self.n, bool)
         is_pad, is_obj = self._is_pad, self._is_obj
-        kin, col = mujoco.mj_kinematics, mujoco.mj_collision
+        kin, col, cam = mujoco.mj_kinematics, mujoco.mj_collision, mujoco.mj_camlight
+        need_cam = self._has_obstacles
         for i, d in enumerate(self.datas):
             d.qpos[:] = qpos[i]
             kin(m, d)
             col(m, d)
+            if need_cam:
+                cam(m, d)
             if d.ncon:
                 g1 = d.contact.geom1[: d.ncon]
                 g2 = d.contact.geom2[: d.ncon]
@@ -422,12 +412,17 @@ class BatchedSim:
         self._P_g_cache = P_g
         T_world_obj = make_T(self.motion.p_world_obj, self.motion.q_world_obj)
         # 5. perception (oracle) + EKF
+        self.collision = self._mujoco_pass()
         in_blackout = (t >= self.blackout[:, 0]) & (t < self.blackout[:, 1])
-        visible = self._visibility(T_world_cam, T_world_obj) & ~in_blackout
-        z_p, z_q = self._noisy_pose(T_world_obj)
+        occluded = None
+        if self._has_obstacles:
+            kp_world = transform_points(T_world_obj, self.kp_obj)
+            occluded = occluded_keypoints(self.model, self.datas, self.info.camera, kp_world, self.info.object_body)
+        self.oracle_noise.sample()
+        T_meas, visible = self._observe(slice(None), T_world_obj, T_world_cam, occluded)
+        visible &= ~in_blackout
         self.ekf.predict(dt)
-        self.ekf.update(z_p, z_q, visible)
-        T_meas = make_T(z_p, z_q)
+        self.ekf.update(T_meas[:, :3, 3], mat_to_quat(T_meas[:, :3, :3]), visible)
         if cfg.lost_pose_source == "ekf":
             T_lost = self.ekf.T_world_obj
         else:
@@ -455,8 +450,6 @@ class BatchedSim:
         self.reopen_timer = np.where(failed, cfg.reopen_delay, self.reopen_timer)
         self.success |= held
         self.time_to_grasp = np.where(held, t, self.time_to_grasp)
-        # 6. collisions
-        self.collision = self._collisions()
         self.visible = visible
         # 7. reward
         x = RewardInputs(

@@ -43,8 +43,7 @@ class EnvConfig:
     blackout_prob: float = 0.0
     blackout_time: tuple[float, float] = (1.0, 3.0)
     blackout_start: tuple[float, float] = (2.0, 8.0)
-    pose_noise_pos: float = 0.005
-    pose_noise_rot_deg: float = 2.0
+    oracle_noise: bool = True
     lost_pose_source: str = "ekf"
     close_threshold: float = 0.5
     reopen_delay: float = 0.5

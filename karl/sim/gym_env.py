@@ -43,7 +43,7 @@ class KarlEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
         super().reset(seed=seed)
         if seed is not None:
-            self.sim.rng = np.random.default_rng(seed)
+            self.sim.seed(seed)
         obs = self.sim.reset(np.arange(1))
         return obs[0].copy(), {}
 

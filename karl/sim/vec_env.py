@@ -73,7 +73,7 @@ class KarlVecEnv(VecEnv):
     # -- VecEnv API ---------------------------------------------------------------
     def reset(self) -> np.ndarray:
         if self._pending_seed is not None:
-            self.sim.rng = np.random.default_rng(self._pending_seed)
+            self.sim.seed(self._pending_seed)
             self._pending_seed = None
         obs = self.sim.reset(np.arange(self.num_envs)).copy()
         self._ep_return[:] = 0
