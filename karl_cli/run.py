@@ -15,7 +15,8 @@ from karl_cli.common import console, handle_errors, print_json
 @handle_errors
 def run_command(
     robot: Annotated[str, typer.Option(help="Robot backend (sim UR5e).")] = "ur5e",
-    object_name: Annotated[str, typer.Option("--object", help='Target, e.g. "coffee cup" or "cylinder".')] = "cylinder",
+    object_name: Annotated[str, typer.Option("--object", help='Target or request, e.g. "coffee cup" or "grab that milk carton".')] = "soda can",
+    perception: Annotated[str, typer.Option(help="rendered (wrist-camera depth + ICP) or oracle.")] = "rendered",
     controller: Annotated[str, typer.Option(help="auto (policy if shipped), policy or pbvs.")] = "auto",
     policy: Annotated[Path | None, typer.Option(help="Policy file (default: shipped KARL policy).")] = None,
     motion: Annotated[str, typer.Option(help="Object motion pattern.")] = "linear",
@@ -30,7 +31,7 @@ def run_command(
     with Progress(console=console, transient=True) as prog:
         task = prog.add_task("rollout", total=None)
         summary = run_episode(
-            object_name, robot=robot, controller=controller, policy_path=policy, motion=motion, scene=scene,
+            object_name, robot=robot, perception=perception, controller=controller, policy_path=policy, motion=motion, scene=scene,
             workspace=workspace, seed=seed, out=out, video=video,
             on_step=lambda k, n: prog.update(task, completed=k, total=n),
         )

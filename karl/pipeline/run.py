@@ -1,9 +1,17 @@
-"""``karl run``: one simulated episode of the eye-on-hand pipeline with video and summary.
+"""``karl run``: one simulated episode of the full eye-on-hand pipeline (Algorithm 1).
 
-Controller: the shipped KARL policy (``--controller policy``, default when present) or the
-classical PBVS baseline (``--controller pbvs``).  Perception is the oracle (ground truth
-with calibrated noise, visibility from the camera frustum and occlusion rays) with the EKF
-bridging tracking loss, as in training; closures are confirmed in MuJoCo physics.
+1. The request ("grab that coffee cup") is resolved to a registry object (language stage).
+2. Every control step the wrist camera's depth + segmentation is rendered and the perception
+   pipeline runs on it (``perception="rendered"``, the default): mask tracking, cold then
+   frame-to-frame ICP pose tracking, seeded re-registration after a loss.  The EKF is updated
+   with each pose and bridges the steps without one.  ``perception="oracle"`` uses the
+   calibrated oracle instead (as in training and batched evaluation).
+3. The controller (the shipped KARL policy, or the PBVS baseline) maps the observation to
+   joint speeds and a gripper command; each closure is confirmed in MuJoCo physics (close,
+   stabilise, lift, finger-opening test), and a failed one reopens for another attempt.
+
+The episode starts with the robot at home and the object in the camera's view (the initial
+registration needs it), then moves with the chosen pattern.
 """
 
 from __future__ import annotations
@@ -21,12 +29,14 @@ from karl.sim.env_config import load_env_config
 
 ROBOTS = ("ur5e",)
 CONTROLLERS = ("auto", "policy", "pbvs")
+PERCEPTION = ("rendered", "oracle")
 
 
 def run_episode(
-    object_name: str = "cylinder",
+    request: str = "cylinder",
     *,
     robot: str = "ur5e",
+    perception: str = "rendered",
     controller: str = "auto",
     policy_path: Path | None = None,
     motion: str = "linear",
@@ -46,12 +56,26 @@ def run_episode(
         raise UnknownNameError("robot", robot, ROBOTS)
     if controller not in CONTROLLERS:
         raise UnknownNameError("controller", controller, CONTROLLERS)
+    if perception not in PERCEPTION:
+        raise UnknownNameError("perception", perception, PERCEPTION)
+    from karl.perception.language import known_objects, resolve_target
+
+    object_name = resolve_target(request, known_objects())
+    ctl_name, act, control_hz = _controller(controller, policy_path)
     cfg = load_env_config().replace(
         object=object_name, motions={motion: 1.0}, scene=scene, workspace=workspace, episode_time=max_time,
-        physics_check=physics_check, start="home",
+        physics_check=physics_check, start="home", object_start="near", control_hz=control_hz,
     )
     sim = BatchedSim(1, cfg, seed=seed)
-    ctl_name, act = _controller(controller, policy_path)
+    perceive = None
+    if perception == "rendered":
+        from karl.pipeline.perception_loop import RenderedMeasurement
+
+        perceive = RenderedMeasurement(sim.obj, request, scene, seed=seed)
+        T0, ok = perceive(sim, sim.T_world_cam())  # initial detection + cold registration
+        if not ok[0]:
+            raise KarlError(f"could not find {request!r} in the first wrist-camera frame")
+        sim.set_estimate(np.arange(1), T0)
     renderer = None
     frames: list[np.ndarray] = []
     if video:
@@ -63,7 +87,7 @@ def run_episode(
     trace = []
     for k in range(cfg.max_steps):
         a = act(sim, obs)
-        r = sim.step(a)
+        r = sim.step(a, perceive)
         obs = r.obs.copy()
         trace.append({"t": round((k + 1) * cfg.dt, 3), "dist": float(sim.dist[0]), "visible": bool(sim.visible[0])})
         if renderer is not None:
@@ -78,8 +102,13 @@ def run_episode(
         "time_to_grasp_s": None if np.isnan(sim.time_to_grasp[0]) else float(sim.time_to_grasp[0]),
         "grasp_attempts": int(sim.attempts[0]) + int(sim.success[0]),
         "episode_time_s": len(trace) * cfg.dt, "frames_lost": int(sum(not t["visible"] for t in trace)),
-        "final_dist_m": float(sim.dist[0]), "wall_s": time.perf_counter() - t0,
+        "final_dist_m": float(sim.dist[0]), "wall_s": time.perf_counter() - t0, "perception": perception,
+        "request": request, "control_hz": cfg.control_hz,
     }
+    if perceive is not None:
+        summary["perception_status"] = dict(perceive.status)
+        summary["perception_ms_median"] = float(np.median(perceive.ms)) if perceive.ms else None
+        perceive.close()
     if out is not None:
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
@@ -103,9 +132,19 @@ def _controller(name: str, policy_path: Path | None):
             from karl.control.policy import KarlPolicy
 
             pol = KarlPolicy.load(policy_path or shipped("karl"))
-            return "policy", lambda sim, obs: pol.act(obs)
+            hz = _trained_rate(pol.meta)
+            return "policy", (lambda sim, obs: pol.act(obs)), hz
         except KarlError:
             if name == "policy":
                 raise
     pbvs = PBVSController()
-    return "pbvs", lambda sim, obs: pbvs.act(sim)
+    return "pbvs", (lambda sim, obs: pbvs.act(sim)), load_env_config().control_hz
+
+
+def _trained_rate(meta: dict) -> float:
+    """The control rate the policy's last training stage ran at (Hz)."""
+    from karl.control.curriculum import load_curriculum
+
+    if meta.get("curriculum") is None or meta.get("stage") is None:
+        return load_env_config().control_hz
+    return load_curriculum(meta["curriculum"]).stage(int(meta["stage"])).env_config().control_hz

@@ -33,6 +33,7 @@ of time *truncates* (PPO bootstraps on it).
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import mujoco
@@ -82,6 +83,10 @@ def _resolve_object(name: str) -> ObjectSpec:
     except ImportError:  # registry not installed: primitives only
         from karl.objects.spec import primitive_object as load_object
     return load_object(name)
+
+
+#: External perception for :meth:`BatchedSim.step`: (sim, T_world_cam (N, 4, 4)) → (T_meas, has_pose).
+Perceive = Callable[["BatchedSim", np.ndarray], tuple[np.ndarray, np.ndarray]]
 
 
 @dataclass
@@ -170,6 +175,7 @@ class BatchedSim:
         self.time_to_grasp = np.full(n, np.nan)
         self.ever_lost = np.zeros(n, bool)
         self._obs = np.zeros((n, OBS_DIM), np.float32)
+        self._P_g_cache = np.zeros((n, 4, 3))
         self.episode_terms = {k: np.zeros(n) for k in TERM_NAMES}
         from karl.estimation.batched import BatchedPoseEKF
 
@@ -266,14 +272,21 @@ class BatchedSim:
         dur = rng.uniform(*cfg.blackout_time, k)
         self.blackout[idx, 0] = np.where(has_bo, start, np.inf)
         self.blackout[idx, 1] = np.where(has_bo, start + dur, np.inf)
-        # kinematics + initial registration
+        # kinematics + initial registration (oracle)
         T_world_tool0 = self._fk(idx)
         T_world_obj = make_T(self.motion.p_world_obj[idx], self.motion.q_world_obj[idx])
         self.oracle_noise.reset(idx)
         T_meas, _ = self._observe(idx, T_world_obj, T_world_tool0 @ self.T_tool0_cam, None)
-        self.ekf.reset(idx, T_meas)
-        self.T_world_obj_est[idx] = T_meas
+        self.set_estimate(idx, T_meas)
+        self.visible[idx] = True
+        return self._obs
+
+    def set_estimate(self, idx: np.ndarray, T_world_obj: np.ndarray) -> None:
+        """Initial registration of envs ``idx``: EKF, pose estimate, target grasp, keypoints."""
+        T_world_tool0 = self._fk(idx)
         T_world_tcp = T_world_tool0 @ self.T_tool0_tcp
+        self.ekf.reset(idx, T_world_obj)
+        self.T_world_obj_est[idx] = T_world_obj
         self.grasp_idx[idx] = -1
         self.T_obj_target[idx] = self.T_obj_grasp[0]  # until a reachable grasp exists
         self._select_grasp(idx, T_world_tcp)
@@ -281,12 +294,11 @@ class BatchedSim:
         self.P_o[idx] = P_o
         self.P_o_prev[idx] = P_o
         P_g = transform_points(T_world_tool0, self.kp_tool0)
-        self._P_g_cache = getattr(self, "_P_g_cache", np.zeros((self.n, 4, 3)))
         self._P_g_cache[idx] = P_g
-        self.dist[idx], self.rot_err[idx] = self._errors(P_g, P_o, T_world_tcp, self.T_world_obj_est[idx], self.T_obj_target[idx])
-        self.visible[idx] = True
+        self.dist[idx], self.rot_err[idx] = self._errors(
+            P_g, P_o, T_world_tcp, self.T_world_obj_est[idx], self.T_obj_target[idx]
+        )
         self._write_obs(idx)
-        return self._obs
 
     def _place_near(self, idx: np.ndarray) -> None:
         """Stage-0 start: object close below the camera's view, still inside the workspace."""
@@ -343,6 +355,29 @@ class BatchedSim:
             cfg=self._oracle_cfg, camera_cfg=self.cam_cfg,
         )
 
+    def _symmetric_truth(self, T_world_obj: np.ndarray) -> np.ndarray:
+        """The true pose, re-expressed by the object's symmetry to be closest to the estimate.
+
+        A can rotated about its axis is the same can: perception may report any of those
+        orientations, and a grasp planned on it is as good on the true object.  ``z``: rotation
+        about the object's z axis; ``full``: any rotation.
+        """
+        sym = self.obj.symmetric
+        if sym == "none":
+            return T_world_obj
+        T = T_world_obj.copy()
+        R_est = self.T_world_obj_est[:, :3, :3]
+        if sym == "full":
+            T[:, :3, :3] = R_est
+            return T
+        M = np.swapaxes(T_world_obj[:, :3, :3], 1, 2) @ R_est  # ≈ Rz(φ) when the axes agree
+        phi = np.arctan2(M[:, 1, 0] - M[:, 0, 1], M[:, 0, 0] + M[:, 1, 1])
+        c, s_ = np.cos(phi), np.sin(phi)
+        Rz = np.zeros((len(phi), 3, 3))
+        Rz[:, 0, 0], Rz[:, 0, 1], Rz[:, 1, 0], Rz[:, 1, 1], Rz[:, 2, 2] = c, -s_, s_, c, 1.0
+        T[:, :3, :3] = T_world_obj[:, :3, :3] @ Rz
+        return T
+
     def _mujoco_pass(self) -> np.ndarray:
         """Per env: set the state, ``mj_kinematics`` + ``mj_collision`` (and ``mj_camlight`` when
         obstacles need occlusion rays).  Returns collisions: robot contacts with anything except
@@ -380,8 +415,13 @@ class BatchedSim:
         )
 
     # ------------------------------------------------------------------ step
-    def step(self, action: np.ndarray) -> StepResult:
-        """Advance all envs by one control step.  ``action`` (N, 7) in [−1, 1]."""
+    def step(self, action: np.ndarray, perceive: Perceive | None = None) -> StepResult:
+        """Advance all envs by one control step.  ``action`` (N, 7) in [−1, 1].
+
+        ``perceive`` replaces the oracle: called after the motion, kinematics and contacts of
+        this step, it returns ``(T_world_obj_meas (N, 4, 4), has_pose (N,) bool)`` — e.g. the
+        rendered perception pipeline of ``karl run``.
+        """
         a = np.asarray(action, dtype=float)
         if a.shape != (self.n, 7):
             raise KarlError(f"action must have shape ({self.n}, 7), got {a.shape}")
@@ -419,8 +459,11 @@ class BatchedSim:
             kp_world = transform_points(T_world_obj, self.kp_obj)
             occluded = occluded_keypoints(self.model, self.datas, self.info.camera, kp_world, self.info.object_body)
         self.oracle_noise.sample()
-        T_meas, visible = self._observe(slice(None), T_world_obj, T_world_cam, occluded)
-        visible &= ~in_blackout
+        if perceive is None:
+            T_meas, visible = self._observe(slice(None), T_world_obj, T_world_cam, occluded)
+        else:
+            T_meas, visible = perceive(self, T_world_cam)
+        visible = visible & ~in_blackout
         self.ekf.predict(dt)
         self.ekf.update(T_meas[:, :3, 3], mat_to_quat(T_meas[:, :3, :3]), visible)
         if cfg.lost_pose_source == "ekf":
@@ -436,8 +479,8 @@ class BatchedSim:
         self.P_o = self._grasp_keypoints(self.T_world_obj_est, self.T_obj_target)
         dist_prev, rot_prev = self.dist, self.rot_err
         self.dist, self.rot_err = self._errors(P_g, self.P_o, T_world_tcp, self.T_world_obj_est, self.T_obj_target)
-        # closure test against the true object pose
-        P_true = self._grasp_keypoints(T_world_obj, self.T_obj_target)
+        # closure test against the true object pose (up to the object's symmetry)
+        P_true = self._grasp_keypoints(self._symmetric_truth(T_world_obj), self.T_obj_target)
         err_true = np.linalg.norm(P_g - P_true, axis=2).max(axis=1)
         still = np.abs(self.qvel).max(axis=1) < cfg.close_max_joint_speed
         close_ok = close_now & (err_true < cfg.close_distance) & still

@@ -15,7 +15,7 @@ Sequence, in a MuJoCo physics model of the same scene (gravity, contacts, actuat
 
 The grasp *holds* when, at the end, the object rose by ≥ 70% of the lift height, the finger
 opening stays above ``gripper.hold_min_opening`` (the paper's finger-position test: closed
-past the object means nothing is held) and the object is still between the pads.
+past the object means nothing is held) and both pads still touch the object.
 """
 
 from __future__ import annotations
@@ -149,7 +149,6 @@ class PhysicsGraspCheck:
             mujoco.mj_step(m, d)
         lift = float(d.qpos[oa + 2]) - z0
         opening = float(info.gripper.opening(d.qpos[fa]))
-        tcp = d.site_xpos[info.tcp_site]
-        between = float(np.linalg.norm(d.qpos[oa : oa + 3] - tcp)) < 0.08
+        between = len(self._pad_contacts()) == 2  # still pinched by both pads
         held = lift >= 0.7 * self.lift_height and opening > self.cfg.gripper.hold_min_opening and between
         return GraspCheckResult(bool(held), lift, opening, both)
