@@ -16,7 +16,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from karl.objects.spec import ObjectSpec
-from karl.perception.model_points import ModelCloud, model_cloud, sample_surface
+from karl.perception.model_points import ModelCloud, geometry_only_spec, model_cloud, sample_surface
 
 
 def _axis_permutations() -> np.ndarray:
@@ -47,15 +47,7 @@ NO_SYMMETRY = Symmetry("none", np.eye(3)[None])
 
 @lru_cache(maxsize=32)
 def _measured_discrete(name: str, parts: tuple, render_mesh, kind: str) -> np.ndarray:
-    spec = ObjectSpec(
-        name=name,
-        parts=parts,
-        mass=1.0,
-        rest_height=0.0,
-        extent=(0.0, 0.0, 0.0),
-        T_obj_grasp=np.zeros((0, 4, 4)),
-        render_mesh=render_mesh,
-    )
+    spec = geometry_only_spec(name, parts, render_mesh)
     cloud = model_cloud(spec)
     Q, _ = sample_surface(spec, 1000, np.random.default_rng(12345))
     base = float(cloud.tree.query(Q)[0].mean())

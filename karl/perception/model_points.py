@@ -187,17 +187,17 @@ def sample_surface(spec: ObjectSpec, n: int, rng: np.random.Generator) -> tuple[
     return P, N
 
 
+def geometry_only_spec(name: str, parts: tuple, render_mesh) -> ObjectSpec:
+    """An ObjectSpec carrying only geometry (for cached, hashable lookups by parts)."""
+    return ObjectSpec(
+        name=name, parts=parts, mass=1.0, rest_height=0.0, extent=(0.0, 0.0, 0.0),
+        T_obj_grasp=np.zeros((0, 4, 4)), render_mesh=render_mesh,
+    )
+
+
 @lru_cache(maxsize=32)
 def _cached_cloud(name: str, parts: tuple, render_mesh, n: int, seed: int) -> ModelCloud:
-    spec = ObjectSpec(
-        name=name,
-        parts=parts,
-        mass=1.0,
-        rest_height=0.0,
-        extent=(0.0, 0.0, 0.0),
-        T_obj_grasp=np.zeros((0, 4, 4)),
-        render_mesh=render_mesh,
-    )
+    spec = geometry_only_spec(name, parts, render_mesh)
     P, N = sample_surface(spec, n, np.random.default_rng(seed))
     P.setflags(write=False)
     N.setflags(write=False)

@@ -30,7 +30,7 @@ from karl.sim.robot import (
     add_gripper,
     add_ur5e,
 )
-from karl.sim.urdf import COLLISION_GROUP, VISUAL_GROUP
+from karl.sim.urdf import VISUAL_GROUP, set_primitive
 
 MODES = ("kinematic", "physics")
 
@@ -103,23 +103,14 @@ def _add_object(spec: mujoco.MjSpec, world: mujoco.MjsBody, obj: ObjectSpec, *, 
         if part.visual_only and not visual:
             continue
         g = body.add_geom(name=f"object_{k}", pos=part.pos, quat=part.quat, rgba=obj.rgba)
-        if part.kind == "box":
-            g.type = mujoco.mjtGeom.mjGEOM_BOX
-            g.size = part.size
-        elif part.kind == "cylinder":
-            g.type = mujoco.mjtGeom.mjGEOM_CYLINDER
-            g.size = (*part.size, 0)
-        elif part.kind == "sphere":
-            g.type = mujoco.mjtGeom.mjGEOM_SPHERE
-            g.size = (*part.size, 0, 0)
-        elif part.kind == "mesh":
+        if part.kind == "mesh":
             mname = f"object_mesh_{k}"
             mesh = spec.add_mesh(name=mname)
             mesh.file = str(part.mesh_file)
             g.type = mujoco.mjtGeom.mjGEOM_MESH
             g.meshname = mname
-        else:  # pragma: no cover - validated by the registry
-            raise ValueError(f"unknown part kind {part.kind}")
+        else:
+            set_primitive(g, part.kind, part.size)
         if part.visual_only:
             g.contype = 0
             g.conaffinity = 0

@@ -214,13 +214,21 @@ def add_geom(
             mesh.scale = g.mesh_scale
         geom.type = mujoco.mjtGeom.mjGEOM_MESH
         geom.meshname = mname
-    elif g.kind == "box":
-        geom.type = mujoco.mjtGeom.mjGEOM_BOX
-        geom.size = g.size
-    elif g.kind == "cylinder":
-        geom.type = mujoco.mjtGeom.mjGEOM_CYLINDER
-        geom.size = (*g.size, 0)
-    elif g.kind == "sphere":
-        geom.type = mujoco.mjtGeom.mjGEOM_SPHERE
-        geom.size = (*g.size, 0, 0)
+    else:
+        set_primitive(geom, g.kind, g.size)
     return geom
+
+
+_PRIMITIVE_TYPES = {
+    "box": mujoco.mjtGeom.mjGEOM_BOX,
+    "cylinder": mujoco.mjtGeom.mjGEOM_CYLINDER,
+    "sphere": mujoco.mjtGeom.mjGEOM_SPHERE,
+}
+
+
+def set_primitive(geom: mujoco.MjsGeom, kind: str, size: tuple[float, ...]) -> None:
+    """Make ``geom`` a box (half extents), cylinder (radius, half length) or sphere (radius), m."""
+    if kind not in _PRIMITIVE_TYPES:
+        raise KarlError(f"unknown primitive geom kind {kind!r}; allowed: {', '.join(_PRIMITIVE_TYPES)}")
+    geom.type = _PRIMITIVE_TYPES[kind]
+    geom.size = (*size, *([0.0] * (3 - len(size))))
