@@ -45,3 +45,52 @@ def ship_policy(run_dir: Path, curriculum: str, dest: Path, evaluation: dict[str
     }
     (dest / f"{curriculum}.json").write_text(json.dumps(record, indent=2))
     return target
+
+
+def write_readme(dest: Path, records: dict[str, dict[str, Any]], extra: str = "") -> Path:
+    """``assets/policies/README.md`` from the shipped records (commands, steps, wall time, rates)."""
+    lines = [
+        "# Shipped policies",
+        "",
+        "Trained by this repository's code on this project's 2-core CPU machine (no GPU), seed 0.",
+        "Files are plain tensors (`torch.load(weights_only=True)`): the SB3 `ActorCriticPolicy` weights",
+        "and the VecNormalize observation statistics; see `karl/control/policy.py`.",
+        "",
+    ]
+    for name, rec in records.items():
+        lines += [
+            f"## `{name}.pt`",
+            "",
+            "Commands:",
+            "",
+            *[f"    {c}" for c in rec.get("commands", [rec["command"]])],
+            "",
+            f"{rec['total_steps']:,} env steps, {rec['total_wall_s'] / 60:.1f} min wall clock in total.",
+            "",
+            "| stage | steps | wall (s) | promoted | rolling success (training, kinematic test) |",
+            "| --- | --- | --- | --- | --- |",
+        ]
+        for s in rec["stages"]:
+            lines.append(
+                f"| {s['stage']} | {s['steps']:,} | {s['wall_s']:.0f} | {'yes' if s['promoted'] else 'budget'} "
+                f"| {100 * s['success_rate']:.1f} % |"
+            )
+        ev = rec.get("evaluation") or {}
+        if ev:
+            lines += ["", "Evaluation (`karl eval stage N --physics --episodes 1000 --seed 1`: every closure "
+                      "confirmed in MuJoCo physics; the policy keeps its own control rate and lost-object "
+                      "pose source):", ""]
+            lines += ["| distribution | success | timeout | collision | tracking failure | grasp failure | median time to grasp |",
+                      "| --- | --- | --- | --- | --- | --- | --- |"]
+            for label, e in ev.items():
+                lines.append(
+                    f"| {label} | {e['success_pct']:.1f} % | {e['timeout_pct']:.1f} % | {e['collision_pct']:.1f} % "
+                    f"| {e['tracking_failure_pct']:.1f} % | {e['grasp_failure_pct']:.1f} % "
+                    f"| {e['median_time_to_grasp_s']:.2f} s |"
+                )
+        lines.append("")
+    if extra:
+        lines += [extra, ""]
+    path = Path(dest) / "README.md"
+    path.write_text("\n".join(lines))
+    return path
