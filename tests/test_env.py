@@ -151,3 +151,24 @@ def test_malformed_config_file_is_a_clear_error(tmp_path: Path):
     missing = tmp_path / "nope.toml"
     with pytest.raises(ConfigError, match="not found"):
         load_env_config(missing)
+
+
+def test_collision_worker_process_gives_identical_steps():
+    cfg = load_env_config().replace(start="random", start_noise=1.0)
+    a = KarlVecEnv(32, cfg, seed=5)
+    b = KarlVecEnv(32, cfg.replace(collision_worker=True), seed=5)
+    try:
+        a.reset()
+        b.reset()
+        rng = np.random.default_rng(0)
+        n_coll = 0
+        for _ in range(40):
+            act = rng.uniform(-1, 1, (32, 7)).astype(np.float32)
+            oa, ra, da, _ = a.step(act)
+            ob, rb, db, _ = b.step(act)
+            assert np.array_equal(oa, ob) and np.array_equal(ra, rb) and np.array_equal(da, db)
+            assert np.array_equal(a.sim.collision, b.sim.collision)
+            n_coll += a.sim.collision.sum()
+        assert n_coll > 0  # the comparison covered real collisions
+    finally:
+        b.close()

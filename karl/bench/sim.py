@@ -2,11 +2,13 @@
 
 * **Raw throughput**: random actions on ``KarlVecEnv`` (kinematic mode, all per-step work
   included: motion, FK, visibility, oracle perception + EKF, grasp selection, MuJoCo
-  collisions, reward, auto-reset), in env-steps per second.
+  collisions, reward, auto-reset), in env-steps per second; with the collision worker
+  process (the default for training) and without it.
 * **PPO ratio**: SB3 PPO's ``learn`` throughput on this env divided by PPO's throughput on
   a zero-cost VecEnv with the same spaces and the same hyper-parameters, measured in the
   same run, so the ratio says how much the simulator costs on top of PPO itself.
-* **Memory**: resident set size increase for building the 1024-env batch.
+* **Memory**: resident set size increase for building the 1024-env batch, plus the
+  collision worker's whole resident set.
 """
 
 from __future__ import annotations
@@ -18,13 +20,14 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
+from karl.sim.env_config import load_env_config
 from karl.sim.vec_env import ACTION_SPACE, OBSERVATION_SPACE, KarlVecEnv
 
 
-def rss_mib() -> float:
-    """Current resident set size of this process (MiB), from /proc."""
+def rss_mib(pid: int | str = "self") -> float:
+    """Resident set size (MiB) of a process (this one by default), from /proc."""
     try:
-        with open("/proc/self/status") as f:
+        with open(f"/proc/{pid}/status") as f:
             for line in f:
                 if line.startswith("VmRSS:"):
                     return int(line.split()[1]) / 1024.0
@@ -77,10 +80,10 @@ class ZeroCostVecEnv(VecEnv):
         return [False] * self.num_envs
 
 
-def bench_raw(num_envs: int = 1024, steps: int = 100, seed: int = 0) -> dict[str, float]:
+def bench_raw(num_envs: int = 1024, steps: int = 100, seed: int = 0, worker: bool = True) -> dict[str, float]:
     gc.collect()
     rss0 = rss_mib()
-    env = KarlVecEnv(num_envs, seed=seed)
+    env = KarlVecEnv(num_envs, load_env_config().replace(collision_worker=worker), seed=seed)
     rss1 = rss_mib()
     rng = np.random.default_rng(seed)
     env.reset()
@@ -91,15 +94,19 @@ def bench_raw(num_envs: int = 1024, steps: int = 100, seed: int = 0) -> dict[str
     for k in range(steps):
         env.step(actions[5 + k])
     dt = time.perf_counter() - t
+    proc = env.sim._worker
+    rss_worker = rss_mib(proc.pid) if proc is not None else 0.0
     out = {
         "num_envs": num_envs,
         "steps": steps,
         "env_steps_per_s": num_envs * steps / dt,
         "ms_per_batch_step": 1e3 * dt / steps,
-        "rss_mib_for_envs": rss1 - rss0,
+        "rss_mib_for_envs": rss1 - rss0 + rss_worker,
+        "rss_mib_worker": rss_worker,
         "rss_mib_total": rss_mib(),
+        "collision_worker": worker,
     }
-    del env
+    env.close()
     return out
 
 
@@ -121,7 +128,9 @@ def _ppo_rate(venv: VecEnv, n_steps: int, batch_size: int, iterations: int, seed
 
 def bench_ppo(num_envs: int = 256, n_steps: int = 64, batch_size: int = 4096, iterations: int = 3, seed: int = 0):
     zero = _ppo_rate(ZeroCostVecEnv(num_envs), n_steps, batch_size, iterations, seed)
-    karl = _ppo_rate(KarlVecEnv(num_envs, seed=seed), n_steps, batch_size, iterations, seed)
+    env = KarlVecEnv(num_envs, load_env_config().replace(collision_worker=True), seed=seed)
+    karl = _ppo_rate(env, n_steps, batch_size, iterations, seed)
+    env.close()
     return {
         "num_envs": num_envs, "n_steps": n_steps, "batch_size": batch_size, "n_epochs": 5,
         "zero_cost_steps_per_s": zero, "karl_steps_per_s": karl, "ratio": karl / zero,
@@ -130,7 +139,10 @@ def bench_ppo(num_envs: int = 256, n_steps: int = 64, batch_size: int = 4096, it
 
 def bench_sim(num_envs: int = 1024, steps: int = 100, ppo: bool = True, seed: int = 0) -> dict[str, Any]:
     """All sim figures of the foundation issue in one run (JSON-able dict)."""
-    out: dict[str, Any] = {"raw": bench_raw(num_envs, steps, seed)}
+    out: dict[str, Any] = {
+        "raw": bench_raw(num_envs, steps, seed, worker=True),
+        "raw_single_process": bench_raw(num_envs, steps, seed, worker=False),
+    }
     out["targets"] = {"env_steps_per_s": 100_000, "ppo_ratio": 0.7, "rss_mib_for_1024_envs": 2048}
     if ppo:
         out["ppo"] = bench_ppo(seed=seed)

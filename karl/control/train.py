@@ -226,7 +226,8 @@ def train_stage(
             )
         init_policy = prev
     _seed_everything(seed + stage_index)
-    env_cfg = stage.env_config()
+    # the collision worker overlaps MuJoCo with the rest of the step (same results, faster)
+    env_cfg = stage.env_config().replace(collision_worker=n_envs >= 64)
     env = KarlVecEnv(n_envs, env_cfg, stage.reward, seed=seed + 1000 * stage_index)
     venv = VecNormalize(env, norm_obs=True, norm_reward=True, clip_obs=10.0, gamma=ppo_cfg.gamma)
     n_steps = ppo_cfg.n_steps
@@ -272,6 +273,7 @@ def train_stage(
             f"continue with `karl train --stage {stage_index} --curriculum {curriculum.name} --out {out} --resume`"
         ) from None
     save(False)
+    env.close()
     summary = {
         **meta, "steps": int(model.num_timesteps), "wall_s": prior_wall + time.perf_counter() - t0,
         "promoted": cb.promoted, "success_rate": cb.success_rate, "episodes": cb.episodes,

@@ -177,10 +177,10 @@ def _costs_object_frame(
     R_ot = np.swapaxes(R_wo, 1, 2) @ T_world_tcp[:, :3, :3]
     p_ot = (np.swapaxes(R_wo, 1, 2) @ (T_world_tcp[:, :3, 3] - t_wo)[..., None])[..., 0]
     dp = np.linalg.norm(p_ot[:, None, :] - p_og[None], axis=-1)
-    # c_i = <column i of R_ot, column i of R_og>
-    c = np.einsum("nki,gki->ngi", R_ot, R_og)
-    tr = c.sum(-1)
-    tr_flip = -c[..., 0] - c[..., 1] + c[..., 2]
+    # c_i = <column i of R_ot, column i of R_og>, one (N, 3) @ (3, G) product per column
+    c0, c1, c2 = (R_ot[:, :, i] @ R_og[:, :, i].T for i in range(3))
+    tr = c0 + c1 + c2
+    tr_flip = c2 - c0 - c1
     flip = tr_flip > tr
     ang = np.arccos(np.clip((np.maximum(tr, tr_flip) - 1.0) / 2.0, -1.0, 1.0))
     D = dp + cfg.rot_weight * ang

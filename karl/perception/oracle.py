@@ -171,7 +171,7 @@ def oracle_observe(
     N = len(T_world_obj)
     T_cam_obj = invert(T_world_cam) @ T_world_obj
     kp = np.zeros((1, 3)) if keypoints_obj is None else np.asarray(keypoints_obj, float)
-    p_cam_kp = np.einsum("nij,kj->nki", T_cam_obj[:, :3, :3], kp) + T_cam_obj[:, None, :3, 3]
+    p_cam_kp = kp @ np.swapaxes(T_cam_obj[:, :3, :3], 1, 2) + T_cam_obj[:, None, :3, 3]
     vis_kp = frustum_visibility(p_cam_kp, cc)
     if occluded is not None:
         if occluded.shape != vis_kp.shape:

@@ -44,6 +44,7 @@ from karl.control.rewards import DEFAULT_WEIGHTS, TERM_NAMES, RewardInputs, Rewa
 from karl.errors import KarlError
 from karl.geometry import invert, make_T, mat_to_quat, transform_points
 from karl.objects.spec import ObjectSpec
+from karl.sim.collisions import CollisionWorker, collide_batch
 from karl.sim.config import SceneConfig, get_motion, get_workspace, load_camera_config, load_robot_config
 from karl.sim.env_config import EnvConfig
 from karl.grasping.select import GraspSelectionConfig, select_grasps
@@ -226,6 +227,11 @@ class BatchedSim:
         self._is_pad = info.geom_is_pad
         self._is_obj = info.geom_is_object
         self._has_obstacles = info.obstacle_geoms.size > 0
+        # A collision worker process overlaps MuJoCo with the numpy work (not with obstacles:
+        # their occlusion rays need this process's MjData in step).
+        self._worker: CollisionWorker | None = None
+        if self.cfg.collision_worker and not self._has_obstacles:
+            self._worker = CollisionWorker(self.obj, self.cfg.scene, self.n, self.model.nq)
 
         self._ray_group = np.array([1, 0, 0, 0, 0, 0], dtype=np.uint8)  # static world only
 
@@ -378,35 +384,24 @@ class BatchedSim:
         T[:, :3, :3] = T_world_obj[:, :3, :3] @ Rz
         return T
 
-    def _mujoco_pass(self) -> np.ndarray:
-        """Per env: set the state, ``mj_kinematics`` + ``mj_collision`` (and ``mj_camlight`` when
-        obstacles need occlusion rays).  Returns collisions: robot contacts with anything except
-        the fingers touching the object."""
-        m = self.model
-        qpos = self._qpos
-        ia = self.info.arm_qpos_adr
-        qpos[:, ia] = self.q
+    def _write_states(self, qpos: np.ndarray) -> None:
+        """Kinematic states (arm joints, object pose; fingers open) into ``qpos`` (N, nq).
+
+        Fingers stay at the open position for contact tests: in kinematic mode a closure is
+        decided by the grasp test, and closed kinematic fingers would overlap the object."""
+        qpos[:] = self.info.home_qpos
+        qpos[:, self.info.arm_qpos_adr] = self.q
         oa = self.info.object_qpos_adr
         qpos[:, oa : oa + 3] = self.motion.p_world_obj
         qpos[:, oa + 3 : oa + 7] = self.motion.q_world_obj
-        # Fingers stay at the open position for contact tests: in kinematic mode a closure is
-        # decided by the grasp test, and closed kinematic fingers would overlap the object.
+
+    def _mujoco_pass(self) -> np.ndarray:
+        """Collisions of this step, in-process (and cameras placed for occlusion rays)."""
+        self._write_states(self._qpos)
         out = np.zeros(self.n, bool)
-        is_pad, is_obj = self._is_pad, self._is_obj
-        kin, col, cam = mujoco.mj_kinematics, mujoco.mj_collision, mujoco.mj_camlight
-        need_cam = self._has_obstacles
-        for i, d in enumerate(self.datas):
-            d.qpos[:] = qpos[i]
-            kin(m, d)
-            col(m, d)
-            if need_cam:
-                cam(m, d)
-            if d.ncon:
-                g1 = d.contact.geom1[: d.ncon]
-                g2 = d.contact.geom2[: d.ncon]
-                allowed = (is_pad[g1] & is_obj[g2]) | (is_pad[g2] & is_obj[g1])
-                out[i] = not allowed.all()
-        return out
+        return collide_batch(
+            self.model, self.datas, self._qpos, self._is_pad, self._is_obj, out, camlight=self._has_obstacles
+        )
 
     def _write_obs(self, idx: np.ndarray | slice = slice(None)) -> None:
         self._obs[idx] = build_observation(
@@ -452,7 +447,11 @@ class BatchedSim:
         self._P_g_cache = P_g
         T_world_obj = make_T(self.motion.p_world_obj, self.motion.q_world_obj)
         # 5. perception (oracle) + EKF
-        self.collision = self._mujoco_pass()
+        if self._worker is not None:
+            self._write_states(self._worker.qpos)
+            self._worker.start()
+        else:
+            self.collision = self._mujoco_pass()
         in_blackout = (t >= self.blackout[:, 0]) & (t < self.blackout[:, 1])
         occluded = None
         if self._has_obstacles:
@@ -487,6 +486,8 @@ class BatchedSim:
         held = close_ok.copy()
         if cfg.physics_check and close_ok.any():
             held[close_ok] = self._physics_confirm(np.where(close_ok)[0])
+        if self._worker is not None:
+            self.collision = self._worker.wait()
         failed = close_now & ~held
         self.closed |= close_now
         self.attempts += failed
@@ -522,6 +523,12 @@ class BatchedSim:
         self.outcome = outcome
         self._write_obs()
         return StepResult(self._obs, reward.astype(np.float32), term, trunc, terms)
+
+    def close(self) -> None:
+        """Stop the collision worker, if any."""
+        if self._worker is not None:
+            self._worker.close()
+            self._worker = None
 
     # ------------------------------------------------------------------ physics
     def _physics_confirm(self, idx: np.ndarray) -> np.ndarray:

@@ -48,6 +48,7 @@ class EnvConfig:
     close_threshold: float = 0.5
     reopen_delay: float = 0.5
     max_grasp_attempts: int = 3
+    collision_worker: bool = False
 
     def validate(self) -> None:
         if self.scene not in SCENES:

@@ -59,7 +59,8 @@ class KarlVecEnv(VecEnv):
         from karl.control.rewards import RewardTable
 
         sim = self.sim
-        if cfg.object != sim.cfg.object or cfg.scene != sim.cfg.scene:
+        if cfg.object != sim.cfg.object or cfg.scene != sim.cfg.scene or cfg.collision_worker != sim.cfg.collision_worker:
+            sim.close()
             self.sim = BatchedSim(self.num_envs, cfg, reward_weights, seed=int(sim.rng.integers(2**31)))
         else:
             sim.cfg = cfg
@@ -114,7 +115,7 @@ class KarlVecEnv(VecEnv):
         return obs.copy(), r.reward.copy(), dones, infos
 
     def close(self) -> None:
-        pass
+        self.sim.close()
 
     def seed(self, seed: int | None = None) -> Sequence[None | int]:
         self._pending_seed = seed
