@@ -379,7 +379,6 @@ class BatchedPoseEKF:
             zq = np.where(fresh[:, None], zq_meas,
                           np.where(stale[:, None], self._z_last_q, np.array([1.0, 0.0, 0.0, 0.0])))
         rs = np.where(stale, self._stale_scale, 1.0)  # (N,) R multiplier
-        MN = M * N
         use_r, rs_r = self._tile(use), self._tile(rs)
 
         # --- innovation y = [p_meas − p, log(q_meas ⊗ q⁻¹)] on every model row

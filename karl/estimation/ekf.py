@@ -120,6 +120,18 @@ def _rot_jl_rows(x, y, z, dt):
     return R, J
 
 
+def pose_measurement(T_world_obj: ArrayLike | None) -> tuple[NDArray | None, NDArray | None]:
+    """Split a measured pose (4, 4) into (p (3,), q (4,)); None stays None, non-finite → NaN."""
+    if T_world_obj is None:
+        return None, None
+    T = np.asarray(T_world_obj, dtype=float)
+    if T.shape != (4, 4):
+        raise EstimatorStateError(f"T_world_obj must be (4, 4), got {T.shape}")
+    if not np.isfinite(T).all():
+        return np.full(3, np.nan), np.full(4, np.nan)
+    return T[:3, 3], mat_to_quat(T[:3, :3])
+
+
 class PoseEKF:
     """Error-state EKF for one object: pose ``T_world_obj`` and twist, world frame (fixed Q).
 
@@ -273,14 +285,7 @@ class PoseEKF:
         re-uses the last accepted pose (R scaled by ``loss.stale_r_scale``); neither resets
         :attr:`time_since_update`.
         """
-        if T_world_obj is None:
-            return self.update_pq(None, None)
-        T = np.asarray(T_world_obj, dtype=float)
-        if T.shape != (4, 4):
-            raise EstimatorStateError(f"T_world_obj must be (4, 4), got {T.shape}")
-        if not np.isfinite(T).all():
-            return self.update_pq(np.full(3, np.nan), np.full(4, np.nan))
-        return self.update_pq(T[:3, 3], mat_to_quat(T[:3, :3]))
+        return self.update_pq(*pose_measurement(T_world_obj))
 
     def update_pq(self, p_world_obj: ArrayLike | None, q_world_obj: ArrayLike | None) -> bool:
         """Like :meth:`update` with position ``p_world_obj`` (3,) m and quaternion ``q_world_obj`` (4,) wxyz.

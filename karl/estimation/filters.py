@@ -7,10 +7,10 @@ from numpy.typing import ArrayLike, NDArray
 
 from karl.estimation.batched import BatchedPoseEKF
 from karl.estimation.config import EKFConfig, load_ekf_config
-from karl.estimation.ekf import EstimatorStateError, PoseEKF
+from karl.estimation.ekf import EstimatorStateError, PoseEKF, pose_measurement
 from karl.estimation.gating import grasp_allowed_for
 from karl.estimation.model import STATUS_NAMES
-from karl.geometry import make_T, mat_to_quat
+from karl.geometry import make_T
 
 FloatArray = NDArray[np.float64]
 
@@ -59,14 +59,7 @@ class AdaptivePoseEKF:
 
     def update(self, T_world_obj: ArrayLike | None) -> bool:
         """Fuse a perceived pose ``T_world_obj`` (4, 4), or ``None`` when the mask is lost."""
-        if T_world_obj is None:
-            return self.update_pq(None, None)
-        T = np.asarray(T_world_obj, dtype=float)
-        if T.shape != (4, 4):
-            raise EstimatorStateError(f"T_world_obj must be (4, 4), got {T.shape}")
-        if not np.isfinite(T).all():
-            return self.update_pq(np.full(3, np.nan), np.full(4, np.nan))
-        return self.update_pq(T[:3, 3], mat_to_quat(T[:3, :3]))
+        return self.update_pq(*pose_measurement(T_world_obj))
 
     def step(self, dt: float, T_world_obj: ArrayLike | None) -> bool:
         """``predict(dt)`` then ``update(T_world_obj)``; an uninitialised filter only initialises."""
