@@ -145,5 +145,6 @@ def bench_sim(num_envs: int = 1024, steps: int = 100, ppo: bool = True, seed: in
     }
     out["targets"] = {"env_steps_per_s": 100_000, "ppo_ratio": 0.7, "rss_mib_for_1024_envs": 2048}
     if ppo:
-        out["ppo"] = bench_ppo(seed=seed)
+        out["ppo"] = bench_ppo(seed=seed)  # the training set-up: 256 envs x 64 steps
+        out["ppo_1024_envs"] = bench_ppo(num_envs=1024, iterations=2, seed=seed)
     return out
