@@ -195,8 +195,6 @@ class BatchedSim:
         probs = np.array([self.cfg.motions[m] for m in names], float)
         self._motion_probs = probs / probs.sum()
         self._motions = [get_motion(m) for m in names]
-        if hasattr(self, "motion"):
-            self.motion = ObjectMotion(self.n, self.workspace, self.obj.rest_height)
 
     def _init_frames(self) -> None:
         """Fixed offsets from the flange (``tool0``) read off the model at home."""

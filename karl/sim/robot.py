@@ -182,8 +182,10 @@ def _set_inertial(body: mujoco.MjsBody, link) -> None:
         body.explicitinertial = True
 
 
-def add_ur5e(spec: mujoco.MjSpec, parent: mujoco.MjsBody, cfg: RobotConfig, *, visual: bool) -> mujoco.MjsBody:
-    """Add the UR5e chain below ``parent``; returns the body that carries ``tool0``.
+def add_ur5e(
+    spec: mujoco.MjSpec, parent: mujoco.MjsBody, cfg: RobotConfig, *, visual: bool
+) -> tuple[mujoco.MjsBody, np.ndarray]:
+    """Add the UR5e chain below ``parent``; returns the body carrying ``tool0`` and ``T_body_tool0``.
 
     Fixed URDF joints are folded into their parent bodies' frames.
     """

@@ -53,24 +53,6 @@ class KarlVecEnv(VecEnv):
         self._ep_len = np.zeros(self.num_envs, int)
         self._pending_seed: int | None = None
 
-    # -- stage switching (curriculum) -------------------------------------------
-    def set_stage(self, cfg: EnvConfig, reward_weights: RewardWeights) -> None:
-        """Swap env settings and reward weights; all envs restart on the next step."""
-        from karl.control.rewards import RewardTable
-
-        sim = self.sim
-        if cfg.object != sim.cfg.object or cfg.scene != sim.cfg.scene or cfg.collision_worker != sim.cfg.collision_worker:
-            sim.close()
-            self.sim = BatchedSim(self.num_envs, cfg, reward_weights, seed=int(sim.rng.integers(2**31)))
-        else:
-            sim.cfg = cfg
-            sim.reward_table = RewardTable(reward_weights)
-            sim.workspace = __import__("karl.sim.config", fromlist=["get_workspace"]).get_workspace(cfg.workspace)
-            sim._configure_motions()
-            sim.reset(np.arange(self.num_envs))
-        self._ep_return[:] = 0
-        self._ep_len[:] = 0
-
     # -- VecEnv API ---------------------------------------------------------------
     def reset(self) -> np.ndarray:
         if self._pending_seed is not None:
