@@ -154,21 +154,32 @@ def test_malformed_config_file_is_a_clear_error(tmp_path: Path):
 
 
 def test_collision_worker_process_gives_identical_steps():
+    """Worker + work sharing (the main process takes chunks from the back) = the in-process pass."""
+    from karl.sim.collisions import CHUNK
+
+    n = 5 * CHUNK + 7  # several chunks and a ragged one, so both processes compute some
     cfg = load_env_config().replace(start="random", start_noise=1.0)
-    a = KarlVecEnv(32, cfg, seed=5)
-    b = KarlVecEnv(32, cfg.replace(collision_worker=True), seed=5)
+    a = KarlVecEnv(n, cfg, seed=5)
+    b = KarlVecEnv(n, cfg.replace(collision_worker=True), seed=5)
     try:
         a.reset()
         b.reset()
         rng = np.random.default_rng(0)
         n_coll = 0
         for _ in range(40):
-            act = rng.uniform(-1, 1, (32, 7)).astype(np.float32)
+            act = rng.uniform(-1, 1, (n, 7)).astype(np.float32)
             oa, ra, da, _ = a.step(act)
             ob, rb, db, _ = b.step(act)
             assert np.array_equal(oa, ob) and np.array_equal(ra, rb) and np.array_equal(da, db)
             assert np.array_equal(a.sim.collision, b.sim.collision)
             n_coll += a.sim.collision.sum()
+        # one pass where the main process joins at once: both halves computed, flags unchanged
+        w, sim = b.sim._worker, b.sim
+        sim._write_states(w.qpos)
+        w.start()
+        here = w.help(sim.model, sim.datas, sim._is_pad, sim._is_obj)
+        assert np.array_equal(w.wait(), sim._mujoco_pass())
+        assert 0 < here < n
         assert n_coll > 0  # the comparison covered real collisions
     finally:
         b.close()

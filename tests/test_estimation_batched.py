@@ -21,7 +21,7 @@ from karl.estimation import (
     load_ekf_config,
     make_pose_filter,
 )
-from karl.estimation.batched import spd_inv3
+from karl.estimation.kernels import innovation_rows
 from karl.estimation.scenarios import noisy_measurements, speed_change_tracks
 from karl.geometry import quat_mul, random_quat, rotvec_to_quat
 
@@ -127,15 +127,24 @@ def test_reset_by_mask_indices_and_first_measurement():
         BatchedPoseEKF(0, CFG)
 
 
-def test_spd_inv3_matches_numpy_and_flags_non_pd():
+def _innovation_inverse(S: np.ndarray, r: float = 0.0):
+    """S⁻¹ and log det S from the update kernel, with the rotational block set to ``S − r I``."""
+    n = len(S)
+    Pa = np.zeros((n, 6, 6))
+    Pa[:, :3, :3] = S - r * np.eye(3)
+    z3, q = np.zeros((n, 3)), np.tile([1.0, 0, 0, 0], (n, 1))
+    out = innovation_rows(z3, q, np.ones((n, 3)), Pa, z3, q, np.ones(n, bool), np.ones(n), np.full(n, r))
+    return out[2], out[6]
+
+
+def test_innovation_inverse_matches_numpy_and_flags_non_pd():
     rng = np.random.default_rng(2)
     A = rng.normal(size=(100, 3, 3))
     S = A @ A.transpose(0, 2, 1) + 0.1 * np.eye(3)
-    Si, ld = spd_inv3(S)
+    Si, ld = _innovation_inverse(S, r=0.05)
     np.testing.assert_allclose(Si, np.linalg.inv(S), rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(ld, np.linalg.slogdet(S)[1], atol=1e-10)
-    bad = np.diag([1.0, -1.0, 1.0])[None]
-    Si, ld = spd_inv3(bad)
+    Si, ld = _innovation_inverse(np.diag([1.0, -1.0, 1.0])[None])
     assert np.isnan(Si).any() and np.isnan(ld).all()
 
 

@@ -39,6 +39,7 @@ from karl.estimation.adaptive import (
 from karl.estimation.config import EKFConfig, load_ekf_config
 from karl.estimation.ekf import EstimatorStateError
 from karl.estimation.gating import grasp_allowed_for, valid_pose_measurements
+from karl.estimation.kernels import correct_rows, innovation_rows, predict_rows
 from karl.estimation.model import (
     DIM_DX,
     STATUS_ACCEPTED,
@@ -50,18 +51,15 @@ from karl.estimation.model import (
     gate_threshold,
     initial_covariance,
     measurement_noise_diag,
-    left_jacobian,
 )
 from karl.geometry import (
-    make_T,
-    mat_to_quat,
     quat_conj,
     quat_mul,
     quat_normalize,
-    quat_to_mat,
     quat_to_rotvec,
     rotvec_to_quat,
 )
+from karl.geometry.jit import make_T_batch, mat_to_quat_batch
 from filterpy.common import Q_continuous_white_noise
 
 FloatArray = NDArray[np.float64]
@@ -69,53 +67,6 @@ FloatArray = NDArray[np.float64]
 _LOG_2PI = float(np.log(2.0 * np.pi))
 _IDX_LIN = [0, 1, 2, 6, 7, 8]
 _IDX_ANG = [3, 4, 5, 9, 10, 11]
-
-
-def spd_inv3(S: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """Inverse and log-determinant of symmetric positive-definite 3×3 matrices ``S`` (N, 3, 3).
-
-    Closed-form Cholesky ``S = L Lᵀ`` on contiguous (N,) vectors (much faster than a LAPACK call
-    per matrix), then ``S⁻¹ = L⁻ᵀ L⁻¹``.  Returns ``(S⁻¹ (N, 3, 3), log det S (N,))``; NaN where
-    ``S`` is not positive definite.
-    """
-    n = S.shape[0]
-    St = np.ascontiguousarray(S.reshape(n, 9).T)  # (9, N), row k = entry (k // 3, k % 3)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        l00 = np.sqrt(St[0])
-        m00 = 1.0 / l00
-        l10 = St[3] * m00
-        l20 = St[6] * m00
-        l11 = np.sqrt(St[4] - l10 * l10)
-        m11 = 1.0 / l11
-        l21 = (St[7] - l20 * l10) * m11
-        l22 = np.sqrt(St[8] - l20 * l20 - l21 * l21)
-        m22 = 1.0 / l22
-        m10 = -l10 * m00 * m11  # M = L⁻¹ (lower triangular)
-        m21 = -l21 * m11 * m22
-        m20 = -(l20 * m00 + l21 * m10) * m22
-        out = np.empty((9, n))  # S⁻¹ = Mᵀ M
-        out[0] = m00 * m00 + m10 * m10 + m20 * m20
-        out[1] = out[3] = m10 * m11 + m20 * m21
-        out[2] = out[6] = m20 * m22
-        out[4] = m11 * m11 + m21 * m21
-        out[5] = out[7] = m21 * m22
-        out[8] = m22 * m22
-        logdet = 2.0 * np.log(l00 * l11 * l22)
-    return np.ascontiguousarray(out.T).reshape(n, 3, 3), logdet
-
-
-def _skew(a: FloatArray) -> FloatArray:
-    """``[a]×`` for (N, 3) -> (N, 3, 3)."""
-    x, y, z = a[:, 0], a[:, 1], a[:, 2]
-    o = np.zeros_like(x)
-    return np.stack([o, -z, y, z, o, -x, -y, x, o], -1).reshape(-1, 3, 3)
-
-
-def _sym(P: FloatArray) -> FloatArray:
-    """``½ (P + Pᵀ)`` over the last two axes (a new array)."""
-    out = np.add(P, np.swapaxes(P, -1, -2))
-    out *= 0.5
-    return out
 
 
 class BatchedPoseEKF:
@@ -244,9 +195,9 @@ class BatchedPoseEKF:
         if k == 0:
             return
         if T_world_obj is not None:
-            T = np.broadcast_to(np.asarray(T_world_obj, dtype=float), (k, 4, 4))
+            T = np.ascontiguousarray(np.broadcast_to(np.asarray(T_world_obj, dtype=float), (k, 4, 4)))
             p = T[:, :3, 3]
-            q = mat_to_quat(T[:, :3, :3])
+            q = mat_to_quat_batch(T)
         else:
             if p_world_obj is None or q_world_obj is None:
                 raise EstimatorStateError("reset needs T_world_obj or both p_world_obj and q_world_obj")
@@ -313,33 +264,16 @@ class BatchedPoseEKF:
         self._model_for(dt)
         if self.adaptive:
             self._mix()
-        phi = self._w * dt  # (MN, 3) rad
-        dq = rotvec_to_quat(phi)  # exp(w dt)
-        q = quat_mul(dq, self._q)
-        self._q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-        self._p = self._p + self._v * dt
-        # translational: F = [[1, dt], [0, 1]] per axis -> C' = F C Fᵀ + q_a [dt³/3, dt²/2, dt]
-        a, b, d = self._C[:, 0], self._C[:, 1], self._C[:, 2]
-        qa = self.accel_density[:, None] * self._q_unit_lin
-        C = np.empty_like(self._C)
-        C[:, 0] = a + 2.0 * dt * b + dt * dt * d
-        C[:, 1] = b + dt * d
-        C[:, 2] = d
-        self._C = C + qa
-        # rotational: F = [[R(w dt), dt J_l(w dt)], [0, I]]
-        Fa = np.empty(self._Pa.shape)
-        Fa[:, 0:3, 0:3] = quat_to_mat(dq)
-        Fa[:, 0:3, 3:6] = left_jacobian(phi) * dt
-        Fa[:, 3:6] = self._F_low
-        Ft = np.ascontiguousarray(np.swapaxes(Fa, 1, 2))  # (matmul is slow on transposed views)
-        Pa = Fa @ self._Pa @ Ft  # P⁻ = F P Fᵀ + Q
-        Pa += self.ang_accel_density[:, None, None] * self._Q_unit
-        self._Pa = _sym(Pa)
+        # p ← p + v dt, q ← exp(w dt) ⊗ q; translational C' = F C Fᵀ + q_a [dt³/3, dt²/2, dt] with
+        # F = [[1, dt], [0, 1]] per axis; rotational Pa' = F Pa Fᵀ + q_α Q with
+        # F = [[R(w dt), dt J_l(w dt)], [0, I]]  (compiled row loop, karl.estimation.kernels)
+        self._p, self._q, self._C, self._Pa = predict_rows(
+            self._p, self._q, self._v, self._w, self._C, self._Pa, float(dt), self._q_unit_lin,
+            self.accel_density, self.ang_accel_density, self._Q_unit,
+        )
         self.time_since_update = np.where(self.initialized, self.time_since_update + dt, np.inf)
         self._t_rej += dt
         self._combined = None
-
-    _F_low = np.hstack([np.zeros((3, 3)), np.eye(3)])  # rows [0 I] of F
 
     # ------------------------------------------------------------------ update
     def update(
@@ -381,65 +315,23 @@ class BatchedPoseEKF:
         rs = np.where(stale, self._stale_scale, 1.0)  # (N,) R multiplier
         use_r, rs_r = self._tile(use), self._tile(rs)
 
-        # --- innovation y = [p_meas − p, log(q_meas ⊗ q⁻¹)] on every model row
-        yp = self._tile(zp) - self._p  # (MN, 3) m
-        ya = quat_to_rotvec(quat_mul(self._tile(zq), quat_conj(self._q)))  # (MN, 3) rad
-        if not all_fresh:
-            yp[~use_r] = 0.0
-            ya[~use_r] = 0.0
+        # --- innovation y = [p_meas − p, log(q_meas ⊗ q⁻¹)] on every model row; translational
+        # s = var_p + r per axis, rotational S = P_θθ + r I (3×3); d² = yᵀ S⁻¹ y (S is block-diagonal)
         rp = rs_r * self._r_p  # (MN,) m²
         ra = rs_r * self._r_th  # (MN,) rad²
-        # translational, per axis: s = var_p + r,  d² = |y_p|² / s
-        a, b, d = self._C[:, 0], self._C[:, 1], self._C[:, 2]
-        s = a + rp
-        d2p = np.einsum("ni,ni->n", yp, yp) / s
-        # rotational: S = P_θθ + r I (3×3)
-        Pa = self._Pa
-        Si, logdet_a = spd_inv3(Pa[:, :3, :3] + ra[:, None, None] * np.eye(3))
-        Siy = np.einsum("nij,nj->ni", Si, ya)
-        d2r = np.einsum("ni,ni->n", ya, Siy)
-        d2 = d2p + d2r  # yᵀ S⁻¹ y (S is block-diagonal)
+        yp, ya, Si, s, d2p, d2r, logdet_a = innovation_rows(
+            self._p, self._q, self._C, self._Pa, self._tile(zp), self._tile(zq), use_r, rp, ra
+        )
+        d2 = d2p + d2r
         d2f = np.where(np.isfinite(d2), d2, np.inf)
         d2_env = d2f if M == 1 else np.min(d2f.reshape(M, N), axis=0)
         passed = use & (d2_env <= self._gate)  # gated out only when every model rejects it
         passed_r = self._tile(passed) & np.isfinite(d2)
         all_passed = bool(passed_r.all())
-
-        # --- translational correction in closed form: K = [a, b]/s per axis, Joseph form
-        k1, k2 = a / s, b / s
-        if not all_passed:
-            k1 = np.where(passed_r, k1, 0.0)
-            k2 = np.where(passed_r, k2, 0.0)
-        # P⁺ = (I − K H) C (I − K H)ᵀ + K r Kᵀ with H = [1 0]
-        C = np.empty_like(self._C)
-        C[:, 0] = (1.0 - k1) ** 2 * a + rp * k1 * k1
-        C[:, 1] = (1.0 - k1) * (b - k2 * a) + rp * k1 * k2
-        C[:, 2] = d - 2.0 * k2 * b + k2 * k2 * a + rp * k2 * k2
-        self._C = C
-        self._p = self._p + k1[:, None] * yp  # δp = k1 y_p
-        self._v = self._v + k2[:, None] * yp  # δv = k2 y_p
-
-        # --- rotational correction: K = P Hᵀ S⁻¹ (6×3), Joseph form, reset Jacobian
-        K = Pa[:, :, :3] @ Si
-        Kt = Si @ Pa[:, :3, :]  # Kᵀ = S⁻¹ H P (S, P symmetric), contiguous
-        if not all_passed:
-            K = np.where(passed_r[:, None, None], K, 0.0)
-            Kt = np.where(passed_r[:, None, None], Kt, 0.0)
-        dxa = np.einsum("nij,nj->ni", K, ya)  # [δθ, δω]
-        # Joseph form with H = [I₃ 0] and R = r I:  M = (I − K H) P = P − K P[:3],
-        # P⁺ = M (I − K H)ᵀ + K R Kᵀ = M − (M[:, :3] − r K) Kᵀ   (exact for any gain K)
-        Mj = Pa - K @ Pa[:, :3, :]
-        Pa = Mj - (Mj[:, :, :3] - ra[:, None, None] * K) @ Kt
-        # re-centre q ← exp(δθ) ⊗ q; P_θ· ← G P_θ·, P_·θ ← P_·θ Gᵀ with G = I + ½[δθ]×
-        h = 0.5 * dxa[:, 0:3]
-        G = np.eye(3) + _skew(h)
-        Pa[:, 0:3] = G @ Pa[:, 0:3]
-        Pa[:, :, 0:3] = Pa[:, :, 0:3] @ np.ascontiguousarray(np.swapaxes(G, 1, 2))
-        self._Pa = _sym(Pa)
-        qn = quat_mul(rotvec_to_quat(dxa[:, 0:3]), self._q)
-        qn /= np.linalg.norm(qn, axis=-1, keepdims=True)
-        self._q = qn if all_passed else np.where(passed_r[:, None], qn, self._q)
-        self._w = self._w + dxa[:, 3:6]
+        # --- correction (Joseph form) and error reset on the passed rows, see correct_rows
+        self._p, self._q, self._v, self._w, self._C, self._Pa = correct_rows(
+            self._p, self._q, self._v, self._w, self._C, self._Pa, yp, ya, Si, s, passed_r, rp, ra
+        )
         if self.adaptive:
             loglik = (-0.5 * (d2 + 3.0 * np.log(s) + logdet_a + 6 * _LOG_2PI)).reshape(M, N).T  # (N, M)
             self.mode_probs = update_mode_probs(self.mode_probs, loglik, passed)
@@ -575,7 +467,7 @@ class BatchedPoseEKF:
     @property
     def T_world_obj(self) -> FloatArray:
         """Mean poses (N, 4, 4)."""
-        return make_T(self.p, self.q)
+        return make_T_batch(np.ascontiguousarray(self.p), np.ascontiguousarray(self.q))
 
     @property
     def mahalanobis(self) -> FloatArray:

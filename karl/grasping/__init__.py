@@ -3,7 +3,7 @@
 * :class:`GraspGenerator` — protocol for grasp proposal; :class:`AntipodalSampler` implements
   it here (the paper uses Contact-GraspNet, which does not run on these machines).
 * :func:`build_grasp_pool` — sample, verify in physics (close, lift, shake), rank, store.
-* :class:`SelectBestGrasp` / :func:`select_grasps` — closest reachable grasp with hysteresis,
+* :class:`SelectBestGrasp` / :func:`select_grasps` / :func:`select_grasp_targets` — closest reachable grasp with hysteresis,
   symmetric under the gripper's 180° flip.
 * :func:`grasp_held` / :func:`grasp_outcome` — held or empty from the finger opening.
 """
@@ -16,6 +16,7 @@ from karl.grasping.select import (
     SelectBestGrasp,
     grasp_distances,
     grasp_reachable,
+    select_grasp_targets,
     select_grasps,
 )
 from karl.grasping.verify import VerifyConfig, VerifyResult, hold_rate, run_trial, verify_grasps
@@ -41,6 +42,7 @@ __all__ = [
     "load_grasp_pool",
     "run_trial",
     "save_grasp_pool",
+    "select_grasp_targets",
     "select_grasps",
     "verify_grasps",
 ]

@@ -27,7 +27,11 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import math
+
 import numpy as np
+
+from karl.geometry.jit import njit
 
 #: Rotation of π about the TCP z axis (the 2F-85's symmetry).
 FLIP_Z = np.diag([-1.0, -1.0, 1.0, 1.0])
@@ -133,12 +137,17 @@ def select_grasps(
     if G == 0:
         idx = np.full(N, -1)
         return (idx, np.broadcast_to(np.eye(4), (N, 4, 4)).copy()) if return_pose else idx
-    if reach_fn is None:
-        D, flip, ok = _costs_object_frame(T_world_obj, T_world_tcp, T_obj_grasp, cfg)
-    else:  # an external test needs the world poses of every candidate
-        T_wg = np.einsum("nij,gjk->ngik", T_world_obj, T_obj_grasp)  # (N, G, 4, 4)
-        D, flip = grasp_distances(T_world_tcp, T_wg, cfg.rot_weight)
-        ok = grasp_reachable(T_wg, cfg) & np.asarray(reach_fn(T_wg), bool)
+    if reach_fn is None:  # compiled loop over envs and grasps, object-frame costs
+        idx, flip = _select_object_frame(T_world_obj, T_world_tcp, T_obj_grasp, cur, cfg, scores)
+        if not return_pose:
+            return idx
+        T = T_world_obj @ _flipped(T_obj_grasp, idx, flip)
+        T[idx < 0] = np.eye(4)
+        return idx, T
+    # an external test needs the world poses of every candidate
+    T_wg = np.einsum("nij,gjk->ngik", T_world_obj, T_obj_grasp)  # (N, G, 4, 4)
+    D, flip = grasp_distances(T_world_tcp, T_wg, cfg.rot_weight)
+    ok = grasp_reachable(T_wg, cfg) & np.asarray(reach_fn(T_wg), bool)
     if scores is not None and cfg.score_weight:
         D = D - cfg.score_weight * np.asarray(scores, float)[None, :]
     Dm = np.where(ok, D, np.inf)
@@ -160,39 +169,126 @@ def select_grasps(
     return idx, T
 
 
-def _costs_object_frame(
-    T_world_obj: np.ndarray, T_world_tcp: np.ndarray, T_obj_grasp: np.ndarray, cfg: GraspSelectionConfig
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Distances, flips and reachability (N, G) without forming N × G world poses.
+@njit
+def _grasp_cost(Rw, R_ot, p_ot, Tg, score_term, rot_weight, bound, max_up_sin, min_tcp_z, min_palm_z, tcp_offset,
+                base, reach_radius):
+    """``(D, flip)`` of pool grasp ``Tg`` for one env; ``D = inf`` when it is not reachable.
 
-    Distances are invariant under the rigid object transform, so they are computed with the
-    TCP expressed in the object frame; the reachability tests need only the world z row and
-    the world positions of the grasps, obtained with (N, 3, 3) @ (3, G) products.
+    When the rotation-free lower bound ``|p_ot − p_og| − score_term`` already reaches ``bound``,
+    that bound is returned instead of the exact cost (the grasp cannot beat ``bound``), which
+    saves the ``arccos`` for most of the pool.
     """
-    R_wo = T_world_obj[:, :3, :3]
-    t_wo = T_world_obj[:, :3, 3]
-    R_og = T_obj_grasp[:, :3, :3]  # (G, 3, 3)
-    p_og = T_obj_grasp[:, :3, 3]  # (G, 3)
-    # TCP in the object frame
-    R_ot = np.swapaxes(R_wo, 1, 2) @ T_world_tcp[:, :3, :3]
-    p_ot = (np.swapaxes(R_wo, 1, 2) @ (T_world_tcp[:, :3, 3] - t_wo)[..., None])[..., 0]
-    dp = np.linalg.norm(p_ot[:, None, :] - p_og[None], axis=-1)
-    # c_i = <column i of R_ot, column i of R_og>, one (N, 3) @ (3, G) product per column
-    c0, c1, c2 = (R_ot[:, :, i] @ R_og[:, :, i].T for i in range(3))
-    tr = c0 + c1 + c2
-    tr_flip = c2 - c0 - c1
-    flip = tr_flip > tr
-    ang = np.arccos(np.clip((np.maximum(tr, tr_flip) - 1.0) / 2.0, -1.0, 1.0))
-    D = dp + cfg.rot_weight * ang
-    # reachability in the world frame
-    z_world_z = R_wo[:, 2, :] @ R_og[:, :, 2].T  # (N, G): world z of each approach axis
-    p_world = R_wo @ p_og.T + t_wo[..., None]  # (N, 3, G)
-    ok = z_world_z <= np.sin(np.deg2rad(cfg.max_approach_up_deg))
-    ok &= p_world[:, 2] >= cfg.table_height + cfg.min_tcp_height
-    ok &= p_world[:, 2] - cfg.tcp_offset * z_world_z >= cfg.table_height + cfg.min_palm_height
-    base = np.asarray(cfg.robot_base, float)[None, :, None]
-    ok &= np.linalg.norm(p_world - base, axis=1) <= cfg.reach_radius
-    return D, flip, ok
+    # reachability in the world frame: approach z component and TCP position
+    zz = Rw[2, 0] * Tg[0, 2] + Rw[2, 1] * Tg[1, 2] + Rw[2, 2] * Tg[2, 2]
+    pz = Rw[2, 0] * Tg[0, 3] + Rw[2, 1] * Tg[1, 3] + Rw[2, 2] * Tg[2, 3] + Rw[2, 3]
+    if not (zz <= max_up_sin and pz >= min_tcp_z and pz - tcp_offset * zz >= min_palm_z):
+        return np.inf, False
+    px = Rw[0, 0] * Tg[0, 3] + Rw[0, 1] * Tg[1, 3] + Rw[0, 2] * Tg[2, 3] + Rw[0, 3]
+    py = Rw[1, 0] * Tg[0, 3] + Rw[1, 1] * Tg[1, 3] + Rw[1, 2] * Tg[2, 3] + Rw[1, 3]
+    if math.sqrt((px - base[0]) ** 2 + (py - base[1]) ** 2 + (pz - base[2]) ** 2) > reach_radius:
+        return np.inf, False
+    dx, dy, dz = p_ot[0] - Tg[0, 3], p_ot[1] - Tg[1, 3], p_ot[2] - Tg[2, 3]
+    lb = math.sqrt(dx * dx + dy * dy + dz * dz) - score_term
+    if lb >= bound:
+        return lb, False
+    c0 = R_ot[0, 0] * Tg[0, 0] + R_ot[1, 0] * Tg[1, 0] + R_ot[2, 0] * Tg[2, 0]
+    c1 = R_ot[0, 1] * Tg[0, 1] + R_ot[1, 1] * Tg[1, 1] + R_ot[2, 1] * Tg[2, 1]
+    c2 = R_ot[0, 2] * Tg[0, 2] + R_ot[1, 2] * Tg[1, 2] + R_ot[2, 2] * Tg[2, 2]
+    tr, tr_flip = c0 + c1 + c2, c2 - c0 - c1  # trace of R_otᵀ R_og and of its flipped variant
+    ang = math.acos(min(max((max(tr, tr_flip) - 1.0) / 2.0, -1.0), 1.0))
+    return lb + rot_weight * ang, tr_flip > tr
+
+
+@njit
+def _select_kernel(T_world_obj, T_world_tcp, T_obj_grasp, cur, scores, score_weight, rot_weight, hysteresis,
+                   max_up_sin, min_tcp_z, min_palm_z, tcp_offset, base, reach_radius):
+    """:func:`select_grasps` without ``reach_fn``, one env at a time.
+
+    Distances are invariant under the rigid object transform, so they are computed with the TCP
+    expressed in the object frame (``R_ot = R_woᵀ R_wt``, ``p_ot = R_woᵀ (p_wt − t_wo)``); the
+    reachability tests need only each grasp's world approach z component and world position.
+    Same distance, flip, reachability, hysteresis and first-minimum tie rule as the world-pose
+    path (``tests/test_grasps_select.py`` checks the two agree).  Returns ``(idx (N,), flip (N,))``:
+    the selected grasp (-1: none reachable) and whether its flipped variant is the target.
+    """
+    N, G = T_world_obj.shape[0], T_obj_grasp.shape[0]
+    idx_out = np.full(N, -1)
+    flip_out = np.zeros(N, np.bool_)
+    R_ot = np.empty((3, 3))
+    p_ot = np.empty(3)
+    for n in range(N):
+        Rw = T_world_obj[n]
+        for i in range(3):
+            p_ot[i] = 0.0
+            for k in range(3):
+                p_ot[i] += Rw[k, i] * (T_world_tcp[n, k, 3] - Rw[k, 3])
+                R_ot[i, k] = 0.0
+            for j in range(3):
+                for k in range(3):
+                    R_ot[i, j] += Rw[k, i] * T_world_tcp[n, k, j]
+        c = cur[n]
+        d_cur, f_cur = np.inf, False
+        if 0 <= c < G:
+            d_cur, f_cur = _grasp_cost(Rw, R_ot, p_ot, T_obj_grasp[c], score_weight * scores[c], rot_weight, np.inf,
+                                       max_up_sin, min_tcp_z, min_palm_z, tcp_offset, base, reach_radius)
+        best, d_best, f_best = -1, np.inf, False
+        for g in range(G):
+            if g == c:
+                d, f = d_cur, f_cur
+            else:
+                d, f = _grasp_cost(Rw, R_ot, p_ot, T_obj_grasp[g], score_weight * scores[g], rot_weight, d_best,
+                                   max_up_sin, min_tcp_z, min_palm_z, tcp_offset, base, reach_radius)
+            if d < d_best:
+                best, d_best, f_best = g, d, f
+        if np.isfinite(d_cur) and d_best >= d_cur - hysteresis:
+            idx_out[n], flip_out[n] = c, f_cur
+        elif best >= 0:
+            idx_out[n], flip_out[n] = best, f_best
+    return idx_out, flip_out
+
+
+def _select_object_frame(T_world_obj, T_world_tcp, T_obj_grasp, cur, cfg: GraspSelectionConfig, scores):
+    G = T_obj_grasp.shape[0]
+    sc = np.zeros(G) if scores is None or not cfg.score_weight else np.asarray(scores, float)
+    return _select_kernel(
+        T_world_obj, T_world_tcp, T_obj_grasp, cur, sc, cfg.score_weight, cfg.rot_weight, cfg.hysteresis,
+        np.sin(np.deg2rad(cfg.max_approach_up_deg)), cfg.table_height + cfg.min_tcp_height,
+        cfg.table_height + cfg.min_palm_height, cfg.tcp_offset, np.asarray(cfg.robot_base, float), cfg.reach_radius,
+    )
+
+
+def _flipped(T_obj_grasp: np.ndarray, idx: np.ndarray, flip: np.ndarray) -> np.ndarray:
+    """Pool grasps ``idx`` (N,) (clipped to the pool), right-multiplied by ``FLIP_Z`` where ``flip``."""
+    T = T_obj_grasp[np.clip(idx, 0, len(T_obj_grasp) - 1)]
+    T[flip, :3, :2] *= -1.0  # FLIP_Z negates the x and y axes
+    return T
+
+
+def select_grasp_targets(
+    T_world_obj: np.ndarray,
+    T_world_tcp: np.ndarray,
+    T_obj_grasp: np.ndarray,
+    current_idx: np.ndarray,
+    cfg: GraspSelectionConfig | None = None,
+    *,
+    scores: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`select_grasps` with the targets in the object frame: ``(idx (N,), T_obj_target (N, 4, 4))``.
+
+    ``T_obj_target`` is the selected pool grasp with the gripper flip resolved, so that
+    ``T_world_obj @ T_obj_target`` is the flip-resolved world target; rows with ``idx = -1``
+    hold pool grasp 0 unflipped (meaningless; check ``idx``).  The simulator's per-step call.
+    """
+    cfg = cfg or GraspSelectionConfig()
+    T_world_obj = _check_T("T_world_obj", T_world_obj)
+    N = T_world_obj.shape[0]
+    T_world_tcp = _check_T("T_world_tcp", T_world_tcp, (N,))
+    T_obj_grasp = _check_T("T_obj_grasp", T_obj_grasp)
+    if T_obj_grasp.shape[0] == 0:
+        return np.full(N, -1), np.broadcast_to(np.eye(4), (N, 4, 4)).copy()
+    cur = np.asarray(current_idx, int).reshape(-1)
+    idx, flip = _select_object_frame(T_world_obj, T_world_tcp, T_obj_grasp, cur, cfg, scores)
+    return idx, _flipped(T_obj_grasp, idx, flip)
 
 
 class SelectBestGrasp:

@@ -23,7 +23,8 @@ from collections.abc import Sequence
 import mujoco
 import numpy as np
 
-from karl.geometry import invert, quat_to_mat, rotvec_to_quat
+from karl.geometry import quat_to_mat, rotvec_to_quat
+from karl.geometry.jit import njit, quat_to_mat_into, rotvec_to_quat_into
 from karl.perception.config import OracleConfig, load_perception_config
 from karl.sim.config import CameraConfig, load_camera_config
 
@@ -169,18 +170,68 @@ def oracle_observe(
     cfg = cfg or load_perception_config().oracle
     cc = camera_cfg or load_camera_config()
     N = len(T_world_obj)
-    T_cam_obj = invert(T_world_cam) @ T_world_obj
     kp = np.zeros((1, 3)) if keypoints_obj is None else np.asarray(keypoints_obj, float)
-    p_cam_kp = kp @ np.swapaxes(T_cam_obj[:, :3, :3], 1, 2) + T_cam_obj[:, None, :3, 3]
-    vis_kp = frustum_visibility(p_cam_kp, cc)
-    if occluded is not None:
-        if occluded.shape != vis_kp.shape:
-            raise ValueError(f"occluded must be {vis_kp.shape}, got {occluded.shape}")
-        vis_kp &= ~occluded
-    visible = vis_kp.mean(1) >= cc.min_visible_fraction
+    if occluded is None:
+        occ = np.zeros((N, len(kp)), bool)
+    else:
+        occ = np.asarray(occluded, bool)
+        if occ.shape != (N, len(kp)):
+            raise ValueError(f"occluded must be {(N, len(kp))}, got {occ.shape}")
     if noise is None:
         noise = sample_noise(rng, N, cfg)
-    T_meas = T_world_cam @ perturb_cam(T_cam_obj, noise, np.asarray(cfg.pos_bias_cam))
+    K = cc.K
+    return _observe_kernel(
+        T_world_obj, T_world_cam, kp, occ, np.asarray(noise, float), np.asarray(cfg.pos_bias_cam, float),
+        K[0, 0], K[1, 1], K[0, 2], K[1, 2], cc.near, cc.far, cc.width, cc.height, cc.min_visible_fraction,
+    )
+
+
+@njit
+def _observe_kernel(T_world_obj, T_world_cam, kp, occ, noise, bias, fx, fy, cx, cy, near, far, width, height,
+                    min_fraction):
+    """Per env: ``T_cam_obj = T_world_cam⁻¹ T_world_obj``; keypoint visibility as
+    :func:`frustum_visibility` minus ``occ``; ``T_world_obj_meas = T_world_cam [Exp(δθ) R | t + δp + bias]``
+    (the model of :func:`perturb_cam`)."""
+    N, nk = T_world_obj.shape[0], kp.shape[0]
+    T_meas = np.zeros((N, 4, 4))
+    visible = np.zeros(N, np.bool_)
+    Tco = np.empty((3, 4))
+    Tm = np.empty((3, 4))
+    dq = np.empty(4)
+    dR = np.empty((3, 3))
+    for e in range(N):
+        Tc, To = T_world_cam[e], T_world_obj[e]
+        for i in range(3):  # [Rcᵀ | −Rcᵀ tc] · To
+            for j in range(4):
+                t = 0.0
+                for k in range(3):
+                    t += Tc[k, i] * (To[k, j] - (Tc[k, 3] if j == 3 else 0.0))
+                Tco[i, j] = t
+        seen = 0
+        for m in range(nk):
+            x = Tco[0, 0] * kp[m, 0] + Tco[0, 1] * kp[m, 1] + Tco[0, 2] * kp[m, 2] + Tco[0, 3]
+            y = Tco[1, 0] * kp[m, 0] + Tco[1, 1] * kp[m, 1] + Tco[1, 2] * kp[m, 2] + Tco[1, 3]
+            z = Tco[2, 0] * kp[m, 0] + Tco[2, 1] * kp[m, 1] + Tco[2, 2] * kp[m, 2] + Tco[2, 3]
+            zs = z if z > 1e-9 else 1e-9
+            u = fx * x / zs + cx
+            v = fy * y / zs + cy
+            if (near <= z <= far and -0.5 <= u <= width - 0.5 and -0.5 <= v <= height - 0.5
+                    and not occ[e, m]):
+                seen += 1
+        visible[e] = seen / nk >= min_fraction
+        rotvec_to_quat_into(noise[e, 3], noise[e, 4], noise[e, 5], dq)
+        quat_to_mat_into(dq, dR)
+        for i in range(3):
+            for j in range(3):
+                Tm[i, j] = dR[i, 0] * Tco[0, j] + dR[i, 1] * Tco[1, j] + dR[i, 2] * Tco[2, j]
+            Tm[i, 3] = Tco[i, 3] + noise[e, i] + bias[i]
+        for i in range(3):
+            for j in range(4):
+                t = Tc[i, 3] if j == 3 else 0.0
+                for k in range(3):
+                    t += Tc[i, k] * Tm[k, j]
+                T_meas[e, i, j] = t
+        T_meas[e, 3, 3] = 1.0
     return T_meas, visible
 
 

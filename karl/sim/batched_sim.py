@@ -38,20 +38,22 @@ from dataclasses import dataclass
 
 import mujoco
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from karl.control.observation import OBS_DIM, build_observation
 from karl.control.rewards import DEFAULT_WEIGHTS, TERM_NAMES, RewardInputs, RewardTable, RewardWeights
 from karl.errors import KarlError
-from karl.geometry import invert, make_T, mat_to_quat, transform_points
+from karl.geometry import invert, make_T, transform_points
+from karl.geometry.jit import make_T_batch, mat_to_quat_batch
 from karl.objects.spec import ObjectSpec
 from karl.sim.collisions import CollisionWorker, collide_batch
 from karl.sim.config import SceneConfig, get_motion, get_workspace, load_camera_config, load_robot_config
 from karl.sim.env_config import EnvConfig
-from karl.grasping.select import GraspSelectionConfig, select_grasps
-from karl.sim.kinematics import dh_fk
+from karl.grasping.select import GraspSelectionConfig, select_grasp_targets
 from karl.perception.oracle import OracleNoise, occluded_keypoints, oracle_observe
 from karl.sim.motion import ObjectMotion
 from karl.sim.scene import build_scene
+from karl.sim.step_kernels import SYMMETRY_CODES, arm_frames, closure_errors, grasp_errors
 
 #: Grasp selection in the env: every grasp of an object inside the workspaces is within the
 #: UR5e's reach and above the table by construction, so only approaches from below (more than
@@ -186,6 +188,9 @@ class BatchedSim:
         # noise-free oracle for ``oracle_noise = false``: no bias either
         self._oracle_cfg = oc if self.cfg.oracle_noise else dataclasses.replace(oc, pos_bias_cam=(0.0, 0.0, 0.0))
         self._physics = None
+        # The step's small batched products are fastest on one BLAS thread, and the second core
+        # belongs to the collision worker: an idle OpenBLAS thread spinning on it would slow both.
+        self._blas_limit = threadpool_limits(1, user_api="blas")
         self.reset(np.arange(n))
 
     # ------------------------------------------------------------------ set-up
@@ -215,6 +220,7 @@ class BatchedSim:
         self.kp_tcp = transform_points(invert(self.T_tool0_tcp), self.kp_tool0)  # (4, 3)
         self.T_obj_grasp = np.asarray(self.obj.T_obj_grasp, float)  # (G, 4, 4) grasp pool
         self.kp_obj = np.asarray(self.obj.keypoints_obj, float)
+        self._symmetry = SYMMETRY_CODES[self.obj.symmetric]
         c = self.cam_cfg
         self._tan_x = np.tan(np.deg2rad(c.fovx_deg) / 2)
         self._tan_y = np.tan(np.deg2rad(c.fovy_deg) / 2)
@@ -266,9 +272,7 @@ class BatchedSim:
             t[idx] = 0.0
         mid = rng.choice(len(self._motions), size=k, p=self._motion_probs)
         self.motion_id[idx] = mid
-        for j, mc in enumerate(self._motions):
-            sel = idx[mid == j]
-            self.motion.reset(sel, mc, rng)
+        self.motion.reset_mixed(idx, self._motions, mid, rng)
         if cfg.object_start == "near":
             self._place_near(idx)
         has_bo = rng.random(k) < cfg.blackout_prob
@@ -277,37 +281,33 @@ class BatchedSim:
         self.blackout[idx, 0] = np.where(has_bo, start, np.inf)
         self.blackout[idx, 1] = np.where(has_bo, start + dur, np.inf)
         # kinematics + initial registration (oracle)
-        T_world_tool0 = self._fk(idx)
-        T_world_obj = make_T(self.motion.p_world_obj[idx], self.motion.q_world_obj[idx])
+        T_world_cam = self._frames(idx)[2]
+        T_world_obj = make_T_batch(self.motion.p_world_obj[idx], self.motion.q_world_obj[idx])
         self.oracle_noise.reset(idx)
-        T_meas, _ = self._observe(idx, T_world_obj, T_world_tool0 @ self.T_tool0_cam, None)
+        T_meas, _ = self._observe(idx, T_world_obj, T_world_cam, None)
         self.set_estimate(idx, T_meas)
         self.visible[idx] = True
         return self._obs
 
     def set_estimate(self, idx: np.ndarray, T_world_obj: np.ndarray) -> None:
         """Initial registration of envs ``idx``: EKF, pose estimate, target grasp, keypoints."""
-        T_world_tool0 = self._fk(idx)
-        T_world_tcp = T_world_tool0 @ self.T_tool0_tcp
+        _, T_world_tcp, _, P_g = self._frames(idx)
         self.ekf.reset(idx, T_world_obj)
         self.T_world_obj_est[idx] = T_world_obj
         self.grasp_idx[idx] = -1
         self.T_obj_target[idx] = self.T_obj_grasp[0]  # until a reachable grasp exists
         self._select_grasp(idx, T_world_tcp)
-        P_o = self._grasp_keypoints(self.T_world_obj_est[idx], self.T_obj_target[idx])
+        P_o, self.dist[idx], self.rot_err[idx] = grasp_errors(
+            self.T_world_obj_est[idx], self.T_obj_target[idx], self.kp_tcp, P_g, T_world_tcp
+        )
         self.P_o[idx] = P_o
         self.P_o_prev[idx] = P_o
-        P_g = transform_points(T_world_tool0, self.kp_tool0)
         self._P_g_cache[idx] = P_g
-        self.dist[idx], self.rot_err[idx] = self._errors(
-            P_g, P_o, T_world_tcp, self.T_world_obj_est[idx], self.T_obj_target[idx]
-        )
         self._write_obs(idx)
 
     def _place_near(self, idx: np.ndarray) -> None:
         """Stage-0 start: object close below the camera's view, still inside the workspace."""
-        T = self._fk(idx) @ self.T_tool0_tcp
-        p = T[:, :3, 3].copy()
+        p = self._frames(idx)[1][:, :3, 3].copy()
         r = self.cfg.near_radius
         p[:, :2] += self.rng.uniform(-r, r, (idx.size, 2))
         lo, hi = self.motion.lower, self.motion.upper
@@ -318,35 +318,20 @@ class BatchedSim:
         self.motion.p_world_obj[idx] = p
 
     # ------------------------------------------------------------------ helpers
-    def _fk(self, idx: np.ndarray | slice = slice(None)) -> np.ndarray:
-        T = dh_fk(self.q[idx])
-        T[:, :3, 3] += self.base_pos
-        return T
-
-    def _grasp_keypoints(self, T_world_obj: np.ndarray, T_obj_target: np.ndarray) -> np.ndarray:
-        """The four gripper keypoints placed at the target grasp: (N, 4, 3), world."""
-        return transform_points(T_world_obj @ T_obj_target, self.kp_tcp)
+    def _frames(self, idx: np.ndarray | slice = slice(None)):
+        """``(T_world_tool0, T_world_tcp, T_world_cam, P_g)`` of envs ``idx`` (:func:`arm_frames`)."""
+        return arm_frames(self.q[idx], self.base_pos, self.T_tool0_tcp, self.T_tool0_cam, self.kp_tool0)
 
     def _select_grasp(self, idx: np.ndarray | slice, T_world_tcp: np.ndarray) -> None:
-        """``SelectBestGrasp`` on the estimated object pose (:func:`karl.grasping.select_grasps`):
+        """``SelectBestGrasp`` on the estimated object pose (:func:`karl.grasping.select_grasp_targets`):
         nearest reachable pool grasp, flip-symmetric, with hysteresis.  Envs where no grasp is
         reachable keep their previous target."""
-        T_est = self.T_world_obj_est[idx]
-        gi, T_world_grasp = select_grasps(
-            T_est, T_world_tcp, self.T_obj_grasp, self.grasp_idx[idx], ENV_GRASP_SELECTION, return_pose=True
+        gi, T_target = select_grasp_targets(
+            self.T_world_obj_est[idx], T_world_tcp, self.T_obj_grasp, self.grasp_idx[idx], ENV_GRASP_SELECTION
         )
         ok = gi >= 0
-        target = self.T_obj_target[idx]
-        target[ok] = invert(T_est[ok]) @ T_world_grasp[ok]
-        self.T_obj_target[idx] = target
+        self.T_obj_target[idx] = np.where(ok[:, None, None], T_target, self.T_obj_target[idx])
         self.grasp_idx[idx] = np.where(ok, gi, self.grasp_idx[idx])
-
-    def _errors(self, P_g, P_o, T_world_tcp, T_world_obj, T_obj_target) -> tuple[np.ndarray, np.ndarray]:
-        dist = np.linalg.norm(P_g - P_o, axis=2).mean(axis=1)
-        R_world_grasp = T_world_obj[:, :3, :3] @ T_obj_target[:, :3, :3]
-        tr = (R_world_grasp * T_world_tcp[:, :3, :3]).sum(axis=(1, 2))
-        rot = np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0))
-        return dist, rot
 
     def _observe(
         self, idx: np.ndarray | slice, T_world_obj: np.ndarray, T_world_cam: np.ndarray, occluded: np.ndarray | None
@@ -358,29 +343,6 @@ class BatchedSim:
             T_world_obj, T_world_cam, self.rng, keypoints_obj=self.kp_obj, occluded=occluded, noise=noise,
             cfg=self._oracle_cfg, camera_cfg=self.cam_cfg,
         )
-
-    def _symmetric_truth(self, T_world_obj: np.ndarray) -> np.ndarray:
-        """The true pose, re-expressed by the object's symmetry to be closest to the estimate.
-
-        A can rotated about its axis is the same can: perception may report any of those
-        orientations, and a grasp planned on it is as good on the true object.  ``z``: rotation
-        about the object's z axis; ``full``: any rotation.
-        """
-        sym = self.obj.symmetric
-        if sym == "none":
-            return T_world_obj
-        T = T_world_obj.copy()
-        R_est = self.T_world_obj_est[:, :3, :3]
-        if sym == "full":
-            T[:, :3, :3] = R_est
-            return T
-        M = np.swapaxes(T_world_obj[:, :3, :3], 1, 2) @ R_est  # ≈ Rz(φ) when the axes agree
-        phi = np.arctan2(M[:, 1, 0] - M[:, 0, 1], M[:, 0, 0] + M[:, 1, 1])
-        c, s_ = np.cos(phi), np.sin(phi)
-        Rz = np.zeros((len(phi), 3, 3))
-        Rz[:, 0, 0], Rz[:, 0, 1], Rz[:, 1, 0], Rz[:, 1, 1], Rz[:, 2, 2] = c, -s_, s_, c, 1.0
-        T[:, :3, :3] = T_world_obj[:, :3, :3] @ Rz
-        return T
 
     def _write_states(self, qpos: np.ndarray) -> None:
         """Kinematic states (arm joints, object pose; fingers open) into ``qpos`` (N, nq).
@@ -438,12 +400,9 @@ class BatchedSim:
         self.steps += 1
         t = self.steps * dt
         # 4. kinematics
-        T_world_tool0 = self._fk()
-        T_world_tcp = T_world_tool0 @ self.T_tool0_tcp
-        T_world_cam = T_world_tool0 @ self.T_tool0_cam
-        P_g = transform_points(T_world_tool0, self.kp_tool0)
+        _, T_world_tcp, T_world_cam, P_g = self._frames()
         self._P_g_cache = P_g
-        T_world_obj = make_T(self.motion.p_world_obj, self.motion.q_world_obj)
+        T_world_obj = make_T_batch(self.motion.p_world_obj, self.motion.q_world_obj)
         # 5. perception (oracle) + EKF
         if self._worker is not None:
             self._write_states(self._worker.qpos)
@@ -462,7 +421,7 @@ class BatchedSim:
             T_meas, visible = perceive(self, T_world_cam)
         visible = visible & ~in_blackout
         self.ekf.predict(dt)
-        self.ekf.update(T_meas[:, :3, 3], mat_to_quat(T_meas[:, :3, :3]), visible)
+        self.ekf.update(T_meas[:, :3, 3], mat_to_quat_batch(T_meas), visible)
         if cfg.lost_pose_source == "ekf":
             T_lost = self.ekf.T_world_obj
         else:
@@ -473,18 +432,22 @@ class BatchedSim:
         # grasp target on the estimate
         self._select_grasp(slice(None), T_world_tcp)
         self.P_o_prev = self.P_o
-        self.P_o = self._grasp_keypoints(self.T_world_obj_est, self.T_obj_target)
         dist_prev, rot_prev = self.dist, self.rot_err
-        self.dist, self.rot_err = self._errors(P_g, self.P_o, T_world_tcp, self.T_world_obj_est, self.T_obj_target)
-        # closure test against the true object pose (up to the object's symmetry)
-        P_true = self._grasp_keypoints(self._symmetric_truth(T_world_obj), self.T_obj_target)
-        err_true = np.linalg.norm(P_g - P_true, axis=2).max(axis=1)
+        self.P_o, self.dist, self.rot_err = grasp_errors(
+            self.T_world_obj_est, self.T_obj_target, self.kp_tcp, P_g, T_world_tcp
+        )
+        # closure test against the true object pose, up to the object's symmetry (a can turned
+        # about its axis is the same can: a grasp planned on any such orientation is as good)
+        err_true = closure_errors(
+            T_world_obj, self.T_world_obj_est, self.T_obj_target, self.kp_tcp, P_g, self._symmetry
+        )
         still = np.abs(self.qvel).max(axis=1) < cfg.close_max_joint_speed
         close_ok = close_now & (err_true < cfg.close_distance) & still
         held = close_ok.copy()
         if cfg.physics_check and close_ok.any():
             held[close_ok] = self._physics_confirm(np.where(close_ok)[0])
         if self._worker is not None:
+            self._worker.help(self.model, self.datas, self._is_pad, self._is_obj)
             self.collision = self._worker.wait()
         failed = close_now & ~held
         self.closed |= close_now
@@ -527,6 +490,9 @@ class BatchedSim:
         if self._worker is not None:
             self._worker.close()
             self._worker = None
+        if self._blas_limit is not None:
+            self._blas_limit.restore_original_limits()
+            self._blas_limit = None
 
     # ------------------------------------------------------------------ physics
     def _physics_confirm(self, idx: np.ndarray) -> np.ndarray:
@@ -548,8 +514,9 @@ class BatchedSim:
         return make_T(self.motion.p_world_obj, self.motion.q_world_obj)
 
     def T_world_tcp(self) -> np.ndarray:
-        return self._fk() @ self.T_tool0_tcp
+        """TCP poses (N, 4, 4)."""
+        return self._frames()[1]
 
     def T_world_cam(self) -> np.ndarray:
         """Wrist camera poses (N, 4, 4), OpenCV convention."""
-        return self._fk() @ self.T_tool0_cam
+        return self._frames()[2]

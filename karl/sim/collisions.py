@@ -6,17 +6,31 @@ object counts.  :class:`CollisionWorker` runs the same function in a second proc
 shared-memory copy of the states, so the MuJoCo pass of one control step overlaps with the
 simulator's numpy work (perception, EKF, grasp selection) on the other core.  Results are
 identical to the in-process pass (tested).
+
+Work sharing: the worker takes chunks of :data:`CHUNK` envs from the front of the batch while
+the main process, once its own work is done, takes chunks from the back (:meth:`CollisionWorker.help`).
+Two counters in shared memory keep the halves apart: ``done_upto`` (the worker has finished
+every env below it) and ``claimed_from`` (the main process has taken every env from it on; it
+publishes a chunk before computing it).  The worker stops when its next chunk starts at or
+beyond ``claimed_from``, the main process stops claiming before it would reach the chunk the
+worker may be on.  A stale read can only make both compute the same chunk (same values
+written twice), never leave one out.
 """
 
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
+import time
 from multiprocessing import shared_memory
 
 import mujoco
 import numpy as np
 
 from karl.objects.spec import ObjectSpec
+
+#: Envs per work-sharing chunk (≈ 0.2 ms of MuJoCo work with the UR5e scene).
+CHUNK = 32
 
 
 def collide_batch(
@@ -47,6 +61,20 @@ def collide_batch(
     return out
 
 
+# Control words in shared memory (int64 each).
+_DONE_UPTO, _CLAIMED_FROM, _GO, _DONE, _STOP = range(5)
+#: The worker polls for the next pass by spinning this long after one (s): control steps come
+#: every few milliseconds during rollouts, and a pipe wake-up would cost a context switch each.
+SPIN_S = 0.01
+#: ... then by sleeping this long between looks (s), and after ``IDLE_S`` of idleness longer.
+SLEEP_S, IDLE_S, IDLE_SLEEP_S = 0.0002, 0.1, 0.002
+
+
+def _ctl_offset(n: int) -> int:
+    """Byte offset of the control words in the output block (after the N flags, 8-aligned)."""
+    return (n + 7) // 8 * 8
+
+
 def _worker_main(conn, obj: ObjectSpec, scene: str, n: int, nq: int, shm_in: str, shm_out: str) -> None:
     from karl.sim.config import SceneConfig
     from karl.sim.scene import build_scene
@@ -57,15 +85,40 @@ def _worker_main(conn, obj: ObjectSpec, scene: str, n: int, nq: int, shm_in: str
     b = shared_memory.SharedMemory(name=shm_out)
     qpos = np.ndarray((n, nq), np.float64, buffer=a.buf)
     out = np.ndarray((n,), np.bool_, buffer=b.buf)
+    ctl = np.ndarray((5,), np.int64, buffer=b.buf, offset=_ctl_offset(n))
+    parent = os.getppid()
     conn.send(b"ready")
+    clock = time.perf_counter
     try:
-        while conn.recv_bytes() == b"go":
-            collide_batch(model, datas, qpos, info.geom_is_pad, info.geom_is_object, out)
-            conn.send_bytes(b"done")
-    except (EOFError, KeyboardInterrupt):
+        seen = int(ctl[_GO])
+        last = clock()
+        while not ctl[_STOP]:
+            go = int(ctl[_GO])
+            if go == seen:
+                idle = clock() - last
+                if idle < SPIN_S:
+                    os.sched_yield()
+                    continue
+                time.sleep(SLEEP_S if idle < IDLE_S else IDLE_SLEEP_S)
+                if os.getppid() != parent:  # orphaned
+                    break
+                continue
+            w = 0
+            while True:
+                m = int(ctl[_CLAIMED_FROM])
+                if w >= m:
+                    break
+                e = min(w + CHUNK, m)
+                collide_batch(model, datas[w:e], qpos[w:e], info.geom_is_pad, info.geom_is_object, out[w:e])
+                w = e
+                ctl[_DONE_UPTO] = w
+            seen = go
+            ctl[_DONE] = go
+            last = clock()
+    except KeyboardInterrupt:
         pass
     finally:
-        del qpos, out
+        del qpos, out, ctl
         a.close()
         b.close()
 
@@ -74,14 +127,20 @@ class CollisionWorker:
     """A second process that computes :func:`collide_batch` for N envs on request.
 
     Write the states into :attr:`qpos` (shared memory), call :meth:`start`, do other work,
-    then :meth:`wait` returns the (N,) collision flags.
+    optionally :meth:`help` with the rest of the batch, then :meth:`wait` returns the (N,)
+    collision flags.  Requests and completions are sequence numbers in shared memory (no
+    system call per step); the worker spins for :data:`SPIN_S` after each pass, then sleeps
+    between looks.
     """
 
     def __init__(self, obj: ObjectSpec, scene: str, n: int, nq: int) -> None:
         self._shm_in = shared_memory.SharedMemory(create=True, size=max(8, n * nq * 8))
-        self._shm_out = shared_memory.SharedMemory(create=True, size=max(8, n))
+        self._shm_out = shared_memory.SharedMemory(create=True, size=_ctl_offset(n) + 8 * 5)
+        self.n = n
         self.qpos = np.ndarray((n, nq), np.float64, buffer=self._shm_in.buf)
         self.out = np.ndarray((n,), np.bool_, buffer=self._shm_out.buf)
+        self._ctl = np.ndarray((5,), np.int64, buffer=self._shm_out.buf, offset=_ctl_offset(n))
+        self._ctl[:] = 0
         ctx = mp.get_context("spawn")
         self._conn, child = ctx.Pipe()
         self._proc = ctx.Process(
@@ -98,26 +157,51 @@ class CollisionWorker:
         return int(self._proc.pid)
 
     def start(self) -> None:
-        self._conn.send_bytes(b"go")
+        """Begin the pass over all N envs (states already in :attr:`qpos`)."""
+        ctl = self._ctl
+        ctl[_DONE_UPTO] = 0
+        ctl[_CLAIMED_FROM] = self.n
+        ctl[_GO] += 1  # last: the worker starts when it sees the new sequence number
         self._busy = True
 
+    def help(self, model: mujoco.MjModel, datas: list[mujoco.MjData], is_finger: np.ndarray,
+             is_obj: np.ndarray) -> int:
+        """Compute chunks from the back of the batch in this process until the two halves meet.
+
+        ``model``/``datas`` are this process's copies of the same scene.  Returns the number of
+        envs computed here.
+        """
+        if not self._busy:
+            return 0
+        ctl, s = self._ctl, self.n
+        while True:
+            lo = s - CHUNK
+            if lo < int(ctl[_DONE_UPTO]) + CHUNK:  # the worker may be on the chunk at done_upto
+                break
+            ctl[_CLAIMED_FROM] = lo  # publish the claim first
+            collide_batch(model, datas[lo:s], self.qpos[lo:s], is_finger, is_obj, self.out[lo:s])
+            s = lo
+        return self.n - s
+
     def wait(self) -> np.ndarray:
+        """The (N,) flags of the pass begun by :meth:`start` (spins until the worker is done)."""
         if self._busy:
-            self._conn.recv_bytes()
+            ctl, go = self._ctl, int(self._ctl[_GO])
+            while int(ctl[_DONE]) != go:
+                if not self._proc.is_alive():
+                    raise RuntimeError(f"collision worker died (exit code {self._proc.exitcode})")
+                os.sched_yield()
             self._busy = False
         return self.out.copy()
 
     def close(self) -> None:
         if self._proc.is_alive():
-            try:
-                self._conn.send_bytes(b"stop")
-            except (BrokenPipeError, OSError):
-                pass
+            self._ctl[_STOP] = 1
             self._proc.join(timeout=2)
             if self._proc.is_alive():
                 self._proc.terminate()
         self._conn.close()
-        del self.qpos, self.out
+        del self.qpos, self.out, self._ctl
         for shm in (self._shm_in, self._shm_out):
             shm.close()
             shm.unlink()

@@ -11,7 +11,11 @@ The UR controller's internal DH base frame is the REP-103 frame rotated by π ab
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+
+from karl.geometry.jit import njit
 
 #: UR5e standard DH parameters (m, rad), Universal Robots' published values.
 UR5E_DH_D = np.array([0.1625, 0.0, 0.0, 0.1333, 0.0997, 0.0996])
@@ -23,29 +27,42 @@ T_BASE_DHBASE = np.diag([-1.0, -1.0, 1.0, 1.0])
 
 
 def dh_fk(q: np.ndarray) -> np.ndarray:
-    """Flange poses ``T_base_tool0`` (N, 4, 4) for joint angles ``q`` (N, 6) in rad."""
-    q = np.atleast_2d(np.asarray(q, dtype=float))
+    """Flange poses ``T_base_tool0`` (N, 4, 4) for joint angles ``q`` (N, 6) in rad.
+
+    ``T = T_base_dhbase · A_1 ⋯ A_6`` with ``A_i = Rz(θ_i) Tz(d_i) Tx(a_i) Rx(α_i)``, evaluated per
+    arm in a compiled loop (:func:`_dh_chain`).
+    """
+    q = np.ascontiguousarray(np.atleast_2d(np.asarray(q, dtype=float)))
+    if q.ndim != 2 or q.shape[1] != 6:
+        raise ValueError(f"q must have shape (N, 6), got {q.shape}")
+    return _dh_chain(q, UR5E_DH_D, UR5E_DH_A, np.cos(UR5E_DH_ALPHA), np.sin(UR5E_DH_ALPHA))
+
+
+@njit
+def _dh_chain(q, d, a, ca, sa):
     n = q.shape[0]
-    T = np.broadcast_to(T_BASE_DHBASE, (n, 4, 4)).copy()
-    ca, sa = np.cos(UR5E_DH_ALPHA), np.sin(UR5E_DH_ALPHA)
-    ct, st = np.cos(q), np.sin(q)
-    A = np.zeros((n, 6, 4, 4))
-    # A_i = Rz(theta) Tz(d) Tx(a) Rx(alpha)
-    A[..., 0, 0] = ct
-    A[..., 0, 1] = -st * ca
-    A[..., 0, 2] = st * sa
-    A[..., 0, 3] = UR5E_DH_A * ct
-    A[..., 1, 0] = st
-    A[..., 1, 1] = ct * ca
-    A[..., 1, 2] = -ct * sa
-    A[..., 1, 3] = UR5E_DH_A * st
-    A[..., 2, 1] = sa
-    A[..., 2, 2] = ca
-    A[..., 2, 3] = UR5E_DH_D
-    A[..., 3, 3] = 1.0
-    for i in range(6):
-        T = T @ A[:, i]
-    return T
+    out = np.zeros((n, 4, 4))
+    T = np.empty((3, 4))
+    for e in range(n):
+        # T_base_dhbase = diag(-1, -1, 1, 1)
+        for i in range(3):
+            for j in range(4):
+                T[i, j] = 0.0
+        T[0, 0], T[1, 1], T[2, 2] = -1.0, -1.0, 1.0
+        for k in range(6):
+            ct, st = math.cos(q[e, k]), math.sin(q[e, k])
+            # A = [[ct, -st ca, st sa, a ct], [st, ct ca, -ct sa, a st], [0, sa, ca, d], [0, 0, 0, 1]]
+            for i in range(3):
+                t0, t1, t2 = T[i, 0], T[i, 1], T[i, 2]
+                T[i, 0] = t0 * ct + t1 * st
+                T[i, 1] = -t0 * st * ca[k] + t1 * ct * ca[k] + t2 * sa[k]
+                T[i, 2] = t0 * st * sa[k] - t1 * ct * sa[k] + t2 * ca[k]
+                T[i, 3] = T[i, 3] + t0 * a[k] * ct + t1 * a[k] * st + t2 * d[k]
+        for i in range(3):
+            for j in range(4):
+                out[e, i, j] = T[i, j]
+        out[e, 3, 3] = 1.0
+    return out
 
 
 def _pose_error(T: np.ndarray, T_goal: np.ndarray) -> np.ndarray:

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from karl.geometry import quat_mul, quat_normalize, rotvec_to_quat
+from karl.geometry.jit import njit, quat_mul_into, quat_normalize_inplace, rotvec_to_quat_into
 from karl.sim.config import MotionConfig, Workspace
 
 
@@ -58,45 +58,70 @@ class ObjectMotion:
     def reset(self, idx: np.ndarray, cfg: MotionConfig, rng: np.random.Generator) -> None:
         """Start envs ``idx`` on a boundary face with motion pattern ``cfg``."""
         idx = np.asarray(idx, dtype=int)
+        self.reset_mixed(idx, [cfg], np.zeros(idx.size, int), rng)
+
+    def reset_mixed(
+        self, idx: np.ndarray, cfgs: list[MotionConfig], which: np.ndarray, rng: np.random.Generator
+    ) -> None:
+        """Start envs ``idx`` on a boundary face, env ``idx[i]`` with pattern ``cfgs[which[i]]``.
+
+        One vectorised pass whatever the mix of patterns (the per-pattern numbers are gathered
+        into per-env arrays first).
+        """
+        idx = np.asarray(idx, dtype=int)
         k = idx.size
         if k == 0:
             return
+        which = np.asarray(which, dtype=int)
+        table = self._pattern_table(cfgs)[which]  # (k, 11)
+        planar = table[:, 0] > 0
         lo, hi = self.lower, self.upper
-        planar = cfg.planar
         p = lo + rng.random((k, 3)) * (hi - lo)
-        if planar:
-            p[:, 2] = lo[2]
-            axis = rng.integers(0, 2, k)
-        else:
-            axis = rng.integers(0, 3, k)
+        p[planar, 2] = lo[2]
+        axis = np.minimum((rng.random(k) * np.where(planar, 2, 3)).astype(int), 2)  # planar: x or y face
         side = rng.integers(0, 2, k)
         rows = np.arange(k)
         p[rows, axis] = np.where(side == 0, lo[axis], hi[axis])
         inward = np.where(side == 0, 1.0, -1.0)
         d = rng.normal(size=(k, 3))
-        if planar:
-            d[:, 2] = 0.0
+        d[planar, 2] = 0.0
         d[rows, axis] = np.abs(d[rows, axis]) * inward
         d /= np.linalg.norm(d, axis=1, keepdims=True) + 1e-12
-        speed = rng.uniform(cfg.speed[0], cfg.speed[1], k)
+        speed = table[:, 1] + rng.random(k) * (table[:, 2] - table[:, 1])
         self.p_world_obj[idx] = p
         yaw = rng.uniform(-np.pi, np.pi, k)
-        self.q_world_obj[idx] = rotvec_to_quat(np.stack([np.zeros(k), np.zeros(k), yaw], 1))
+        self.q_world_obj[idx] = np.stack([np.cos(yaw / 2), np.zeros(k), np.zeros(k), np.sin(yaw / 2)], 1)
         self.speed[idx] = speed
         self.v_base[idx] = d * speed[:, None]
         self.v_world[idx] = self.v_base[idx]
         self.planar[idx] = planar
-        self.rot_max[idx] = np.deg2rad(cfg.rotation_deg)
-        self.rot_period[idx] = cfg.rotation_period
-        self.dir_period[idx] = cfg.direction_change_period
+        self.rot_max[idx] = table[:, 3]
+        self.rot_period[idx] = table[:, 4]
+        self.dir_period[idx] = table[:, 5]
         self.t_rot[idx] = 0.0
-        self.t_dir[idx] = cfg.direction_change_period
+        self.t_dir[idx] = table[:, 5]
         self.w_world[idx] = 0.0
         self._new_rotation(idx, rng)
         self.spike_on[idx] = False
-        self.spike_cfg[idx] = [cfg.spike_speed[0], cfg.spike_speed[1], cfg.spike_duration, *cfg.spike_interval]
-        has = cfg.spike_duration > 0
-        self.spike_t[idx] = rng.uniform(cfg.spike_interval[0], cfg.spike_interval[1], k) if has else np.inf
+        self.spike_cfg[idx] = table[:, 6:11]
+        interval = table[:, 9] + rng.random(k) * (table[:, 10] - table[:, 9])
+        self.spike_t[idx] = np.where(table[:, 8] > 0, interval, np.inf)
+
+    def _pattern_table(self, cfgs: list[MotionConfig]) -> np.ndarray:
+        """(M, 11) per-pattern numbers: planar, speed lo/hi, rotation (rad), rotation period,
+        direction period, spike speed lo/hi, spike duration, spike interval lo/hi (cached)."""
+        key = tuple(cfgs)  # frozen dataclasses: hashed by value
+        cache = getattr(self, "_tables", None)
+        if cache is None:
+            cache = self._tables = {}
+        if key not in cache:
+            cache[key] = np.array([
+                [float(c.planar), c.speed[0], c.speed[1], np.deg2rad(c.rotation_deg), c.rotation_period,
+                 c.direction_change_period, c.spike_speed[0], c.spike_speed[1], c.spike_duration,
+                 c.spike_interval[0], c.spike_interval[1]]
+                for c in cfgs
+            ], float)
+        return cache[key]
 
     def _new_rotation(self, idx: np.ndarray, rng: np.random.Generator) -> None:
         idx = idx[self.rot_max[idx] > 0]
@@ -143,20 +168,42 @@ class ObjectMotion:
             if stop.size:
                 self.spike_t[stop] = rng.uniform(self.spike_cfg[stop, 3], self.spike_cfg[stop, 4])
                 self.spike_on[stop] = False
-        v = np.where(self.spike_on[:, None], self.v_world, self.v_base)
-        p = self.p_world_obj + v * dt
-        # reflect at the workspace boundary
-        below, above = p < self.lower, p > self.upper
-        p = np.where(below, 2 * self.lower - p, p)
-        p = np.where(above, 2 * self.upper - p, p)
-        p = np.clip(p, self.lower, self.upper)
-        flipmask = below | above
-        v = np.where(flipmask, -v, v)
-        self.v_base = np.where(flipmask & ~self.spike_on[:, None], -self.v_base, self.v_base)
-        self.v_world = v
-        self.p_world_obj = p
-        # orientation: q <- exp(w dt) ⊗ q  (w in the world frame)
-        moving = np.any(self.w_world != 0, axis=1)
-        if moving.any():
-            dq = rotvec_to_quat(self.w_world[moving] * dt)
-            self.q_world_obj[moving] = quat_normalize(quat_mul(dq, self.q_world_obj[moving]))
+        # translate with reflection at the workspace box, rotate q ← exp(w dt) ⊗ q (w world frame)
+        self.p_world_obj, self.v_world, self.v_base, self.q_world_obj = _integrate(
+            self.p_world_obj, self.v_world, self.v_base, self.spike_on, self.w_world, self.q_world_obj,
+            self.lower, self.upper, float(dt),
+        )
+
+
+@njit
+def _integrate(p, v_world, v_base, spike_on, w, q, lower, upper, dt):
+    """One motion step per env (new arrays): ``v`` = spike velocity if ``spike_on`` else the regular
+    one; ``p ← p + v dt`` reflected at the box ``[lower, upper]`` (the normal velocity component
+    flips, for the regular velocity too unless spiking); ``q ← normalize(exp(w dt) ⊗ q)``."""
+    n = p.shape[0]
+    p2, vw2, vb2, q2 = np.empty_like(p), np.empty_like(v_world), v_base.copy(), q.copy()
+    dq = np.empty(4)
+    for e in range(n):
+        for i in range(3):
+            v = v_world[e, i] if spike_on[e] else v_base[e, i]
+            x = p[e, i] + v * dt
+            lo, hi = lower[i], upper[i]
+            hit = x < lo or x > hi
+            if x < lo:
+                x = 2 * lo - x
+            elif x > hi:
+                x = 2 * hi - x
+            p2[e, i] = min(max(x, lo), hi)
+            if hit:
+                v = -v
+                if not spike_on[e]:
+                    vb2[e, i] = -v_base[e, i]
+            vw2[e, i] = v
+        if w[e, 0] != 0.0 or w[e, 1] != 0.0 or w[e, 2] != 0.0:
+            rotvec_to_quat_into(w[e, 0] * dt, w[e, 1] * dt, w[e, 2] * dt, dq)
+            quat_mul_into(dq, q[e], q2[e])
+            quat_normalize_inplace(q2[e])
+            if q2[e, 0] < 0.0:
+                for k in range(4):
+                    q2[e, k] = -q2[e, k]
+    return p2, vw2, vb2, q2
