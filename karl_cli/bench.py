@@ -44,7 +44,9 @@ def sim_command(
 
     if envs < 1 or steps < 1:
         raise KarlError(f"--envs and --steps must be positive (got {envs}, {steps})")
-    _show(bench_sim(envs, steps, ppo, seed), json_out)
+    with console.status("timing the batched env" + (" and PPO (about 3 minutes)" if ppo else ""), spinner="dots"):
+        res = bench_sim(envs, steps, ppo, seed)
+    _show(res, json_out)
 
 
 @app.command("ekf")

@@ -177,9 +177,39 @@ def test_collision_worker_process_gives_identical_steps():
         w, sim = b.sim._worker, b.sim
         sim._write_states(w.qpos)
         w.start()
-        here = w.help(sim.model, sim.datas, sim._is_pad, sim._is_obj)
+        here = w.help(sim.model, sim.data, sim._is_pad, sim._is_obj)
         assert np.array_equal(w.wait(), sim._mujoco_pass())
         assert 0 < here < n
         assert n_coll > 0  # the comparison covered real collisions
     finally:
         b.close()
+
+
+def test_complex_scene_occlusion_rays_match_per_env_reference():
+    """In scenes with obstacles the occlusion rays run inside the MuJoCo pass on one scratch
+    MjData; they must agree with casting them on a separate MjData per env."""
+    import mujoco
+
+    from karl.perception.oracle import occluded_keypoints
+    from karl.geometry import transform_points
+
+    cfg = load_env_config().replace(scene="complex", start="random", start_noise=1.0)
+    env = KarlVecEnv(24, cfg, seed=3)
+    sim = env.sim
+    rng = np.random.default_rng(1)
+    hidden = 0
+    for _ in range(15):
+        env.step(rng.uniform(-1, 1, (24, 7)).astype(np.float32))
+        kp = transform_points(sim.true_T_world_obj(), sim.kp_obj)
+        occ = np.zeros(kp.shape[:2], bool)
+        coll = sim._mujoco_pass((sim.info.camera, kp, sim.info.object_body, occ))
+        datas = [mujoco.MjData(sim.model) for _ in range(24)]
+        for d, qp in zip(datas, sim._qpos):
+            d.qpos[:] = qp
+            mujoco.mj_kinematics(sim.model, d)
+            mujoco.mj_camlight(sim.model, d)
+        ref = occluded_keypoints(sim.model, datas, sim.info.camera, kp, sim.info.object_body)
+        assert np.array_equal(occ, ref)
+        hidden += occ.sum()
+        assert coll.shape == (24,)
+    assert hidden > 0  # some keypoints were behind the shelf, the wall or the robot

@@ -91,3 +91,25 @@ def test_step_kernels_match_numpy():
     want = np.linalg.norm(P_g - transform_points(T_shift @ T_tgt, kp), axis=2).max(1)
     np.testing.assert_allclose(closure_errors(T_true, T_est, T_tgt, kp, P_g, 1), want, atol=1e-12)
     np.testing.assert_allclose(closure_errors(T_true, T_est, T_tgt, kp, P_g, 2), want, atol=1e-12)
+
+
+def test_observation_matches_its_layout():
+    from karl.control.observation import OBS_BOUND, build_observation
+
+    rng = np.random.default_rng(4)
+    n = 50
+    P_g, P_o, P_prev = (rng.normal(0, 0.5, (n, 4, 3)) for _ in range(3))
+    P_g[0, 0, 0] = 50.0  # clipped
+    q, qd = rng.uniform(-3, 3, (n, 6)), rng.normal(0, 2, (n, 6))
+    closed = rng.random(n) < 0.5
+    lo, hi, vl = -np.full(6, 2 * np.pi), np.full(6, 2 * np.pi), np.full(6, 3.14)
+    obs = build_observation(P_g, P_o, P_prev, q, qd, closed, lo, hi, vl)
+    want = np.concatenate([
+        P_g.reshape(n, 12), (P_g - P_o).reshape(n, 12), (P_o - P_prev).reshape(n, 12),
+        2 * (q - lo) / (hi - lo) - 1, qd / vl, closed[:, None].astype(float),
+    ], 1)
+    np.testing.assert_allclose(obs, np.clip(want, -OBS_BOUND, OBS_BOUND).astype(np.float32), rtol=1e-6)
+    assert obs.dtype == np.float32 and obs[0, 0] == OBS_BOUND
+    part = np.zeros_like(obs)
+    build_observation(P_g, P_o, P_prev, q, qd, closed, lo, hi, vl, out=part, rows=np.array([3, 7]))
+    assert np.array_equal(part[[3, 7]], obs[[3, 7]]) and not part[[0, 1, 2, 4]].any()

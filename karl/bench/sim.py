@@ -4,9 +4,11 @@
   included: motion, FK, visibility, oracle perception + EKF, grasp selection, MuJoCo
   collisions, reward, auto-reset), in env-steps per second; with the collision worker
   process (the default for training) and without it.
-* **PPO ratio**: SB3 PPO's ``learn`` throughput on this env divided by PPO's throughput on
-  a zero-cost VecEnv with the same spaces and the same hyper-parameters, measured in the
-  same run, so the ratio says how much the simulator costs on top of PPO itself.
+* **PPO ratio**: SB3 PPO's ``learn`` throughput on this env, run as ``karl train`` runs it
+  (collision worker, one torch thread during rollouts), divided by PPO's throughput on a
+  zero-cost VecEnv with the same spaces and the same hyper-parameters at its best (SB3's
+  default threading or karl's, whichever is faster), measured in the same run, so the ratio
+  says how much the simulator costs on top of PPO itself.
 * **Memory**: resident set size increase for building the 1024-env batch, plus the
   collision worker's whole resident set.
 """
@@ -110,30 +112,59 @@ def bench_raw(num_envs: int = 1024, steps: int = 100, seed: int = 0, worker: boo
     return out
 
 
-def _ppo_rate(venv: VecEnv, n_steps: int, batch_size: int, iterations: int, seed: int) -> float:
+def _ppo_rate(venv: VecEnv, n_steps: int, batch_size: int, iterations: int, seed: int, phase_threads: bool) -> float:
+    """SB3 PPO ``learn`` steps/s after one warm-up iteration; ``phase_threads``: with
+    :class:`~karl.control.train.PhaseThreads` (one torch thread during rollouts), as ``karl train``."""
+    import torch
     from stable_baselines3 import PPO
     from torch import nn
 
+    from karl.control.train import PhaseThreads
+
+    threads = torch.get_num_threads()
     model = PPO(
         "MlpPolicy", venv, n_steps=n_steps, batch_size=batch_size, n_epochs=5, learning_rate=3e-4,
         policy_kwargs=dict(net_arch=dict(pi=[256, 128, 64], vf=[256, 128, 64]), activation_fn=nn.ELU),
         device="cpu", seed=seed, verbose=0,
     )
+    cb = (lambda: [PhaseThreads(train=threads)]) if phase_threads else (lambda: None)
     total = n_steps * venv.num_envs
-    model.learn(total)  # warm-up iteration
-    t = time.perf_counter()
-    model.learn(total * iterations, reset_num_timesteps=False)
-    return total * iterations / (time.perf_counter() - t)
+    try:
+        model.learn(total, callback=cb())  # warm-up iteration
+        t = time.perf_counter()
+        model.learn(total * iterations, reset_num_timesteps=False, callback=cb())
+        return total * iterations / (time.perf_counter() - t)
+    finally:
+        torch.set_num_threads(threads)
 
 
-def bench_ppo(num_envs: int = 256, n_steps: int = 64, batch_size: int = 4096, iterations: int = 3, seed: int = 0):
-    zero = _ppo_rate(ZeroCostVecEnv(num_envs), n_steps, batch_size, iterations, seed)
-    env = KarlVecEnv(num_envs, load_env_config().replace(collision_worker=True), seed=seed)
-    karl = _ppo_rate(env, n_steps, batch_size, iterations, seed)
-    env.close()
+def bench_ppo(num_envs: int = 256, n_steps: int = 64, batch_size: int = 4096, iterations: int = 3, seed: int = 0,
+              repeats: int = 2):
+    """PPO steps/s on karl's env (as ``karl train`` runs it) over PPO on a zero-cost env.
+
+    The baseline is SB3 at its best here: the zero-cost env is timed both with SB3's default
+    threading and with karl's per-phase threads, and the faster counts.  Each figure is the
+    best of ``repeats`` runs (runs alternate, so a slow spell on the machine hits both sides).
+    """
+    import torch
+
+    zero_plain, zero_phase, karl = [], [], []
+    for _ in range(repeats):
+        zero_plain.append(_ppo_rate(ZeroCostVecEnv(num_envs), n_steps, batch_size, iterations, seed, False))
+        zero_phase.append(_ppo_rate(ZeroCostVecEnv(num_envs), n_steps, batch_size, iterations, seed, True))
+        env = KarlVecEnv(num_envs, load_env_config().replace(collision_worker=True), seed=seed)
+        try:
+            karl.append(_ppo_rate(env, n_steps, batch_size, iterations, seed, True))
+        finally:
+            env.close()
+    zero = max(max(zero_plain), max(zero_phase))
     return {
         "num_envs": num_envs, "n_steps": n_steps, "batch_size": batch_size, "n_epochs": 5,
-        "zero_cost_steps_per_s": zero, "karl_steps_per_s": karl, "ratio": karl / zero,
+        "torch_threads": torch.get_num_threads(), "repeats": repeats,
+        "zero_cost_steps_per_s": zero, "zero_cost_sb3_default_steps_per_s": max(zero_plain),
+        "zero_cost_phase_threads_steps_per_s": max(zero_phase), "karl_steps_per_s": max(karl),
+        "all_runs": {"zero_sb3_default": zero_plain, "zero_phase_threads": zero_phase, "karl": karl},
+        "ratio": max(karl) / zero,
     }
 
 

@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from karl.geometry.jit import njit
+
 OBS_TERMS: tuple[tuple[str, int], ...] = (
     ("P_g", 12),
     ("E_g", 12),
@@ -42,8 +44,9 @@ def build_observation(
     q_upper: np.ndarray,
     qvel_limit: np.ndarray,
     out: np.ndarray | None = None,
+    rows: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Assemble (N, 49) observations.
+    """Assemble (N, 49) observations (the layout above), clipped to ±:data:`OBS_BOUND`.
 
     Args:
         P_g, P_o, P_o_prev: (N, 4, 3) keypoints (m, world).
@@ -51,15 +54,33 @@ def build_observation(
         gripper_closed: (N,) bool.
         q_lower, q_upper, qvel_limit: (6,) limits.
         out: optional preallocated (N, 49) float32 buffer.
+        rows: write only these env rows of ``out`` (from the same rows of the inputs); all if None.
     """
     n = q.shape[0]
     if out is None:
         out = np.empty((n, OBS_DIM), dtype=np.float32)
-    out[:, 0:12] = P_g.reshape(n, 12)
-    out[:, 12:24] = (P_g - P_o).reshape(n, 12)
-    out[:, 24:36] = (P_o - P_o_prev).reshape(n, 12)
-    out[:, 36:42] = 2.0 * (q - q_lower) / (q_upper - q_lower) - 1.0
-    out[:, 42:48] = qvel / qvel_limit
-    out[:, 48] = gripper_closed
-    np.clip(out, -OBS_BOUND, OBS_BOUND, out=out)
+    rows = np.arange(n) if rows is None else np.asarray(rows, dtype=np.int64).reshape(-1)
+    _observation_rows(
+        out, rows, np.ascontiguousarray(P_g, float), np.ascontiguousarray(P_o, float),
+        np.ascontiguousarray(P_o_prev, float), np.ascontiguousarray(q, float), np.ascontiguousarray(qvel, float),
+        np.ascontiguousarray(gripper_closed, np.bool_), np.asarray(q_lower, float), np.asarray(q_upper, float),
+        np.asarray(qvel_limit, float), OBS_BOUND,
+    )
     return out
+
+
+@njit
+def _observation_rows(out, rows, P_g, P_o, P_o_prev, q, qvel, closed, q_lower, q_upper, qvel_limit, bound):
+    for r in range(rows.shape[0]):
+        e = rows[r]
+        for m in range(4):
+            for i in range(3):
+                k = 3 * m + i
+                out[e, k] = min(max(P_g[e, m, i], -bound), bound)
+                out[e, 12 + k] = min(max(P_g[e, m, i] - P_o[e, m, i], -bound), bound)
+                out[e, 24 + k] = min(max(P_o[e, m, i] - P_o_prev[e, m, i], -bound), bound)
+        for j in range(6):
+            x = 2.0 * (q[e, j] - q_lower[j]) / (q_upper[j] - q_lower[j]) - 1.0
+            out[e, 36 + j] = min(max(x, -bound), bound)
+            out[e, 42 + j] = min(max(qvel[e, j] / qvel_limit[j], -bound), bound)
+        out[e, 48] = 1.0 if closed[e] else 0.0

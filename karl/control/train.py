@@ -185,11 +185,41 @@ class StageCallback(BaseCallback):
             )
 
 
+class PhaseThreads(BaseCallback):
+    """Torch intra-op threads per PPO phase: ``rollout`` threads while collecting, ``train`` while updating.
+
+    During rollouts the policy runs on one small batch per step, which one thread does as fast,
+    and the second core belongs to the simulator's collision worker: a second torch (OpenMP)
+    thread would spin on it after every forward pass.  The update phase has no simulator work
+    and large minibatches, so it gets every core.  ``train = None``: the thread count torch had
+    when training started.
+    """
+
+    def __init__(self, rollout: int = 1, train: int | None = None) -> None:
+        super().__init__()
+        self.rollout_threads = rollout
+        self.train_threads = train
+
+    def _on_training_start(self) -> None:
+        if self.train_threads is None:
+            self.train_threads = torch.get_num_threads()
+
+    def _on_rollout_start(self) -> None:
+        torch.set_num_threads(self.rollout_threads)
+
+    def _on_rollout_end(self) -> None:
+        torch.set_num_threads(self.train_threads or 1)
+
+    def _on_training_end(self) -> None:
+        torch.set_num_threads(self.train_threads or 1)
+
+    def _on_step(self) -> bool:
+        return True
+
+
 def _seed_everything(seed: int) -> None:
     np.random.seed(seed)
     torch.manual_seed(seed)
-    # Small MLPs: one intra-op thread is as fast and leaves the other core to the simulator.
-    torch.set_num_threads(1)
 
 
 def train_stage(
@@ -265,7 +295,8 @@ def train_stage(
     cb = StageCallback(stage, budget, save, checkpoint_every, on_progress)
     remaining = max(0, budget - model.num_timesteps)
     try:
-        model.learn(total_timesteps=remaining, callback=cb, reset_num_timesteps=not resume, progress_bar=False)
+        model.learn(total_timesteps=remaining, callback=[PhaseThreads(), cb], reset_num_timesteps=not resume,
+                    progress_bar=False)
     except KeyboardInterrupt:
         save(True)
         raise TrainingInterrupted(

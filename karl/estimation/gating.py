@@ -18,8 +18,12 @@ from __future__ import annotations
 
 from typing import Protocol
 
+import math
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+
+from karl.geometry.jit import njit
 
 from karl.estimation.config import EKFConfig, GraspGuardConfig
 
@@ -34,14 +38,28 @@ def valid_pose_measurements(
     numbers are finite and the quaternion norm is above 1e-6.  Returns ``(ok (N,), q_unit (N, 4))``;
     rows that are not ok get the identity quaternion.
     """
-    p = np.asarray(p_world_obj, dtype=float)
-    q = np.asarray(q_world_obj, dtype=float)
-    with np.errstate(invalid="ignore", over="ignore"):
-        n = np.sqrt(np.einsum("ni,ni->n", q, q))
-        ok = np.isfinite(p).all(-1) & np.isfinite(n) & (n > 1e-6)  # finite q ⇔ finite norm
-        if valid is not None:
-            ok &= np.asarray(valid, dtype=bool)
-        q_unit = np.where(ok[:, None], q / np.where(ok, n, 1.0)[:, None], np.array([1.0, 0.0, 0.0, 0.0]))
+    p = np.ascontiguousarray(p_world_obj, dtype=float)
+    q = np.ascontiguousarray(q_world_obj, dtype=float)
+    v = np.ones(len(p), np.bool_) if valid is None else np.ascontiguousarray(valid, dtype=np.bool_)
+    return _valid_rows(p, q, v)
+
+
+@njit
+def _valid_rows(p, q, valid):
+    n = p.shape[0]
+    ok = np.zeros(n, np.bool_)
+    q_unit = np.zeros((n, 4))
+    for i in range(n):
+        nq = math.sqrt(q[i, 0] ** 2 + q[i, 1] ** 2 + q[i, 2] ** 2 + q[i, 3] ** 2)
+        good = valid[i] and math.isfinite(nq) and nq > 1e-6
+        for k in range(3):
+            good = good and math.isfinite(p[i, k])
+        ok[i] = good
+        if good:
+            for k in range(4):
+                q_unit[i, k] = q[i, k] / nq
+        else:
+            q_unit[i, 0] = 1.0
     return ok, q_unit
 
 

@@ -21,12 +21,15 @@ import numpy as np
 
 #: Compile once, cache on disk, numpy's floating-point error semantics.
 njit = numba.njit(cache=True, error_model="numpy", nogil=True)
+#: For the per-element helpers below: inlined into the calling kernel (numba IR inlining), so
+#: passing array rows to them costs no call and no reference counting inside hot loops.
+njit_helper = numba.njit(cache=True, error_model="numpy", nogil=True, inline="always")
 
 #: Same threshold as :data:`karl.geometry.rotations._SMALL_ANGLE` (rad).
 SMALL_ANGLE = 1e-8
 
 
-@njit
+@njit_helper
 def quat_mul_into(a, b, out):
     """``out = a ⊗ b`` for (4,) quaternions (``out`` must not alias ``a`` or ``b``)."""
     aw, ax, ay, az = a[0], a[1], a[2], a[3]
@@ -37,7 +40,7 @@ def quat_mul_into(a, b, out):
     out[3] = aw * bz + ax * by - ay * bx + az * bw
 
 
-@njit
+@njit_helper
 def quat_normalize_inplace(q):
     """``q ← q / |q|`` (sign kept)."""
     n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
@@ -45,7 +48,7 @@ def quat_normalize_inplace(q):
         q[i] /= n
 
 
-@njit
+@njit_helper
 def rotvec_to_quat_into(vx, vy, vz, out):
     """Exponential map of the rotation vector ``(vx, vy, vz)`` (rad) into ``out`` (4,)."""
     theta = math.sqrt(vx * vx + vy * vy + vz * vz)
@@ -60,7 +63,7 @@ def rotvec_to_quat_into(vx, vy, vz, out):
     out[3] = k * vz
 
 
-@njit
+@njit_helper
 def quat_to_rotvec_into(q, out):
     """Logarithm map of unit quaternion ``q`` (4,) into ``out`` (3,), angle in [0, π]."""
     sgn = -1.0 if q[0] < 0.0 else 1.0
@@ -76,7 +79,7 @@ def quat_to_rotvec_into(q, out):
     out[2] = k * z
 
 
-@njit
+@njit_helper
 def quat_to_mat_into(q, R):
     """Rotation matrix of unit quaternion ``q`` (4,) into ``R`` (3, 3) (any 3×3 slice)."""
     w, x, y, z = q[0], q[1], q[2], q[3]
@@ -94,7 +97,7 @@ def quat_to_mat_into(q, R):
     R[2, 2] = 1 - 2 * (xx + yy)
 
 
-@njit
+@njit_helper
 def mat_to_quat_into(R, out):
     """Unit quaternion (``w >= 0``) of rotation matrix ``R`` (3, 3) into ``out`` (4,).
 

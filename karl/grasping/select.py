@@ -170,37 +170,7 @@ def select_grasps(
 
 
 @njit
-def _grasp_cost(Rw, R_ot, p_ot, Tg, score_term, rot_weight, bound, max_up_sin, min_tcp_z, min_palm_z, tcp_offset,
-                base, reach_radius):
-    """``(D, flip)`` of pool grasp ``Tg`` for one env; ``D = inf`` when it is not reachable.
-
-    When the rotation-free lower bound ``|p_ot − p_og| − score_term`` already reaches ``bound``,
-    that bound is returned instead of the exact cost (the grasp cannot beat ``bound``), which
-    saves the ``arccos`` for most of the pool.
-    """
-    # reachability in the world frame: approach z component and TCP position
-    zz = Rw[2, 0] * Tg[0, 2] + Rw[2, 1] * Tg[1, 2] + Rw[2, 2] * Tg[2, 2]
-    pz = Rw[2, 0] * Tg[0, 3] + Rw[2, 1] * Tg[1, 3] + Rw[2, 2] * Tg[2, 3] + Rw[2, 3]
-    if not (zz <= max_up_sin and pz >= min_tcp_z and pz - tcp_offset * zz >= min_palm_z):
-        return np.inf, False
-    px = Rw[0, 0] * Tg[0, 3] + Rw[0, 1] * Tg[1, 3] + Rw[0, 2] * Tg[2, 3] + Rw[0, 3]
-    py = Rw[1, 0] * Tg[0, 3] + Rw[1, 1] * Tg[1, 3] + Rw[1, 2] * Tg[2, 3] + Rw[1, 3]
-    if math.sqrt((px - base[0]) ** 2 + (py - base[1]) ** 2 + (pz - base[2]) ** 2) > reach_radius:
-        return np.inf, False
-    dx, dy, dz = p_ot[0] - Tg[0, 3], p_ot[1] - Tg[1, 3], p_ot[2] - Tg[2, 3]
-    lb = math.sqrt(dx * dx + dy * dy + dz * dz) - score_term
-    if lb >= bound:
-        return lb, False
-    c0 = R_ot[0, 0] * Tg[0, 0] + R_ot[1, 0] * Tg[1, 0] + R_ot[2, 0] * Tg[2, 0]
-    c1 = R_ot[0, 1] * Tg[0, 1] + R_ot[1, 1] * Tg[1, 1] + R_ot[2, 1] * Tg[2, 1]
-    c2 = R_ot[0, 2] * Tg[0, 2] + R_ot[1, 2] * Tg[1, 2] + R_ot[2, 2] * Tg[2, 2]
-    tr, tr_flip = c0 + c1 + c2, c2 - c0 - c1  # trace of R_otᵀ R_og and of its flipped variant
-    ang = math.acos(min(max((max(tr, tr_flip) - 1.0) / 2.0, -1.0), 1.0))
-    return lb + rot_weight * ang, tr_flip > tr
-
-
-@njit
-def _select_kernel(T_world_obj, T_world_tcp, T_obj_grasp, cur, scores, score_weight, rot_weight, hysteresis,
+def _select_kernel(T_world_obj, T_world_tcp, T_og, cur, scores, score_weight, rot_weight, hysteresis,
                    max_up_sin, min_tcp_z, min_palm_z, tcp_offset, base, reach_radius):
     """:func:`select_grasps` without ``reach_fn``, one env at a time.
 
@@ -210,37 +180,53 @@ def _select_kernel(T_world_obj, T_world_tcp, T_obj_grasp, cur, scores, score_wei
     Same distance, flip, reachability, hysteresis and first-minimum tie rule as the world-pose
     path (``tests/test_grasps_select.py`` checks the two agree).  Returns ``(idx (N,), flip (N,))``:
     the selected grasp (-1: none reachable) and whether its flipped variant is the target.
+    (Written with scalar indexing throughout: array views inside the grasp loop cost more than
+    the arithmetic.)
     """
-    N, G = T_world_obj.shape[0], T_obj_grasp.shape[0]
+    N, G = T_world_obj.shape[0], T_og.shape[0]
     idx_out = np.full(N, -1)
     flip_out = np.zeros(N, np.bool_)
-    R_ot = np.empty((3, 3))
-    p_ot = np.empty(3)
+    R = np.empty((3, 3))  # R_ot
+    r2 = reach_radius * reach_radius
+    b0, b1, b2 = base[0], base[1], base[2]
     for n in range(N):
-        Rw = T_world_obj[n]
+        w00, w01, w02, w03 = T_world_obj[n, 0, 0], T_world_obj[n, 0, 1], T_world_obj[n, 0, 2], T_world_obj[n, 0, 3]
+        w10, w11, w12, w13 = T_world_obj[n, 1, 0], T_world_obj[n, 1, 1], T_world_obj[n, 1, 2], T_world_obj[n, 1, 3]
+        w20, w21, w22, w23 = T_world_obj[n, 2, 0], T_world_obj[n, 2, 1], T_world_obj[n, 2, 2], T_world_obj[n, 2, 3]
+        tx, ty, tz = T_world_tcp[n, 0, 3] - w03, T_world_tcp[n, 1, 3] - w13, T_world_tcp[n, 2, 3] - w23
+        p0 = w00 * tx + w10 * ty + w20 * tz
+        p1 = w01 * tx + w11 * ty + w21 * tz
+        p2 = w02 * tx + w12 * ty + w22 * tz
         for i in range(3):
-            p_ot[i] = 0.0
-            for k in range(3):
-                p_ot[i] += Rw[k, i] * (T_world_tcp[n, k, 3] - Rw[k, 3])
-                R_ot[i, k] = 0.0
             for j in range(3):
-                for k in range(3):
-                    R_ot[i, j] += Rw[k, i] * T_world_tcp[n, k, j]
+                R[i, j] = (T_world_obj[n, 0, i] * T_world_tcp[n, 0, j] + T_world_obj[n, 1, i] * T_world_tcp[n, 1, j]
+                           + T_world_obj[n, 2, i] * T_world_tcp[n, 2, j])
         c = cur[n]
-        d_cur, f_cur = np.inf, False
-        if 0 <= c < G:
-            d_cur, f_cur = _grasp_cost(Rw, R_ot, p_ot, T_obj_grasp[c], score_weight * scores[c], rot_weight, np.inf,
-                                       max_up_sin, min_tcp_z, min_palm_z, tcp_offset, base, reach_radius)
         best, d_best, f_best = -1, np.inf, False
+        d_cur, f_cur = np.inf, False
         for g in range(G):
+            # reachable: approach not from below, TCP and palm above the table, TCP within reach
+            zz = w20 * T_og[g, 0, 2] + w21 * T_og[g, 1, 2] + w22 * T_og[g, 2, 2]
+            pz = w20 * T_og[g, 0, 3] + w21 * T_og[g, 1, 3] + w22 * T_og[g, 2, 3] + w23
+            if not (zz <= max_up_sin and pz >= min_tcp_z and pz - tcp_offset * zz >= min_palm_z):
+                continue
+            px = w00 * T_og[g, 0, 3] + w01 * T_og[g, 1, 3] + w02 * T_og[g, 2, 3] + w03
+            py = w10 * T_og[g, 0, 3] + w11 * T_og[g, 1, 3] + w12 * T_og[g, 2, 3] + w13
+            if (px - b0) ** 2 + (py - b1) ** 2 + (pz - b2) ** 2 > r2:
+                continue
+            # D = |p_ot − p_og| + w · min(angle, flipped angle) − score term
+            dx, dy, dz = p0 - T_og[g, 0, 3], p1 - T_og[g, 1, 3], p2 - T_og[g, 2, 3]
+            c0 = R[0, 0] * T_og[g, 0, 0] + R[1, 0] * T_og[g, 1, 0] + R[2, 0] * T_og[g, 2, 0]
+            c1 = R[0, 1] * T_og[g, 0, 1] + R[1, 1] * T_og[g, 1, 1] + R[2, 1] * T_og[g, 2, 1]
+            c2 = R[0, 2] * T_og[g, 0, 2] + R[1, 2] * T_og[g, 1, 2] + R[2, 2] * T_og[g, 2, 2]
+            tr, tr_flip = c0 + c1 + c2, c2 - c0 - c1  # traces of R_otᵀ R_og and of its flip
+            ang = math.acos(min(max((max(tr, tr_flip) - 1.0) / 2.0, -1.0), 1.0))
+            d = math.sqrt(dx * dx + dy * dy + dz * dz) + rot_weight * ang - score_weight * scores[g]
             if g == c:
-                d, f = d_cur, f_cur
-            else:
-                d, f = _grasp_cost(Rw, R_ot, p_ot, T_obj_grasp[g], score_weight * scores[g], rot_weight, d_best,
-                                   max_up_sin, min_tcp_z, min_palm_z, tcp_offset, base, reach_radius)
+                d_cur, f_cur = d, tr_flip > tr
             if d < d_best:
-                best, d_best, f_best = g, d, f
-        if np.isfinite(d_cur) and d_best >= d_cur - hysteresis:
+                best, d_best, f_best = g, d, tr_flip > tr
+        if d_cur < np.inf and d_best >= d_cur - hysteresis:  # hysteresis: keep the current grasp
             idx_out[n], flip_out[n] = c, f_cur
         elif best >= 0:
             idx_out[n], flip_out[n] = best, f_best

@@ -74,31 +74,31 @@ def occluded_keypoints(
     if len(datas) != N:
         raise ValueError(f"{len(datas)} MjData for {N} keypoint sets")
     out = np.zeros((N, Kk), bool)
+    for i, d in enumerate(datas):
+        out[i] = occluded_in_view(model, d, camera, p_world_kp[i], object_body)
+    return out
+
+
+def occluded_in_view(
+    model: mujoco.MjModel, data: mujoco.MjData, camera: int, p_world_kp: np.ndarray, object_body: int
+) -> np.ndarray:
+    """(K,) bool: which keypoints (K, 3, world) of one env are hidden (see :func:`occluded_keypoints`).
+
+    ``data`` must hold this env's kinematics with the cameras placed (``mj_camlight``).
+    """
+    Kk = len(p_world_kp)
     geomid = np.zeros(Kk, np.int32)
     dist = np.zeros(Kk)
-    cam_body = int(model.cam_bodyid[camera])
-    for i, d in enumerate(datas):
-        c = d.cam_xpos[camera].copy()
-        vec = p_world_kp[i] - c
-        rng_ = np.linalg.norm(vec, axis=1)
-        vec = vec / np.maximum(rng_, 1e-12)[:, None]
-        mujoco.mj_multiRay(
-            model,
-            d,
-            c,
-            vec.reshape(-1),
-            RAY_GEOMGROUP,
-            1,
-            cam_body,
-            geomid,
-            dist,
-            None,
-            Kk,
-            float(rng_.max() + 1.0),
-        )
-        hit_other = (geomid >= 0) & (model.geom_bodyid[np.maximum(geomid, 0)] != object_body)
-        out[i] = hit_other & (dist < rng_ - RAY_SLACK)
-    return out
+    c = data.cam_xpos[camera].copy()
+    vec = p_world_kp - c
+    rng_ = np.linalg.norm(vec, axis=1)
+    vec = vec / np.maximum(rng_, 1e-12)[:, None]
+    mujoco.mj_multiRay(
+        model, data, c, vec.reshape(-1), RAY_GEOMGROUP, 1, int(model.cam_bodyid[camera]), geomid, dist, None, Kk,
+        float(rng_.max() + 1.0),
+    )
+    hit_other = (geomid >= 0) & (model.geom_bodyid[np.maximum(geomid, 0)] != object_body)
+    return hit_other & (dist < rng_ - RAY_SLACK)
 
 
 def perturb_cam(T_cam_obj: np.ndarray, noise: np.ndarray, bias: np.ndarray | None = None) -> np.ndarray:

@@ -44,13 +44,13 @@ from karl.control.observation import OBS_DIM, build_observation
 from karl.control.rewards import DEFAULT_WEIGHTS, TERM_NAMES, RewardInputs, RewardTable, RewardWeights
 from karl.errors import KarlError
 from karl.geometry import invert, make_T, transform_points
-from karl.geometry.jit import make_T_batch, mat_to_quat_batch
+from karl.geometry.jit import make_T_batch, mat_to_quat_batch, njit
 from karl.objects.spec import ObjectSpec
 from karl.sim.collisions import CollisionWorker, collide_batch
 from karl.sim.config import SceneConfig, get_motion, get_workspace, load_camera_config, load_robot_config
 from karl.sim.env_config import EnvConfig
 from karl.grasping.select import GraspSelectionConfig, select_grasp_targets
-from karl.perception.oracle import OracleNoise, occluded_keypoints, oracle_observe
+from karl.perception.oracle import OracleNoise, oracle_observe
 from karl.sim.motion import ObjectMotion
 from karl.sim.scene import build_scene
 from karl.sim.step_kernels import SYMMETRY_CODES, arm_frames, closure_errors, grasp_errors
@@ -86,6 +86,17 @@ def _resolve_object(name: str) -> ObjectSpec:
     except ImportError:  # registry not installed: primitives only
         from karl.objects.spec import primitive_object as load_object
     return load_object(name)
+
+
+@njit
+def _clean_actions(a: np.ndarray) -> np.ndarray:
+    """Actions clipped to [−1, 1], NaN → 0 (as ``np.clip(np.nan_to_num(a), -1, 1)``), a new array."""
+    out = np.empty_like(a)
+    for i in range(a.shape[0]):
+        for j in range(a.shape[1]):
+            x = a[i, j]
+            out[i, j] = 0.0 if x != x else min(max(x, -1.0), 1.0)
+    return out
 
 
 #: External perception for :meth:`BatchedSim.step`: (sim, T_world_cam (N, 4, 4)) → (T_meas, has_pose).
@@ -139,7 +150,7 @@ class BatchedSim:
         self.model, self.info = build_scene(
             self.obj, SceneConfig(object=self.obj.name, scene=self.cfg.scene, visual=False), mode="kinematic"
         )
-        self.datas = [mujoco.MjData(self.model) for _ in range(self.n)]
+        self.data = mujoco.MjData(self.model)  # scratch for the MuJoCo pass, one env at a time
         self._qpos = np.tile(self.info.home_qpos, (self.n, 1))
         self._init_frames()
         self._init_collision_tables()
@@ -199,6 +210,7 @@ class BatchedSim:
         names = list(self.cfg.motions)
         probs = np.array([self.cfg.motions[m] for m in names], float)
         self._motion_probs = probs / probs.sum()
+        self._motion_cdf = np.cumsum(self._motion_probs)
         self._motions = [get_motion(m) for m in names]
 
     def _init_frames(self) -> None:
@@ -270,7 +282,7 @@ class BatchedSim:
         self.ever_lost[idx] = False
         for t in self.episode_terms.values():
             t[idx] = 0.0
-        mid = rng.choice(len(self._motions), size=k, p=self._motion_probs)
+        mid = np.minimum(np.searchsorted(self._motion_cdf, rng.random(k), side="right"), len(self._motions) - 1)
         self.motion_id[idx] = mid
         self.motion.reset_mixed(idx, self._motions, mid, rng)
         if cfg.object_start == "near":
@@ -355,18 +367,17 @@ class BatchedSim:
         qpos[:, oa : oa + 3] = self.motion.p_world_obj
         qpos[:, oa + 3 : oa + 7] = self.motion.q_world_obj
 
-    def _mujoco_pass(self) -> np.ndarray:
-        """Collisions of this step, in-process (and cameras placed for occlusion rays)."""
+    def _mujoco_pass(self, occlusion: tuple | None = None) -> np.ndarray:
+        """Collisions of this step, in-process (and the occlusion rays, see :func:`collide_batch`)."""
         self._write_states(self._qpos)
         out = np.zeros(self.n, bool)
-        return collide_batch(
-            self.model, self.datas, self._qpos, self._is_pad, self._is_obj, out, camlight=self._has_obstacles
-        )
+        return collide_batch(self.model, self.data, self._qpos, self._is_pad, self._is_obj, out, occlusion=occlusion)
 
-    def _write_obs(self, idx: np.ndarray | slice = slice(None)) -> None:
-        self._obs[idx] = build_observation(
-            self._P_g_cache[idx], self.P_o[idx], self.P_o_prev[idx], self.q[idx], self.qvel[idx],
-            self.closed[idx], self.q_lower, self.q_upper, self.qvel_limit,
+    def _write_obs(self, idx: np.ndarray | None = None) -> None:
+        """Observation rows ``idx`` (all when None) from the current state."""
+        build_observation(
+            self._P_g_cache, self.P_o, self.P_o_prev, self.q, self.qvel, self.closed, self.q_lower, self.q_upper,
+            self.qvel_limit, out=self._obs, rows=idx,
         )
 
     # ------------------------------------------------------------------ step
@@ -377,10 +388,10 @@ class BatchedSim:
         this step, it returns ``(T_world_obj_meas (N, 4, 4), has_pose (N,) bool)`` — e.g. the
         rendered perception pipeline of ``karl run``.
         """
-        a = np.asarray(action, dtype=float)
+        a = np.asarray(action)
         if a.shape != (self.n, 7):
             raise KarlError(f"action must have shape ({self.n}, 7), got {a.shape}")
-        a = np.clip(np.nan_to_num(a), -1.0, 1.0)
+        a = _clean_actions(np.ascontiguousarray(a, dtype=float))
         cfg, dt = self.cfg, self.cfg.dt
         # 1. arm
         qd_cmd = a[:, :6] * self.cmd_scale
@@ -404,16 +415,17 @@ class BatchedSim:
         self._P_g_cache = P_g
         T_world_obj = make_T_batch(self.motion.p_world_obj, self.motion.q_world_obj)
         # 5. perception (oracle) + EKF
+        occluded = None
         if self._worker is not None:
             self._write_states(self._worker.qpos)
             self._worker.start()
+        elif self._has_obstacles:  # occlusion rays on the way through the MuJoCo pass
+            occluded = np.zeros((self.n, len(self.kp_obj)), bool)
+            kp_world = transform_points(T_world_obj, self.kp_obj)
+            self.collision = self._mujoco_pass((self.info.camera, kp_world, self.info.object_body, occluded))
         else:
             self.collision = self._mujoco_pass()
         in_blackout = (t >= self.blackout[:, 0]) & (t < self.blackout[:, 1])
-        occluded = None
-        if self._has_obstacles:
-            kp_world = transform_points(T_world_obj, self.kp_obj)
-            occluded = occluded_keypoints(self.model, self.datas, self.info.camera, kp_world, self.info.object_body)
         self.oracle_noise.sample()
         if perceive is None:
             T_meas, visible = self._observe(slice(None), T_world_obj, T_world_cam, occluded)
@@ -447,7 +459,7 @@ class BatchedSim:
         if cfg.physics_check and close_ok.any():
             held[close_ok] = self._physics_confirm(np.where(close_ok)[0])
         if self._worker is not None:
-            self._worker.help(self.model, self.datas, self._is_pad, self._is_obj)
+            self._worker.help(self.model, self.data, self._is_pad, self._is_obj)
             self.collision = self._worker.wait()
         failed = close_now & ~held
         self.closed |= close_now

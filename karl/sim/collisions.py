@@ -35,29 +35,39 @@ CHUNK = 32
 
 def collide_batch(
     model: mujoco.MjModel,
-    datas: list[mujoco.MjData],
+    data: mujoco.MjData,
     qpos: np.ndarray,
     is_finger: np.ndarray,
     is_obj: np.ndarray,
     out: np.ndarray,
     *,
-    camlight: bool = False,
+    occlusion: tuple[int, np.ndarray, int, np.ndarray] | None = None,
 ) -> np.ndarray:
-    """Fill ``out`` (N,) with collision flags for states ``qpos`` (N, nq); optionally place cameras."""
-    kin, col, cam = mujoco.mj_kinematics, mujoco.mj_collision, mujoco.mj_camlight
-    for i, d in enumerate(datas):
-        d.qpos[:] = qpos[i]
-        kin(model, d)
-        col(model, d)
-        if camlight:
-            cam(model, d)
+    """Fill ``out`` (N,) with collision flags for states ``qpos`` (N, nq), one env after the other
+    on one ``MjData`` (which stays in cache: far faster than N of them).
+
+    ``occlusion = (camera, p_world_kp (N, K, 3), object_body, occluded (N, K) bool)`` also fills
+    ``occluded`` with :func:`karl.perception.oracle.occluded_in_view` for each env on the way.
+    """
+    kin, col = mujoco.mj_kinematics, mujoco.mj_collision
+    if occlusion is not None:
+        from karl.perception.oracle import occluded_in_view
+
+        camera, p_kp, obj_body, occ = occlusion
+    for i in range(len(qpos)):
+        data.qpos[:] = qpos[i]
+        kin(model, data)
+        col(model, data)
         hit = False
-        if d.ncon:
-            g1 = d.contact.geom1[: d.ncon]
-            g2 = d.contact.geom2[: d.ncon]
+        if data.ncon:
+            g1 = data.contact.geom1[: data.ncon]
+            g2 = data.contact.geom2[: data.ncon]
             allowed = (is_finger[g1] & is_obj[g2]) | (is_finger[g2] & is_obj[g1])
             hit = not allowed.all()
         out[i] = hit
+        if occlusion is not None:
+            mujoco.mj_camlight(model, data)
+            occ[i] = occluded_in_view(model, data, camera, p_kp[i], obj_body)
     return out
 
 
@@ -65,9 +75,10 @@ def collide_batch(
 _DONE_UPTO, _CLAIMED_FROM, _GO, _DONE, _STOP = range(5)
 #: The worker polls for the next pass by spinning this long after one (s): control steps come
 #: every few milliseconds during rollouts, and a pipe wake-up would cost a context switch each.
-SPIN_S = 0.01
-#: ... then by sleeping this long between looks (s), and after ``IDLE_S`` of idleness longer.
-SLEEP_S, IDLE_S, IDLE_SLEEP_S = 0.0002, 0.1, 0.002
+SPIN_S = 0.005
+#: ... then by sleeping this long between looks (s).  Long enough that a PPO update phase
+#: (torch on both cores) is interrupted rarely; the first step after it waits at most this long.
+SLEEP_S = 0.002
 
 
 def _ctl_offset(n: int) -> int:
@@ -80,7 +91,7 @@ def _worker_main(conn, obj: ObjectSpec, scene: str, n: int, nq: int, shm_in: str
     from karl.sim.scene import build_scene
 
     model, info = build_scene(obj, SceneConfig(object=obj.name, scene=scene, visual=False), mode="kinematic")
-    datas = [mujoco.MjData(model) for _ in range(n)]
+    data = mujoco.MjData(model)
     a = shared_memory.SharedMemory(name=shm_in)
     b = shared_memory.SharedMemory(name=shm_out)
     qpos = np.ndarray((n, nq), np.float64, buffer=a.buf)
@@ -99,7 +110,7 @@ def _worker_main(conn, obj: ObjectSpec, scene: str, n: int, nq: int, shm_in: str
                 if idle < SPIN_S:
                     os.sched_yield()
                     continue
-                time.sleep(SLEEP_S if idle < IDLE_S else IDLE_SLEEP_S)
+                time.sleep(SLEEP_S)
                 if os.getppid() != parent:  # orphaned
                     break
                 continue
@@ -109,7 +120,7 @@ def _worker_main(conn, obj: ObjectSpec, scene: str, n: int, nq: int, shm_in: str
                 if w >= m:
                     break
                 e = min(w + CHUNK, m)
-                collide_batch(model, datas[w:e], qpos[w:e], info.geom_is_pad, info.geom_is_object, out[w:e])
+                collide_batch(model, data, qpos[w:e], info.geom_is_pad, info.geom_is_object, out[w:e])
                 w = e
                 ctl[_DONE_UPTO] = w
             seen = go
@@ -164,12 +175,11 @@ class CollisionWorker:
         ctl[_GO] += 1  # last: the worker starts when it sees the new sequence number
         self._busy = True
 
-    def help(self, model: mujoco.MjModel, datas: list[mujoco.MjData], is_finger: np.ndarray,
-             is_obj: np.ndarray) -> int:
+    def help(self, model: mujoco.MjModel, data: mujoco.MjData, is_finger: np.ndarray, is_obj: np.ndarray) -> int:
         """Compute chunks from the back of the batch in this process until the two halves meet.
 
-        ``model``/``datas`` are this process's copies of the same scene.  Returns the number of
-        envs computed here.
+        ``model``/``data`` are this process's copy of the same scene.  Returns the number of envs
+        computed here.
         """
         if not self._busy:
             return 0
@@ -179,7 +189,7 @@ class CollisionWorker:
             if lo < int(ctl[_DONE_UPTO]) + CHUNK:  # the worker may be on the chunk at done_upto
                 break
             ctl[_CLAIMED_FROM] = lo  # publish the claim first
-            collide_batch(model, datas[lo:s], self.qpos[lo:s], is_finger, is_obj, self.out[lo:s])
+            collide_batch(model, data, self.qpos[lo:s], is_finger, is_obj, self.out[lo:s])
             s = lo
         return self.n - s
 

@@ -90,7 +90,9 @@ class ObjectMotion:
         speed = table[:, 1] + rng.random(k) * (table[:, 2] - table[:, 1])
         self.p_world_obj[idx] = p
         yaw = rng.uniform(-np.pi, np.pi, k)
-        self.q_world_obj[idx] = np.stack([np.cos(yaw / 2), np.zeros(k), np.zeros(k), np.sin(yaw / 2)], 1)
+        q = np.zeros((k, 4))
+        q[:, 0], q[:, 3] = np.cos(yaw / 2), np.sin(yaw / 2)  # rotation by yaw about z
+        self.q_world_obj[idx] = q
         self.speed[idx] = speed
         self.v_base[idx] = d * speed[:, None]
         self.v_world[idx] = self.v_base[idx]
@@ -128,7 +130,9 @@ class ObjectMotion:
         if idx.size == 0:
             return
         k = idx.size
-        ang = rng.uniform(0.0, 1.0, (k, 3)) * self.rot_max[idx, None] * rng.choice([-1.0, 1.0], (k, 3))
+        u = rng.random((k, 3))
+        sign = np.where(rng.random((k, 3)) < 0.5, -1.0, 1.0)
+        ang = u * self.rot_max[idx, None] * sign
         ang[self.planar[idx], :2] = 0.0
         self.w_world[idx] = ang / self.rot_period[idx, None]
         self.t_rot[idx] = self.rot_period[idx]

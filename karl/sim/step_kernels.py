@@ -17,7 +17,7 @@ import math
 
 import numpy as np
 
-from karl.geometry.jit import njit
+from karl.geometry.jit import njit, njit_helper
 from karl.sim.kinematics import UR5E_DH_A, UR5E_DH_ALPHA, UR5E_DH_D, _dh_chain
 
 #: Object symmetry codes for :func:`grasp_errors` (``ObjectSpec.symmetric``).
@@ -138,7 +138,7 @@ def closure_errors(T_world_obj, T_world_obj_est, T_obj_target, kp_tcp, P_g, symm
     return out
 
 
-@njit
+@njit_helper
 def _compose34(A, B, out):
     """Top three rows of the rigid product ``A · B`` (4×4 each) into ``out`` (3, 4)."""
     for i in range(3):

@@ -25,7 +25,7 @@ from gymnasium import spaces
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices
 
 from karl.control.observation import OBS_BOUND, OBS_DIM
-from karl.control.rewards import RewardWeights
+from karl.control.rewards import TERM_NAMES, RewardWeights
 from karl.objects.spec import ObjectSpec
 from karl.sim.batched_sim import OUTCOME_NAMES, OUTCOME_SUCCESS, BatchedSim
 from karl.sim.env_config import EnvConfig
@@ -80,16 +80,22 @@ class KarlVecEnv(VecEnv):
         if done_idx.size:
             sim = self.sim
             term_obs = obs[done_idx].copy()
-            for k, i in enumerate(done_idx):
+            # per-episode numbers as Python scalars in one conversion each (not per env and key)
+            trunc = (r.truncated[done_idx] & ~r.terminated[done_idx]).tolist()
+            ret, length = self._ep_return[done_idx].tolist(), self._ep_len[done_idx].tolist()
+            outcome, ttg = sim.outcome[done_idx].tolist(), sim.time_to_grasp[done_idx].tolist()
+            lost = sim.ever_lost[done_idx].tolist()
+            terms = np.stack([sim.episode_terms[k][done_idx] for k in TERM_NAMES], 1).tolist()
+            for k, i in enumerate(done_idx.tolist()):
                 infos[i] = {
                     "terminal_observation": term_obs[k],
-                    "TimeLimit.truncated": bool(r.truncated[i] and not r.terminated[i]),
-                    "episode": {"r": float(self._ep_return[i]), "l": int(self._ep_len[i]), "t": 0.0},
-                    "outcome": OUTCOME_NAMES[int(sim.outcome[i])],
-                    "is_success": bool(sim.outcome[i] == OUTCOME_SUCCESS),
-                    "time_to_grasp": float(sim.time_to_grasp[i]),
-                    "ever_lost": bool(sim.ever_lost[i]),
-                    "reward_terms": {k2: float(v[i]) for k2, v in sim.episode_terms.items()},
+                    "TimeLimit.truncated": trunc[k],
+                    "episode": {"r": ret[k], "l": length[k], "t": 0.0},
+                    "outcome": OUTCOME_NAMES[outcome[k]],
+                    "is_success": outcome[k] == OUTCOME_SUCCESS,
+                    "time_to_grasp": ttg[k],
+                    "ever_lost": lost[k],
+                    "reward_terms": dict(zip(TERM_NAMES, terms[k])),
                 }
             self._ep_return[done_idx] = 0
             self._ep_len[done_idx] = 0
