@@ -44,7 +44,7 @@ def sim_command(
 
     if envs < 1 or steps < 1:
         raise KarlError(f"--envs and --steps must be positive (got {envs}, {steps})")
-    with console.status("timing the batched env" + (" and PPO (about 3 minutes)" if ppo else ""), spinner="dots"):
+    with console.status("timing the batched env" + (" and PPO (about 5 minutes)" if ppo else ""), spinner="dots"):
         res = bench_sim(envs, steps, ppo, seed)
     _show(res, json_out)
 

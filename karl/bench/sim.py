@@ -8,7 +8,10 @@
   (collision worker, one torch thread during rollouts), divided by PPO's throughput on a
   zero-cost VecEnv with the same spaces and the same hyper-parameters at its best (SB3's
   default threading or karl's, whichever is faster), measured in the same run, so the ratio
-  says how much the simulator costs on top of PPO itself.
+  says how much the simulator costs on top of PPO itself.  The zero-cost env replays a
+  stream recorded from karl's env (same observations, rewards and episode ends, so PPO's
+  own work is identical); the all-zeros toy env, on which PPO runs ~10 % faster because of
+  the degenerate data, is reported too.
 * **Memory**: resident set size increase for building the 1024-env batch, plus the
   collision worker's whole resident set.
 """
@@ -41,23 +44,40 @@ def rss_mib(pid: int | str = "self") -> float:
 
 
 class ZeroCostVecEnv(VecEnv):
-    """A VecEnv with karl's spaces whose step costs nothing (constant obs, fixed-length episodes)."""
+    """A VecEnv with karl's spaces whose step costs nothing.
 
-    def __init__(self, num_envs: int, episode_len: int = 350) -> None:
+    Default: all-zero observations and fixed-length episodes (every env truncates after
+    ``episode_len`` steps).  With ``recording`` (from :func:`record_stream`) it replays a
+    stream recorded from karl's env instead: the same observations, rewards, episode ends and
+    infos, step for step, so PPO does exactly the work it does on karl's env, minus the
+    simulation.  (PPO itself runs measurably faster on all-zero observations than on real
+    ones, so the replay isolates the simulator's cost; both baselines are reported.)
+    """
+
+    def __init__(self, num_envs: int, episode_len: int = 350, recording: dict | None = None) -> None:
         self.render_mode = None
         super().__init__(num_envs, OBSERVATION_SPACE, ACTION_SPACE)
         self._obs = np.zeros((num_envs, OBSERVATION_SPACE.shape[0]), np.float32)
         self._t = np.zeros(num_envs, int)
         self._len = episode_len
+        self._rec = recording
+        self._k = 0
+        if recording is not None and recording["obs"].shape[1] != num_envs:
+            raise ValueError(f"recording has {recording['obs'].shape[1]} envs, not {num_envs}")
 
     def reset(self):
         self._t[:] = 0
-        return self._obs.copy()
+        self._k = 0
+        return self._obs.copy() if self._rec is None else self._rec["reset_obs"].copy()
 
     def step_async(self, actions):
         pass
 
     def step_wait(self):
+        if self._rec is not None:
+            rec, k = self._rec, self._k % len(self._rec["obs"])
+            self._k += 1
+            return rec["obs"][k].copy(), rec["rewards"][k].copy(), rec["dones"][k].copy(), list(rec["infos"][k])
         self._t += 1
         done = self._t >= self._len
         infos = [{} for _ in range(self.num_envs)]
@@ -138,33 +158,61 @@ def _ppo_rate(venv: VecEnv, n_steps: int, batch_size: int, iterations: int, seed
         torch.set_num_threads(threads)
 
 
-def bench_ppo(num_envs: int = 256, n_steps: int = 64, batch_size: int = 4096, iterations: int = 3, seed: int = 0,
-              repeats: int = 2):
-    """PPO steps/s on karl's env (as ``karl train`` runs it) over PPO on a zero-cost env.
+def record_stream(num_envs: int, steps: int, seed: int) -> dict:
+    """What karl's env returns over ``steps`` steps under a freshly initialised PPO policy's
+    action statistics (Gaussian, std 1, clipped): observations, rewards, dones, infos."""
+    env = KarlVecEnv(num_envs, load_env_config().replace(collision_worker=True), seed=seed)
+    rng = np.random.default_rng(seed)
+    try:
+        rec: dict = {"reset_obs": env.reset(), "obs": [], "rewards": [], "dones": [], "infos": []}
+        for _ in range(steps):
+            obs, rew, done, infos = env.step(np.clip(rng.normal(0, 1, (num_envs, 7)), -1, 1).astype(np.float32))
+            for key, v in zip(("obs", "rewards", "dones", "infos"), (obs, rew, done, infos)):
+                rec[key].append(v)
+    finally:
+        env.close()
+    for key in ("obs", "rewards", "dones"):
+        rec[key] = np.stack(rec[key])
+    return rec
 
-    The baseline is SB3 at its best here: the zero-cost env is timed both with SB3's default
-    threading and with karl's per-phase threads, and the faster counts.  Each figure is the
-    best of ``repeats`` runs (runs alternate, so a slow spell on the machine hits both sides).
+
+def bench_ppo(num_envs: int = 256, n_steps: int = 64, batch_size: int = 4096, iterations: int = 3, seed: int = 0,
+              repeats: int = 3):
+    """PPO steps/s on karl's env (as ``karl train`` runs it) over PPO on zero-cost envs.
+
+    Baselines, each at SB3's best here (timed with SB3's default threading and with karl's
+    per-phase threads, the faster counts): ``replay`` — karl's own recorded stream replayed at
+    zero cost (:class:`ZeroCostVecEnv` with a recording), the ratio the target is judged on;
+    ``zeros`` — all-zero observations and fixed-length episodes, reported alongside.  Each
+    figure is the best of ``repeats`` runs; runs alternate, so a slow spell on the machine hits
+    every side.
     """
     import torch
 
-    zero_plain, zero_phase, karl = [], [], []
+    rec = record_stream(num_envs, n_steps * (iterations + 1), seed)
+    runs: dict[str, list[float]] = {k: [] for k in ("zeros_sb3", "zeros_phase", "replay_sb3", "replay_phase", "karl")}
     for _ in range(repeats):
-        zero_plain.append(_ppo_rate(ZeroCostVecEnv(num_envs), n_steps, batch_size, iterations, seed, False))
-        zero_phase.append(_ppo_rate(ZeroCostVecEnv(num_envs), n_steps, batch_size, iterations, seed, True))
+        for key, phase in (("zeros_sb3", False), ("zeros_phase", True)):
+            runs[key].append(_ppo_rate(ZeroCostVecEnv(num_envs), n_steps, batch_size, iterations, seed, phase))
+        for key, phase in (("replay_sb3", False), ("replay_phase", True)):
+            venv = ZeroCostVecEnv(num_envs, recording=rec)
+            runs[key].append(_ppo_rate(venv, n_steps, batch_size, iterations, seed, phase))
         env = KarlVecEnv(num_envs, load_env_config().replace(collision_worker=True), seed=seed)
         try:
-            karl.append(_ppo_rate(env, n_steps, batch_size, iterations, seed, True))
+            runs["karl"].append(_ppo_rate(env, n_steps, batch_size, iterations, seed, True))
         finally:
             env.close()
-    zero = max(max(zero_plain), max(zero_phase))
+    best = {k: max(v) for k, v in runs.items()}
+    replay = max(best["replay_sb3"], best["replay_phase"])
+    zeros = max(best["zeros_sb3"], best["zeros_phase"])
     return {
         "num_envs": num_envs, "n_steps": n_steps, "batch_size": batch_size, "n_epochs": 5,
         "torch_threads": torch.get_num_threads(), "repeats": repeats,
-        "zero_cost_steps_per_s": zero, "zero_cost_sb3_default_steps_per_s": max(zero_plain),
-        "zero_cost_phase_threads_steps_per_s": max(zero_phase), "karl_steps_per_s": max(karl),
-        "all_runs": {"zero_sb3_default": zero_plain, "zero_phase_threads": zero_phase, "karl": karl},
-        "ratio": max(karl) / zero,
+        "karl_steps_per_s": best["karl"],
+        "replay_steps_per_s": replay, "zeros_steps_per_s": zeros,
+        "ratio": best["karl"] / replay, "ratio_vs_zero_observations": best["karl"] / zeros,
+        "dones_per_step": float(rec["dones"].sum(1).mean()),
+        "all_runs": runs,
     }
 
 
@@ -177,5 +225,5 @@ def bench_sim(num_envs: int = 1024, steps: int = 100, ppo: bool = True, seed: in
     out["targets"] = {"env_steps_per_s": 100_000, "ppo_ratio": 0.7, "rss_mib_for_1024_envs": 2048}
     if ppo:
         out["ppo"] = bench_ppo(seed=seed)  # the training set-up: 256 envs x 64 steps
-        out["ppo_1024_envs"] = bench_ppo(num_envs=1024, iterations=2, seed=seed)
+        out["ppo_1024_envs"] = bench_ppo(num_envs=1024, iterations=2, seed=seed, repeats=2)
     return out

@@ -195,7 +195,10 @@ class BatchedPoseEKF:
         if k == 0:
             return
         if T_world_obj is not None:
-            T = np.ascontiguousarray(np.broadcast_to(np.asarray(T_world_obj, dtype=float), (k, 4, 4)))
+            T = np.asarray(T_world_obj, dtype=float)
+            if T.shape != (k, 4, 4):
+                T = np.broadcast_to(T, (k, 4, 4))
+            T = np.ascontiguousarray(T)
             p = T[:, :3, 3]
             q = mat_to_quat_batch(T)
         else:

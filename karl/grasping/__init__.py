@@ -12,6 +12,7 @@ from karl.grasping.outcome import finger_opening, grasp_held, grasp_outcome
 from karl.grasping.pool import GraspPool, GraspPoolError, build_grasp_pool, load_grasp_pool, save_grasp_pool
 from karl.grasping.sampling import AntipodalSampler, GraspGenerator, GraspSet, SamplerConfig
 from karl.grasping.select import (
+    BatchedGraspSelector,
     GraspSelectionConfig,
     SelectBestGrasp,
     grasp_distances,
@@ -23,6 +24,7 @@ from karl.grasping.verify import VerifyConfig, VerifyResult, hold_rate, run_tria
 
 __all__ = [
     "AntipodalSampler",
+    "BatchedGraspSelector",
     "GraspGenerator",
     "GraspPool",
     "GraspPoolError",

@@ -234,13 +234,45 @@ def _select_kernel(T_world_obj, T_world_tcp, T_og, cur, scores, score_weight, ro
 
 
 def _select_object_frame(T_world_obj, T_world_tcp, T_obj_grasp, cur, cfg: GraspSelectionConfig, scores):
-    G = T_obj_grasp.shape[0]
-    sc = np.zeros(G) if scores is None or not cfg.score_weight else np.asarray(scores, float)
-    return _select_kernel(
-        T_world_obj, T_world_tcp, T_obj_grasp, cur, sc, cfg.score_weight, cfg.rot_weight, cfg.hysteresis,
-        np.sin(np.deg2rad(cfg.max_approach_up_deg)), cfg.table_height + cfg.min_tcp_height,
-        cfg.table_height + cfg.min_palm_height, cfg.tcp_offset, np.asarray(cfg.robot_base, float), cfg.reach_radius,
-    )
+    return BatchedGraspSelector(T_obj_grasp, cfg, scores).select(T_world_obj, T_world_tcp, cur)
+
+
+class BatchedGraspSelector:
+    """:func:`select_grasp_targets` for one pool and config, with the constants prepared once.
+
+    ``selector(T_world_obj (N, 4, 4), T_world_tcp (N, 4, 4), current_idx (N,))`` returns
+    ``(idx (N,), T_obj_target (N, 4, 4))``; the simulator calls it every control step.
+    """
+
+    def __init__(self, T_obj_grasp: np.ndarray, cfg: GraspSelectionConfig | None = None,
+                 scores: np.ndarray | None = None) -> None:
+        cfg = cfg or GraspSelectionConfig()
+        cfg.validate()
+        self.T_obj_grasp = np.ascontiguousarray(_check_T("T_obj_grasp", T_obj_grasp))
+        G = len(self.T_obj_grasp)
+        use_scores = scores is not None and cfg.score_weight
+        self._scores = np.asarray(scores, float).reshape(G) if use_scores else np.zeros(G)
+        self._consts = (
+            float(cfg.score_weight if use_scores else 0.0), cfg.rot_weight, cfg.hysteresis,
+            float(np.sin(np.deg2rad(cfg.max_approach_up_deg))), cfg.table_height + cfg.min_tcp_height,
+            cfg.table_height + cfg.min_palm_height, cfg.tcp_offset,
+        )
+        self._base = np.asarray(cfg.robot_base, float)
+        self._reach = float(cfg.reach_radius)
+
+    def select(self, T_world_obj: np.ndarray, T_world_tcp: np.ndarray, current_idx: np.ndarray):
+        """``(idx (N,), flip (N,))`` (see :func:`_select_kernel`)."""
+        return _select_kernel(
+            np.ascontiguousarray(T_world_obj, float), np.ascontiguousarray(T_world_tcp, float), self.T_obj_grasp,
+            np.ascontiguousarray(current_idx, np.int64), self._scores, *self._consts, self._base, self._reach,
+        )
+
+    def __call__(self, T_world_obj: np.ndarray, T_world_tcp: np.ndarray, current_idx: np.ndarray):
+        N = len(T_world_obj)
+        if len(self.T_obj_grasp) == 0:
+            return np.full(N, -1), np.broadcast_to(np.eye(4), (N, 4, 4)).copy()
+        idx, flip = self.select(T_world_obj, T_world_tcp, current_idx)
+        return idx, _flipped(self.T_obj_grasp, idx, flip)
 
 
 def _flipped(T_obj_grasp: np.ndarray, idx: np.ndarray, flip: np.ndarray) -> np.ndarray:
@@ -265,16 +297,13 @@ def select_grasp_targets(
     ``T_world_obj @ T_obj_target`` is the flip-resolved world target; rows with ``idx = -1``
     hold pool grasp 0 unflipped (meaningless; check ``idx``).  The simulator's per-step call.
     """
-    cfg = cfg or GraspSelectionConfig()
     T_world_obj = _check_T("T_world_obj", T_world_obj)
     N = T_world_obj.shape[0]
     T_world_tcp = _check_T("T_world_tcp", T_world_tcp, (N,))
-    T_obj_grasp = _check_T("T_obj_grasp", T_obj_grasp)
-    if T_obj_grasp.shape[0] == 0:
-        return np.full(N, -1), np.broadcast_to(np.eye(4), (N, 4, 4)).copy()
     cur = np.asarray(current_idx, int).reshape(-1)
-    idx, flip = _select_object_frame(T_world_obj, T_world_tcp, T_obj_grasp, cur, cfg, scores)
-    return idx, _flipped(T_obj_grasp, idx, flip)
+    if cur.shape != (N,):
+        raise ValueError(f"current_idx must have shape ({N},), got {np.shape(current_idx)}")
+    return BatchedGraspSelector(T_obj_grasp, cfg, scores)(T_world_obj, T_world_tcp, cur)
 
 
 class SelectBestGrasp:

@@ -133,9 +133,10 @@ class OracleNoise:
         self.e[idx] = sample_noise(self.rng, n, self.cfg)
 
     def sample(self) -> np.ndarray:
+        """Advance the AR(1) noise one step; returns the new (N, 6) noise (a view: do not modify)."""
         rho = self.cfg.rho
         self.e = rho * self.e + np.sqrt(1 - rho * rho) * sample_noise(self.rng, len(self.e), self.cfg)
-        return self.e.copy()
+        return self.e
 
 
 def oracle_observe(

@@ -49,7 +49,7 @@ from karl.objects.spec import ObjectSpec
 from karl.sim.collisions import CollisionWorker, collide_batch
 from karl.sim.config import SceneConfig, get_motion, get_workspace, load_camera_config, load_robot_config
 from karl.sim.env_config import EnvConfig
-from karl.grasping.select import GraspSelectionConfig, select_grasp_targets
+from karl.grasping.select import BatchedGraspSelector, GraspSelectionConfig
 from karl.perception.oracle import OracleNoise, oracle_observe
 from karl.sim.motion import ObjectMotion
 from karl.sim.scene import build_scene
@@ -190,7 +190,10 @@ class BatchedSim:
         self.ever_lost = np.zeros(n, bool)
         self._obs = np.zeros((n, OBS_DIM), np.float32)
         self._P_g_cache = np.zeros((n, 4, 3))
-        self.episode_terms = {k: np.zeros(n) for k in TERM_NAMES}
+        #: Weighted reward terms summed over the running episode, (8, N) in ``TERM_NAMES`` order.
+        self.episode_term_sums = np.zeros((len(TERM_NAMES), n))
+        #: The same as ``{term name: (N,) row view}``.
+        self.episode_terms = dict(zip(TERM_NAMES, self.episode_term_sums))
         from karl.estimation.batched import BatchedPoseEKF
 
         self.ekf = BatchedPoseEKF(n)
@@ -231,6 +234,7 @@ class BatchedSim:
         self.kp_tool0 = transform_points(T_tool0_world, kp_world)  # (4, 3)
         self.kp_tcp = transform_points(invert(self.T_tool0_tcp), self.kp_tool0)  # (4, 3)
         self.T_obj_grasp = np.asarray(self.obj.T_obj_grasp, float)  # (G, 4, 4) grasp pool
+        self._selector = BatchedGraspSelector(self.T_obj_grasp, ENV_GRASP_SELECTION)
         self.kp_obj = np.asarray(self.obj.keypoints_obj, float)
         self._symmetry = SYMMETRY_CODES[self.obj.symmetric]
         c = self.cam_cfg
@@ -280,8 +284,7 @@ class BatchedSim:
         self.success[idx] = False
         self.time_to_grasp[idx] = np.nan
         self.ever_lost[idx] = False
-        for t in self.episode_terms.values():
-            t[idx] = 0.0
+        self.episode_term_sums[:, idx] = 0.0
         mid = np.minimum(np.searchsorted(self._motion_cdf, rng.random(k), side="right"), len(self._motions) - 1)
         self.motion_id[idx] = mid
         self.motion.reset_mixed(idx, self._motions, mid, rng)
@@ -293,17 +296,21 @@ class BatchedSim:
         self.blackout[idx, 0] = np.where(has_bo, start, np.inf)
         self.blackout[idx, 1] = np.where(has_bo, start + dur, np.inf)
         # kinematics + initial registration (oracle)
-        T_world_cam = self._frames(idx)[2]
+        frames = self._frames(idx)
         T_world_obj = make_T_batch(self.motion.p_world_obj[idx], self.motion.q_world_obj[idx])
         self.oracle_noise.reset(idx)
-        T_meas, _ = self._observe(idx, T_world_obj, T_world_cam, None)
-        self.set_estimate(idx, T_meas)
+        T_meas, _ = self._observe(idx, T_world_obj, frames[2], None)
+        self._register(idx, T_meas, frames)
         self.visible[idx] = True
         return self._obs
 
     def set_estimate(self, idx: np.ndarray, T_world_obj: np.ndarray) -> None:
         """Initial registration of envs ``idx``: EKF, pose estimate, target grasp, keypoints."""
-        _, T_world_tcp, _, P_g = self._frames(idx)
+        idx = np.asarray(idx, dtype=int).reshape(-1)
+        self._register(idx, T_world_obj, self._frames(idx))
+
+    def _register(self, idx: np.ndarray, T_world_obj: np.ndarray, frames: tuple) -> None:
+        _, T_world_tcp, _, P_g = frames
         self.ekf.reset(idx, T_world_obj)
         self.T_world_obj_est[idx] = T_world_obj
         self.grasp_idx[idx] = -1
@@ -335,12 +342,10 @@ class BatchedSim:
         return arm_frames(self.q[idx], self.base_pos, self.T_tool0_tcp, self.T_tool0_cam, self.kp_tool0)
 
     def _select_grasp(self, idx: np.ndarray | slice, T_world_tcp: np.ndarray) -> None:
-        """``SelectBestGrasp`` on the estimated object pose (:func:`karl.grasping.select_grasp_targets`):
+        """``SelectBestGrasp`` on the estimated object pose (:class:`karl.grasping.BatchedGraspSelector`):
         nearest reachable pool grasp, flip-symmetric, with hysteresis.  Envs where no grasp is
         reachable keep their previous target."""
-        gi, T_target = select_grasp_targets(
-            self.T_world_obj_est[idx], T_world_tcp, self.T_obj_grasp, self.grasp_idx[idx], ENV_GRASP_SELECTION
-        )
+        gi, T_target = self._selector(self.T_world_obj_est[idx], T_world_tcp, self.grasp_idx[idx])
         ok = gi >= 0
         self.T_obj_target[idx] = np.where(ok[:, None, None], T_target, self.T_obj_target[idx])
         self.grasp_idx[idx] = np.where(ok, gi, self.grasp_idx[idx])
@@ -476,7 +481,8 @@ class BatchedSim:
         )
         reward, terms = self.reward_table(x)
         for k, v in terms.items():
-            self.episode_terms[k] += v
+            if v.any():
+                self.episode_terms[k] += v
         # termination / truncation
         term = held.copy()
         outcome = np.where(held, OUTCOME_SUCCESS, OUTCOME_RUNNING)

@@ -79,7 +79,7 @@ class ObjectMotion:
         p = lo + rng.random((k, 3)) * (hi - lo)
         p[planar, 2] = lo[2]
         axis = np.minimum((rng.random(k) * np.where(planar, 2, 3)).astype(int), 2)  # planar: x or y face
-        side = rng.integers(0, 2, k)
+        side = (rng.random(k) < 0.5).astype(int)  # 0: lower face, 1: upper face
         rows = np.arange(k)
         p[rows, axis] = np.where(side == 0, lo[axis], hi[axis])
         inward = np.where(side == 0, 1.0, -1.0)

@@ -85,7 +85,7 @@ class KarlVecEnv(VecEnv):
             ret, length = self._ep_return[done_idx].tolist(), self._ep_len[done_idx].tolist()
             outcome, ttg = sim.outcome[done_idx].tolist(), sim.time_to_grasp[done_idx].tolist()
             lost = sim.ever_lost[done_idx].tolist()
-            terms = np.stack([sim.episode_terms[k][done_idx] for k in TERM_NAMES], 1).tolist()
+            terms = sim.episode_term_sums[:, done_idx].T.tolist()
             for k, i in enumerate(done_idx.tolist()):
                 infos[i] = {
                     "terminal_observation": term_obs[k],
