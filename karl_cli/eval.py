@@ -9,7 +9,7 @@ import typer
 from rich.progress import Progress
 
 from karl.eval.stage_eval import evaluate_stage
-from karl_cli.common import console, handle_errors, not_done, print_json
+from karl_cli.common import console, handle_errors, print_json, write_json_atomic
 
 app = typer.Typer(help="Evaluate a policy on a curriculum stage, or reproduce a paper experiment.", no_args_is_help=True)
 
@@ -42,18 +42,65 @@ def stage_command(
             console.print(f"{k:>26}: {v:.2f}" if isinstance(v, float) else f"{k:>26}: {v}")
 
 
+def _show_table(res: dict) -> None:
+    from rich.table import Table
+
+    table = Table(title=res["title"], title_justify="left")
+    for col in ("row", "method", "success % (paper)", "timeout", "collision", "tracking", "grasp fail", "median s"):
+        table.add_column(col, justify="left" if col in ("row", "method") else "right")
+    for c in res["rows"]:
+        paper = f" ({c['paper_success_pct']:.2f})" if c["paper_success_pct"] is not None else ""
+        table.add_row(
+            c["row"], c["label"], f"{c['success_pct']:.2f}{paper}", f"{c['timeout_pct']:.2f}",
+            f"{c['collision_pct']:.2f}", f"{c['tracking_failure_pct']:.2f}", f"{c['grasp_failure_pct']:.2f}",
+            f"{c['median_time_to_grasp_s']:.2f}",
+        )
+    console.print(table)
+    per_row = ", ".join(f"{k}: {v}" for k, v in res["episodes_per_row"].items())
+    console.print(f"episodes per row and method — {per_row}; seed {res['seed']}; "
+                  f"closures {'confirmed in physics' if res['physics_check'] else 'by the kinematic grasp test'}")
+
+
+def _experiment_command(name: str, help_text: str):
+    def cmd(
+        episodes: Annotated[int | None, typer.Option(
+            help="Episodes per row and method (default: the paper's count, 1000; rows with their own count scale "
+                 "with it).")] = None,
+        seed: Annotated[int, typer.Option(help="Random seed (every method meets the same episodes).")] = 0,
+        envs: Annotated[int, typer.Option(help="Parallel envs.")] = 128,
+        physics: Annotated[bool, typer.Option(help="Confirm each closure in MuJoCo physics (close + lift).")] = False,
+        out: Annotated[Path | None, typer.Option(help="Also write the table as JSON to this file.")] = None,
+        json_out: Annotated[bool, typer.Option("--json", help="Print the table as JSON.")] = False,
+    ) -> None:
+        from karl.eval.experiments import run_experiment
+        from karl.errors import KarlError
+
+        if envs < 1:
+            raise KarlError(f"--envs must be ≥ 1 (got {envs})")
+        with Progress(console=console, transient=True) as prog:
+            task = prog.add_task(name, total=None)
+            res = run_experiment(
+                name, episodes=episodes, seed=seed, n_envs=envs, physics_check=physics,
+                on_progress=lambda cell, done, total: prog.update(task, description=cell, completed=done, total=total),
+            )
+        if out is not None:
+            write_json_atomic(out, res)
+        if json_out:
+            print_json(res)
+        else:
+            _show_table(res)
+
+    cmd.__doc__ = help_text
+    return handle_errors(cmd)
+
+
 for _name, _help in {
-    "speed": "Experiment A: object speeds 3-15 cm/s and random motion.",
-    "time-limit": "Experiment B: success within 35 ... 5 s.",
-    "workspace": "Experiment C: workspaces W_A, W_B, W_EARL, W_KARL.",
-    "tracking-loss": "Experiment D: line / random / tracking-loss scenarios.",
-    "ablation": "Experiment E: EARL, old curriculum, no EKF, KARL.",
+    "speed": "Experiment A: object speeds 3-15 cm/s and random motion (KARL vs EARL).",
+    "time-limit": "Experiment B: success within 35 ... 5 s (KARL vs EARL).",
+    "workspace": "Experiment C: workspaces W_A, W_B, W_EARL, W_KARL (KARL vs EARL).",
+    "tracking-loss": "Experiment D: line / random / forced tracking loss / overall (KARL vs EARL).",
+    "ablation": "Experiment E: EARL, old curriculum + EKF, KARL without EKF, KARL (test-time ablations).",
 }.items():
-
-    def _make(name: str):
-        def cmd() -> None:
-            not_done(f"`karl eval {name}`", "the evaluation issue")
-
-        return cmd
-
-    app.command(_name, help=_help + " (not implemented yet)")(_make(_name))
+    app.command(_name, help=_help + " Rows and methods: karl/config/experiments.toml.")(
+        _experiment_command(_name, _help)
+    )

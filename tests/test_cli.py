@@ -44,9 +44,19 @@ def test_bad_input_is_one_clean_error_line(args, needle):
     assert "Traceback" not in r.output
 
 
-def test_eval_help_marks_unfinished_experiments():
-    r = runner.invoke(app, ["eval", "ablation"])
-    assert r.exit_code == 2 and "not implemented yet" in r.output
+def test_eval_experiment_writes_its_table(tmp_path):
+    out = tmp_path / "tables" / "ablation.json"
+    r = runner.invoke(app, ["eval", "ablation", "--episodes", "6", "--envs", "6", "--out", str(out), "--json"])
+    assert r.exit_code == 0, r.output
+    res = json.loads(out.read_text())
+    assert res["experiment"] == "ablation" and len(res["rows"]) == 4
+    assert [c["method"] for c in res["rows"]] == ["earl", "earl_ekf", "karl_no_ekf", "karl"]
+    assert not list(out.parent.glob("*.tmp"))
+
+
+def test_eval_experiment_rejects_bad_counts():
+    r = runner.invoke(app, ["eval", "speed", "--episodes", "0"])
+    assert r.exit_code == 1 and "--episodes must be" in r.output and "Traceback" not in r.output
 
 
 def test_run_json_summary_with_oracle_perception(tmp_path):

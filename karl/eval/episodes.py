@@ -9,7 +9,7 @@ karl's grasp failure (attempts exhausted); total failure = 100 − success.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -28,6 +28,8 @@ class EvalResult:
     median_time_to_grasp: float  # s (successful episodes)
     ever_lost_rate: float  # percent of episodes in which the object left the view at least once
     wall_s: float
+    outcome_codes: np.ndarray = field(default_factory=lambda: np.zeros(0, int))  # per episode, ``OUTCOME_*``
+    times_to_grasp: np.ndarray = field(default_factory=lambda: np.zeros(0))  # per episode, s (NaN: no grasp)
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -88,4 +90,4 @@ def run_episodes(
     }
     t = np.array(ttg)
     med = float(np.nanmedian(t)) if np.isfinite(t).any() else float("nan")
-    return EvalResult(len(oc), rates, med, 100.0 * float(np.mean(lost)), time.perf_counter() - t0)
+    return EvalResult(len(oc), rates, med, 100.0 * float(np.mean(lost)), time.perf_counter() - t0, oc, t)

@@ -1,0 +1,68 @@
+"""The paper's experiments as data (`config/experiments.toml`) and their tables."""
+
+import numpy as np
+import pytest
+
+from karl.errors import ConfigError, UnknownNameError
+from karl.eval.experiments import get_experiment, load_experiments, run_experiment
+
+pytestmark = pytest.mark.slow
+
+
+def test_every_experiment_loads_with_valid_cells_and_paper_columns():
+    exps = load_experiments()
+    assert list(exps) == ["speed", "time-limit", "workspace", "tracking-loss", "ablation"]
+    assert len(exps["speed"].rows) == 6 and len(exps["workspace"].rows) == 4
+    assert exps["time-limit"].time_limits == (35.0, 30.0, 25.0, 20.0, 15.0, 10.0, 5.0)
+    ab = exps["ablation"]
+    cfgs = {m.name: ab.env_config(ab.rows[0], m) for m in ab.methods}
+    assert cfgs["earl_ekf"].lost_pose_source == "ekf" and cfgs["karl_no_ekf"].lost_pose_source == "last"
+    assert all(c.workspace == "W_KARL" and c.blackout_prob == 0.3 for c in cfgs.values())
+    with pytest.raises(UnknownNameError, match="tracking-loss"):
+        get_experiment("tracking_los")
+
+
+def test_bad_experiment_files_fail_with_the_reason(tmp_path):
+    base = "version = 1\n[methods.karl]\npolicy = 'karl'\n"
+    bad_method = tmp_path / "a.toml"
+    bad_method.write_text(base + "[experiments.x]\nmethods = ['nope']\nrows = [{ name = 'r', env = {} }]\n")
+    with pytest.raises(ConfigError, match="unknown method 'nope'"):
+        load_experiments(bad_method)
+    bad_paper = tmp_path / "b.toml"
+    bad_paper.write_text(base + "[experiments.x]\nmethods = ['karl']\nrows = [{ name = 'r', env = {} }]\n"
+                         "paper = { karl = [1.0, 2.0] }\n")
+    with pytest.raises(ConfigError, match="2 values, expected 1"):
+        load_experiments(bad_paper)
+    bad_env = tmp_path / "c.toml"
+    bad_env.write_text(base + "[experiments.x]\nmethods = ['karl']\nrows = [{ name = 'r', env = { workspace = 'W_Z' } }]\n")
+    with pytest.raises(UnknownNameError, match="W_Z"):
+        load_experiments(bad_env)
+
+
+def test_time_limit_rows_are_cumulative_successes_of_one_run():
+    res = run_experiment("time-limit", episodes=40, n_envs=40)
+    for method in ("earl", "karl"):
+        rows = [c for c in res["rows"] if c["method"] == method]
+        assert [c["time_limit_s"] for c in rows] == [35.0, 30.0, 25.0, 20.0, 15.0, 10.0, 5.0]
+        succ = [c["success_pct"] for c in rows]
+        assert all(a >= b for a, b in zip(succ, succ[1:]))  # a shorter limit never helps
+        for c in rows:
+            total = sum(c[f"{k}_pct"] for k in ("success", "timeout", "collision", "tracking_failure", "grasp_failure"))
+            assert total == pytest.approx(100.0)
+            assert c["paper_success_pct"] is not None
+
+
+def test_karl_recovers_from_tracking_loss_better_than_earl():
+    """Experiment D on a reduced count: the forced blackout hurts EARL (last seen pose) more than
+    KARL (EKF prediction); the pooled row is the episode-weighted mean of the rows."""
+    res = run_experiment("tracking-loss", episodes=100, n_envs=50)  # rows: 70 / 30 / 50
+    cell = {(c["method"], c["row"]): c for c in res["rows"]}
+    assert cell[("karl", "tracking loss")]["success_pct"] >= cell[("earl", "tracking loss")]["success_pct"] + 5
+    assert cell[("karl", "tracking loss")]["success_pct"] >= 80
+    n = res["episodes_per_row"]
+    assert n == {"line": 70, "random": 30, "tracking loss": 50}
+    for m in ("earl", "karl"):
+        pooled = sum(cell[(m, r)]["success_pct"] * k for r, k in n.items()) / sum(n.values())
+        assert cell[(m, "overall")]["success_pct"] == pytest.approx(pooled)
+        assert cell[(m, "overall")]["episodes"] == 150
+    assert np.isfinite(cell[("karl", "line")]["median_time_to_grasp_s"])
