@@ -33,7 +33,7 @@ def _table(p: StageProgress) -> Table:
 @handle_errors
 def train_command(
     stage: Annotated[str, typer.Option("--stage", help="Stage N or range A..B (inclusive), e.g. 0..5.")] = "0",
-    curriculum: Annotated[str, typer.Option(help="Curriculum: karl (six stages) or earl (three).")] = "karl",
+    curriculum: Annotated[str, typer.Option(help="Curriculum: karl (six stages), earl (three), or the ablations karl_no_ekf, earl_ekf.")] = "karl",
     steps: Annotated[int | None, typer.Option(help="Env steps per stage (default: the stage's budget).")] = None,
     envs: Annotated[int | None, typer.Option(help="Parallel envs (default: the curriculum's n_envs).")] = None,
     seed: Annotated[int, typer.Option(help="Random seed.")] = 0,

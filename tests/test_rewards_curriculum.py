@@ -87,3 +87,20 @@ def test_curriculum_with_bad_stage_override_fails_at_load(tmp_path: Path):
     bad.write_text(src.replace('workspace = "W_EARL"', 'workspace = "W_Q"', 1))
     with pytest.raises(UnknownNameError, match="W_Q"):
         load_curriculum(path=bad)
+
+
+def test_ablation_variants_change_only_the_lost_pose_source_and_budgets(tmp_path: Path):
+    karl, no_ekf = load_curriculum("karl"), load_curriculum("karl_no_ekf")
+    earl, earl_ekf = load_curriculum("earl"), load_curriculum("earl_ekf")
+    assert no_ekf.ppo == karl.ppo and len(no_ekf.stages) == 6 and len(earl_ekf.stages) == 3
+    for a, b, source in ((karl, no_ekf, "last"), (earl, earl_ekf, "ekf")):
+        for sa, sb in zip(a.stages, b.stages):
+            ea, eb = sa.env_config(), sb.env_config()
+            assert eb.lost_pose_source == source
+            assert eb.replace(lost_pose_source=ea.lost_pose_source) == ea  # nothing else differs
+            assert sb.reward == sa.reward and sb.promote_success == sa.promote_success
+    assert [s.steps for s in no_ekf.stages][-1] == 15_000_000 and earl_ekf.stages[-1].steps == 18_250_000
+    bad = tmp_path / "v.toml"
+    bad.write_text('version = 1\nbase = "karl"\nsteps = { "9" = 10 }\n')
+    with pytest.raises(ConfigError, match="does not have"):
+        load_curriculum(path=bad)

@@ -16,7 +16,9 @@ from karl.control.rewards import RewardWeights
 from karl.errors import ConfigError, UnknownNameError
 from karl.sim.env_config import EnvConfig, load_env_config
 
-CURRICULA = ("karl", "earl")
+#: Built-in curricula (``config/curriculum_<name>.toml``): KARL, EARL, and the two ablation
+#: variants of experiment E (KARL's stages without the EKF, EARL's stages with it).
+CURRICULA = ("karl", "earl", "karl_no_ekf", "earl_ekf")
 
 
 @dataclass(frozen=True)
@@ -71,13 +73,20 @@ class Curriculum:
 
 
 def load_curriculum(name: str = "karl", path: Path | None = None) -> Curriculum:
-    """Load and validate a curriculum by name (``karl`` or ``earl``) or from ``path``."""
+    """Load and validate a curriculum by name (:data:`CURRICULA`) or from ``path``.
+
+    A file with ``base = "<curriculum>"`` is a *variant*: the base's PPO settings and stages, with
+    ``env`` overrides applied to every stage and ``steps = {{ "<stage>" = budget }}`` replacing
+    stage budgets (the ablations of experiment E are variants).
+    """
     if path is None:
         if name not in CURRICULA:
             raise UnknownNameError("curriculum", name, CURRICULA)
         path = builtin_path(f"curriculum_{name}")
     data = read_toml(path)
     check_version(data, 1, str(path))
+    if "base" in data:
+        return _load_variant(data, path, name)
     unknown = set(data) - {"version", "name", "description", "ppo", "stages"}
     if unknown:
         raise ConfigError(f"{path}: unknown keys {sorted(unknown)}")
@@ -94,3 +103,22 @@ def load_curriculum(name: str = "karl", path: Path | None = None) -> Curriculum:
     if not stages:
         raise ConfigError(f"{path}: needs at least one [[stages]] table")
     return Curriculum(data.get("name", name), data.get("description", ""), ppo, tuple(stages))
+
+
+def _load_variant(data: dict[str, Any], path: Path, name: str) -> Curriculum:
+    unknown = set(data) - {"version", "name", "description", "base", "env", "steps"}
+    if unknown:
+        raise ConfigError(f"{path}: unknown keys {sorted(unknown)} (a variant has base, env, steps)")
+    if data["base"] == data.get("name") or data["base"] not in CURRICULA:
+        raise ConfigError(f"{path}: base must be another curriculum, one of {', '.join(CURRICULA)}")
+    base = load_curriculum(data["base"])
+    env, steps = dict(data.get("env", {})), dict(data.get("steps", {}))
+    stages = []
+    for st in base.stages:
+        budget = int(steps.pop(str(st.index), st.steps))
+        stage = StageConfig(**{**st.__dict__, "env": {**st.env, **env}, "steps": budget})
+        stage.env_config()
+        stages.append(stage)
+    if steps:
+        raise ConfigError(f"{path}: steps names stages {sorted(steps)} that {base.name} does not have")
+    return Curriculum(data.get("name", name), data.get("description", ""), base.ppo, tuple(stages))
