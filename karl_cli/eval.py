@@ -72,8 +72,8 @@ def _experiment_command(name: str, help_text: str):
         out: Annotated[Path | None, typer.Option(help="Also write the table as JSON to this file.")] = None,
         json_out: Annotated[bool, typer.Option("--json", help="Print the table as JSON.")] = False,
     ) -> None:
-        from karl.eval.experiments import run_experiment
         from karl.errors import KarlError
+        from karl.eval.experiments import run_experiment
 
         if envs < 1:
             raise KarlError(f"--envs must be ≥ 1 (got {envs})")

@@ -8,7 +8,8 @@ from typing import Annotated
 import typer
 
 import karl
-from karl_cli import bench, eval as eval_cli
+from karl_cli import bench
+from karl_cli import eval as eval_cli
 from karl_cli.common import not_done
 from karl_cli.run import run_command
 from karl_cli.train import train_command
@@ -43,9 +44,9 @@ app.add_typer(eval_cli.app, name="eval")
 app.add_typer(bench.app, name="bench")
 
 try:  # object registry and grasp pools (their own modules)
+    from karl_cli.grasps import grasps_command
     from karl_cli.objects import app as objects_app
     from karl_cli.register import register_command
-    from karl_cli.grasps import grasps_command
 
     app.add_typer(objects_app, name="objects", help="List and inspect registered objects.")
     app.command("register", help="Register an object from a mesh file.")(register_command)

@@ -190,8 +190,8 @@ def test_complex_scene_occlusion_rays_match_per_env_reference():
     MjData; they must agree with casting them on a separate MjData per env."""
     import mujoco
 
-    from karl.perception.oracle import occluded_keypoints
     from karl.geometry import transform_points
+    from karl.perception.oracle import occluded_keypoints
 
     cfg = load_env_config().replace(scene="complex", start="random", start_noise=1.0)
     env = KarlVecEnv(24, cfg, seed=3)

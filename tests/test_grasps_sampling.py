@@ -10,8 +10,8 @@ from karl.grasping import AntipodalSampler, GraspGenerator, SamplerConfig
 from karl.grasping.gripper_rig import GripperRig
 from karl.grasping.sampling import MeshRaycaster, antipodal_pairs, max_antipodal_check
 from karl.objects import find_object, load_object
-from karl.objects.mesh_import import MeshImportError
 from karl.objects.builtin import make_coffee_cup
+from karl.objects.mesh_import import MeshImportError
 
 
 def _mesh(name: str) -> trimesh.Trimesh:

@@ -49,9 +49,9 @@ def test_oracle_kernel_matches_the_camera_frame_noise_model():
 
 
 def test_step_kernels_match_numpy():
+    from karl.geometry import rotvec_to_quat, transform_points
     from karl.sim.kinematics import dh_fk
     from karl.sim.step_kernels import arm_frames, closure_errors, grasp_errors
-    from karl.geometry import rotvec_to_quat, transform_points
 
     rng = np.random.default_rng(3)
     n = 200

@@ -26,6 +26,7 @@ Shapes: ``p`` (N, 3) m = ``p_world_obj``, ``q`` (N, 4) wxyz world←obj, ``v`` (
 from __future__ import annotations
 
 import numpy as np
+from filterpy.common import Q_continuous_white_noise
 from numpy.typing import ArrayLike, NDArray
 
 from karl.estimation.adaptive import (
@@ -60,7 +61,6 @@ from karl.geometry import (
     rotvec_to_quat,
 )
 from karl.geometry.jit import make_T_batch, mat_to_quat_batch
-from filterpy.common import Q_continuous_white_noise
 
 FloatArray = NDArray[np.float64]
 

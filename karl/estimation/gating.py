@@ -16,16 +16,14 @@ new information.
 
 from __future__ import annotations
 
-from typing import Protocol
-
 import math
+from typing import Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from karl.geometry.jit import njit
-
 from karl.estimation.config import EKFConfig, GraspGuardConfig
+from karl.geometry.jit import njit
 
 
 def valid_pose_measurements(

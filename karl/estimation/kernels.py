@@ -17,8 +17,14 @@ import math
 
 import numpy as np
 
-from karl.geometry.jit import njit, quat_mul_into, quat_normalize_inplace, quat_to_mat_into, quat_to_rotvec_into
-from karl.geometry.jit import rotvec_to_quat_into
+from karl.geometry.jit import (
+    njit,
+    quat_mul_into,
+    quat_normalize_inplace,
+    quat_to_mat_into,
+    quat_to_rotvec_into,
+    rotvec_to_quat_into,
+)
 
 #: Series threshold of the SO(3) coefficients, as :data:`karl.estimation.model.SMALL_ANGLE` (rad).
 _SO3_SMALL = 1e-4

@@ -25,7 +25,7 @@ from numpy.typing import NDArray
 from karl.estimation.batched import BatchedPoseEKF
 from karl.estimation.config import EKFConfig
 from karl.estimation.model import process_noise
-from karl.geometry import quat_mul, quat_to_rotvec, quat_conj, random_quat, rotvec_to_quat
+from karl.geometry import quat_conj, quat_mul, quat_to_rotvec, random_quat, rotvec_to_quat
 
 FloatArray = NDArray[np.float64]
 

@@ -23,10 +23,10 @@ from karl.geometry.rotations import (
     rpy_to_quat,
 )
 from karl.geometry.transforms import (
+    T_to_pq,
     compose,
     invert,
     make_T,
-    T_to_pq,
     transform_point,
     transform_points,
 )

@@ -22,7 +22,14 @@ import numpy as np
 from karl.geometry import invert, make_T, mat_to_quat
 from karl.objects.spec import ObjectSpec
 from karl.sim.config import RobotConfig, load_camera_config, load_robot_config
-from karl.sim.robot import CONTACT_OBJECT, CONTACT_ROBOT, CONTACT_STATIC, FINGER_JOINTS, GripperGeometry, add_gripper
+from karl.sim.robot import (
+    CONTACT_OBJECT,
+    CONTACT_ROBOT,
+    CONTACT_STATIC,
+    FINGER_JOINTS,
+    GripperGeometry,
+    add_gripper,
+)
 
 #: Where the table is parked during physics trials (m, world).
 _PARKED = np.array([0.0, 0.0, -50.0])

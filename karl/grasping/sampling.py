@@ -37,6 +37,7 @@ import trimesh
 from karl.objects.mesh_import import MeshImportError
 from karl.objects.spec import ObjectSpec
 
+
 @dataclass(frozen=True)
 class GraspSet:
     """Grasp candidates in the object frame.

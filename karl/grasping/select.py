@@ -24,10 +24,9 @@ two nearly equidistant grasps from one control step to the next.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
-
-import math
 
 import numpy as np
 

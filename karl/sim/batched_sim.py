@@ -45,12 +45,12 @@ from karl.control.rewards import DEFAULT_WEIGHTS, TERM_NAMES, RewardInputs, Rewa
 from karl.errors import KarlError
 from karl.geometry import invert, make_T, transform_points
 from karl.geometry.jit import make_T_batch, mat_to_quat_batch, njit
+from karl.grasping.select import BatchedGraspSelector, GraspSelectionConfig
 from karl.objects.spec import ObjectSpec
+from karl.perception.oracle import OracleNoise, oracle_observe
 from karl.sim.collisions import CollisionWorker, collide_batch
 from karl.sim.config import SceneConfig, get_motion, get_workspace, load_camera_config, load_robot_config
 from karl.sim.env_config import EnvConfig
-from karl.grasping.select import BatchedGraspSelector, GraspSelectionConfig
-from karl.perception.oracle import OracleNoise, oracle_observe
 from karl.sim.motion import ObjectMotion
 from karl.sim.scene import build_scene
 from karl.sim.step_kernels import SYMMETRY_CODES, arm_frames, closure_errors, grasp_errors
