@@ -49,8 +49,8 @@ def test_eval_experiment_writes_its_table(tmp_path):
     r = runner.invoke(app, ["eval", "ablation", "--episodes", "6", "--envs", "6", "--out", str(out), "--json"])
     assert r.exit_code == 0, r.output
     res = json.loads(out.read_text())
-    assert res["experiment"] == "ablation" and len(res["rows"]) == 4
-    assert [c["method"] for c in res["rows"]] == ["earl", "earl_ekf", "karl_no_ekf", "karl"]
+    assert res["experiment"] == "ablation" and len(res["rows"]) == 6
+    assert [c["method"] for c in res["rows"]][:4] == ["earl", "earl_ekf", "karl_no_ekf", "karl"]
     assert not list(out.parent.glob("*.tmp"))
 
 

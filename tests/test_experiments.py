@@ -16,7 +16,8 @@ def test_every_experiment_loads_with_valid_cells_and_paper_columns():
     assert exps["time-limit"].time_limits == (35.0, 30.0, 25.0, 20.0, 15.0, 10.0, 5.0)
     ab = exps["ablation"]
     cfgs = {m.name: ab.env_config(ab.rows[0], m) for m in ab.methods}
-    assert cfgs["earl_ekf"].lost_pose_source == "ekf" and cfgs["karl_no_ekf"].lost_pose_source == "last"
+    assert cfgs["earl_with_ekf"].lost_pose_source == "ekf" and cfgs["karl_without_ekf"].lost_pose_source == "last"
+    assert {m.name: m.policy for m in ab.methods}["karl_no_ekf"] == "karl_no_ekf"  # a trained ablation
     assert all(c.workspace == "W_KARL" and c.blackout_prob == 0.3 for c in cfgs.values())
     with pytest.raises(UnknownNameError, match="tracking-loss"):
         get_experiment("tracking_los")

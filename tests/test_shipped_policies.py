@@ -9,7 +9,7 @@ from karl.eval.stage_eval import evaluate_stage
 pytestmark = pytest.mark.slow
 
 
-@pytest.mark.parametrize("curriculum", ["karl", "earl"])
+@pytest.mark.parametrize("curriculum", ["karl", "earl", "karl_no_ekf", "earl_ekf"])
 def test_shipped_policy_files_load(curriculum):
     pol = KarlPolicy.load(policy_path(curriculum))
     assert pol.meta["curriculum"] == curriculum
