@@ -99,7 +99,7 @@ for _name, _help in {
     "time-limit": "Experiment B: success within 35 ... 5 s (KARL vs EARL).",
     "workspace": "Experiment C: workspaces W_A, W_B, W_EARL, W_KARL (KARL vs EARL).",
     "tracking-loss": "Experiment D: line / random / forced tracking loss / overall (KARL vs EARL).",
-    "ablation": "Experiment E: EARL, old curriculum + EKF, KARL without EKF, KARL (test-time ablations).",
+    "ablation": "Experiment E: EARL, old curriculum + EKF, KARL without EKF, KARL (trained ablations, plus test-time variants).",
 }.items():
     app.command(_name, help=_help + " Rows and methods: karl/config/experiments.toml.")(
         _experiment_command(_name, _help)
