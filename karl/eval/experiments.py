@@ -68,10 +68,6 @@ class Experiment:
         return cfg.replace(**method.env)
 
 
-def _merge(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
-    return {**a, **b}
-
-
 def load_experiments(path: Path | None = None) -> dict[str, Experiment]:
     """All experiments of ``config/experiments.toml`` (or ``path``), validated."""
     p = Path(path) if path else builtin_path("experiments")
@@ -101,7 +97,7 @@ def load_experiments(path: Path | None = None) -> dict[str, Experiment]:
             if len(v) != n_cols:
                 raise ConfigError(f"{p}: experiment {name!r}: paper[{k!r}] has {len(v)} values, expected {n_cols}")
         exp = Experiment(name, str(e.get("title", name)), ms, rows, int(e.get("episodes", base.get("episodes", 1000))),
-                         _merge(base.get("env", {}), e.get("env", {})), paper, limits, str(e.get("pooled", "")))
+                         {**base.get("env", {}), **e.get("env", {})}, paper, limits, str(e.get("pooled", "")))
         for row in exp.rows:  # every cell must give a valid env config
             for m in exp.methods:
                 exp.env_config(row, m)
@@ -158,6 +154,8 @@ def run_experiment(
     if episodes is not None and episodes < 1:
         raise ConfigError(f"--episodes must be ≥ 1 (got {episodes})")
     scale = None if episodes is None else episodes / exp.episodes
+    counts = {r.name: (r.episodes or exp.episodes) if scale is None
+              else max(1, round((r.episodes or exp.episodes) * scale)) for r in exp.rows}
     policies: dict[str, KarlPolicy] = {}
     cells: list[dict[str, Any]] = []
     pooled: dict[str, list[np.ndarray]] = {}
@@ -167,8 +165,7 @@ def run_experiment(
             policies[method.policy] = KarlPolicy.load(p)
         pol = policies[method.policy]
         for r_i, row in enumerate(exp.rows):
-            n = row.episodes or exp.episodes
-            n = max(1, round(n * scale)) if scale is not None else n
+            n = counts[row.name]
             cfg = exp.env_config(row, method)
             if "lost_pose_source" in method.env:  # a test-time ablation: keep only the control rate
                 cfg = method_settings(cfg, pol.meta).replace(lost_pose_source=method.env["lost_pose_source"])
@@ -199,7 +196,6 @@ def run_experiment(
             cells.append(_cell(exp.pooled, method, oc, tt, paper[-1] if paper else None))
     return {
         "experiment": exp.name, "title": exp.title, "seed": seed, "n_envs": n_envs,
-        "episodes_per_row": {r.name: (r.episodes or exp.episodes) if scale is None
-                             else max(1, round((r.episodes or exp.episodes) * scale)) for r in exp.rows},
+        "episodes_per_row": counts,
         "physics_check": physics_check, "rows": cells,
     }

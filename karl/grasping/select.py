@@ -160,10 +160,7 @@ def select_grasps(
     idx = np.where(np.isfinite(Dm[rows, idx]), idx, -1)
     if not return_pose:
         return idx
-    sel = np.clip(idx, 0, G - 1)
-    T = T_world_obj @ T_obj_grasp[sel]
-    f = flip[rows, sel]
-    T[f] = T[f] @ FLIP_Z
+    T = T_world_obj @ _flipped(T_obj_grasp, idx, flip[rows, np.clip(idx, 0, G - 1)])
     T[idx < 0] = np.eye(4)
     return idx, T
 

@@ -237,9 +237,6 @@ class BatchedSim:
         self._selector = BatchedGraspSelector(self.T_obj_grasp, ENV_GRASP_SELECTION)
         self.kp_obj = np.asarray(self.obj.keypoints_obj, float)
         self._symmetry = SYMMETRY_CODES[self.obj.symmetric]
-        c = self.cam_cfg
-        self._tan_x = np.tan(np.deg2rad(c.fovx_deg) / 2)
-        self._tan_y = np.tan(np.deg2rad(c.fovy_deg) / 2)
 
     def _init_collision_tables(self) -> None:
         info = self.info
@@ -248,7 +245,7 @@ class BatchedSim:
         self._is_obj = info.geom_is_object
         self._has_obstacles = info.obstacle_geoms.size > 0
         # A collision worker process overlaps MuJoCo with the numpy work (not with obstacles:
-        # their occlusion rays need this process's MjData in step).
+        # their occlusion rays are cast inside this process's MuJoCo pass).
         self._worker: CollisionWorker | None = None
         if self.cfg.collision_worker and not self._has_obstacles:
             self._worker = CollisionWorker(self.obj, self.cfg.scene, self.n, self.model.nq)
@@ -481,8 +478,7 @@ class BatchedSim:
         )
         reward, terms = self.reward_table(x)
         for k, v in terms.items():
-            if v.any():
-                self.episode_terms[k] += v
+            self.episode_terms[k] += v
         # termination / truncation
         term = held.copy()
         outcome = np.where(held, OUTCOME_SUCCESS, OUTCOME_RUNNING)

@@ -22,6 +22,8 @@ UR5E_DH_D = np.array([0.1625, 0.0, 0.0, 0.1333, 0.0997, 0.0996])
 UR5E_DH_A = np.array([0.0, -0.425, -0.3922, 0.0, 0.0, 0.0])
 UR5E_DH_ALPHA = np.array([np.pi / 2, 0.0, 0.0, np.pi / 2, -np.pi / 2, 0.0])
 
+_DH_CA, _DH_SA = np.cos(UR5E_DH_ALPHA), np.sin(UR5E_DH_ALPHA)
+
 #: REP-103 base frame ← UR internal DH base frame (rotation by π about z).
 T_BASE_DHBASE = np.diag([-1.0, -1.0, 1.0, 1.0])
 
@@ -35,7 +37,7 @@ def dh_fk(q: np.ndarray) -> np.ndarray:
     q = np.ascontiguousarray(np.atleast_2d(np.asarray(q, dtype=float)))
     if q.ndim != 2 or q.shape[1] != 6:
         raise ValueError(f"q must have shape (N, 6), got {q.shape}")
-    return _dh_chain(q, UR5E_DH_D, UR5E_DH_A, np.cos(UR5E_DH_ALPHA), np.sin(UR5E_DH_ALPHA))
+    return _dh_chain(q, UR5E_DH_D, UR5E_DH_A, _DH_CA, _DH_SA)
 
 
 @njit

@@ -54,6 +54,7 @@ class ObjectMotion:
         self.spike_on = np.zeros(n, bool)
         self.spike_t = np.zeros(n)  # time until next spike change
         self.spike_cfg = np.zeros((n, 5))  # speed_lo, speed_hi, duration, int_lo, int_hi
+        self._tables: dict[tuple[MotionConfig, ...], np.ndarray] = {}  # per-pattern numbers, see reset_mixed
 
     def reset(self, idx: np.ndarray, cfg: MotionConfig, rng: np.random.Generator) -> None:
         """Start envs ``idx`` on a boundary face with motion pattern ``cfg``."""
@@ -113,17 +114,14 @@ class ObjectMotion:
         """(M, 11) per-pattern numbers: planar, speed lo/hi, rotation (rad), rotation period,
         direction period, spike speed lo/hi, spike duration, spike interval lo/hi (cached)."""
         key = tuple(cfgs)  # frozen dataclasses: hashed by value
-        cache = getattr(self, "_tables", None)
-        if cache is None:
-            cache = self._tables = {}
-        if key not in cache:
-            cache[key] = np.array([
+        if key not in self._tables:
+            self._tables[key] = np.array([
                 [float(c.planar), c.speed[0], c.speed[1], np.deg2rad(c.rotation_deg), c.rotation_period,
                  c.direction_change_period, c.spike_speed[0], c.spike_speed[1], c.spike_duration,
                  c.spike_interval[0], c.spike_interval[1]]
                 for c in cfgs
             ], float)
-        return cache[key]
+        return self._tables[key]
 
     def _new_rotation(self, idx: np.ndarray, rng: np.random.Generator) -> None:
         idx = idx[self.rot_max[idx] > 0]

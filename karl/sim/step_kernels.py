@@ -18,22 +18,19 @@ import math
 import numpy as np
 
 from karl.geometry.jit import njit, njit_helper
-from karl.sim.kinematics import UR5E_DH_A, UR5E_DH_ALPHA, UR5E_DH_D, _dh_chain
+from karl.sim.kinematics import dh_fk
 
 #: Object symmetry codes for :func:`grasp_errors` (``ObjectSpec.symmetric``).
 SYMMETRY_CODES = {"none": 0, "z": 1, "full": 2}
 
-_CA, _SA = np.cos(UR5E_DH_ALPHA), np.sin(UR5E_DH_ALPHA)
-
-
 def arm_frames(q, base_pos, T_tool0_tcp, T_tool0_cam, kp_tool0):
     """``(T_world_tool0, T_world_tcp, T_world_cam, P_g)`` for joint angles ``q`` (N, 6) rad."""
-    T = _dh_chain(np.ascontiguousarray(q, dtype=float), UR5E_DH_D, UR5E_DH_A, _CA, _SA)
-    return _frames(T, base_pos, T_tool0_tcp, T_tool0_cam, kp_tool0)
+    return _frames(dh_fk(q), base_pos, T_tool0_tcp, T_tool0_cam, kp_tool0)
 
 
 @njit
 def _frames(T, base_pos, T_tool0_tcp, T_tool0_cam, kp_tool0):
+    # T: fresh flange poses in the base frame, moved to the world frame in place
     n, nk = T.shape[0], kp_tool0.shape[0]
     tcp = np.zeros((n, 4, 4))
     cam = np.zeros((n, 4, 4))
