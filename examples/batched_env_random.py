@@ -7,8 +7,8 @@ from collections import Counter
 
 import numpy as np
 
-from karl.sim.env_config import load_env_config
-from karl.sim.vec_env import KarlVecEnv
+from karl.task.config import load_env_config
+from karl.task.vec_env import KarlVecEnv
 
 if __name__ == "__main__":
     cfg = load_env_config().replace(motions={"linear": 0.5, "random": 0.5}, workspace="W_KARL")

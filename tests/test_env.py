@@ -8,11 +8,11 @@ from gymnasium.utils.env_checker import check_env
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 from karl.config import from_dict
-from karl.control.observation import OBS_DIM, OBS_TERMS
+from karl.task.observation import OBS_DIM, OBS_TERMS
 from karl.errors import ConfigError, KarlError, UnknownNameError
-from karl.sim.env_config import EnvConfig, load_env_config
-from karl.sim.gym_env import KarlEnv
-from karl.sim.vec_env import KarlVecEnv
+from karl.task.config import EnvConfig, load_env_config
+from karl.task.gym_env import KarlEnv
+from karl.task.vec_env import KarlVecEnv
 
 
 def test_observation_layout_width():

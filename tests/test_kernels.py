@@ -51,7 +51,8 @@ def test_oracle_kernel_matches_the_camera_frame_noise_model():
 def test_step_kernels_match_numpy():
     from karl.geometry import rotvec_to_quat, transform_points
     from karl.sim.kinematics import dh_fk
-    from karl.sim.step_kernels import arm_frames, closure_errors, grasp_errors
+    from karl.sim.arm_frames import arm_frames
+    from karl.task.kernels import closure_errors, grasp_errors
 
     rng = np.random.default_rng(3)
     n = 200
@@ -94,7 +95,7 @@ def test_step_kernels_match_numpy():
 
 
 def test_observation_matches_its_layout():
-    from karl.control.observation import OBS_BOUND, build_observation
+    from karl.task.observation import OBS_BOUND, build_observation
 
     rng = np.random.default_rng(4)
     n = 50

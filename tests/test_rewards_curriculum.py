@@ -7,7 +7,7 @@ import pytest
 
 from karl.config import from_dict
 from karl.control.curriculum import load_curriculum
-from karl.control.rewards import TERM_NAMES, TERMS, RewardInputs, RewardParams, RewardTable, RewardWeights
+from karl.task.rewards import TERM_NAMES, TERMS, RewardInputs, RewardParams, RewardTable, RewardWeights
 from karl.errors import ConfigError, UnknownNameError
 
 

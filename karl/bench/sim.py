@@ -25,8 +25,8 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
-from karl.sim.env_config import load_env_config
-from karl.sim.vec_env import ACTION_SPACE, OBSERVATION_SPACE, KarlVecEnv
+from karl.task.config import load_env_config
+from karl.task.vec_env import ACTION_SPACE, OBSERVATION_SPACE, KarlVecEnv
 
 
 def rss_mib(pid: int | str = "self") -> float:

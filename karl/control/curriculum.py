@@ -12,9 +12,9 @@ from pathlib import Path
 from typing import Any
 
 from karl.config import builtin_path, check_version, from_dict, read_toml
-from karl.control.rewards import RewardWeights
+from karl.task.rewards import RewardWeights
 from karl.errors import ConfigError, UnknownNameError
-from karl.sim.env_config import EnvConfig, load_env_config
+from karl.task.config import EnvConfig, load_env_config
 
 #: Built-in curricula (``config/curriculum_<name>.toml``): KARL, EARL, and the two ablation
 #: variants of experiment E (KARL's stages without the EKF, EARL's stages with it).

@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from karl.geometry import mat_to_quat, quat_to_rotvec
-from karl.sim.batched_sim import BatchedSim
+from karl.task.env import BatchedEnv
 from karl.sim.kinematics import dh_fk
 
 
@@ -33,7 +33,7 @@ class PBVSController:
         self.close_dist, self.close_angle = close_dist, close_angle
         self.standoff = standoff
 
-    def act(self, sim: BatchedSim) -> np.ndarray:
+    def act(self, sim: BatchedEnv) -> np.ndarray:
         """Actions (N, 7) in [−1, 1] for the sim's current state."""
         n = sim.n
         T_tcp = sim.T_world_tcp()

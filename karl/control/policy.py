@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from karl.control.observation import OBS_DIM
+from karl.task.observation import OBS_DIM
 from karl.errors import KarlError
 
 FORMAT = "karl-policy-v1"

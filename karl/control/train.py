@@ -34,11 +34,11 @@ from stable_baselines3.common.vec_env import VecNormalize
 from torch import nn
 
 from karl.control.curriculum import Curriculum, StageConfig
-from karl.control.observation import OBS_DIM
+from karl.task.observation import OBS_DIM
 from karl.control.policy import ACT_DIM, read_policy_file, save_policy_file
-from karl.control.rewards import TERM_NAMES
+from karl.task.rewards import TERM_NAMES
 from karl.errors import KarlError
-from karl.sim.vec_env import KarlVecEnv
+from karl.task.vec_env import KarlVecEnv
 
 log = logging.getLogger(__name__)
 

@@ -14,11 +14,11 @@ from typing import Any
 
 import numpy as np
 
-from karl.control.rewards import RewardWeights
-from karl.sim.batched_sim import OUTCOME_NAMES, OUTCOME_RUNNING, BatchedSim
-from karl.sim.env_config import EnvConfig
+from karl.task.rewards import RewardWeights
+from karl.task.env import OUTCOME_NAMES, OUTCOME_RUNNING, BatchedEnv
+from karl.task.config import EnvConfig
 
-Controller = Callable[[BatchedSim, np.ndarray], np.ndarray]
+Controller = Callable[[BatchedEnv, np.ndarray], np.ndarray]
 
 
 @dataclass
@@ -61,7 +61,7 @@ def run_episodes(
 
     t0 = time.perf_counter()
     n_envs = max(1, min(n_envs, episodes))
-    sim = BatchedSim(n_envs, cfg, reward_weights, seed=seed)
+    sim = BatchedEnv(n_envs, cfg, reward_weights, seed=seed)
     quota = np.full(n_envs, episodes // n_envs)
     quota[: episodes % n_envs] += 1
     done_count = np.zeros(n_envs, int)

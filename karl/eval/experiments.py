@@ -27,8 +27,8 @@ import numpy as np
 
 from karl.config import builtin_path, check_version, read_toml
 from karl.errors import ConfigError, UnknownNameError
-from karl.sim.batched_sim import OUTCOME_NAMES, OUTCOME_RUNNING, OUTCOME_SUCCESS, OUTCOME_TIMEOUT
-from karl.sim.env_config import EnvConfig, load_env_config
+from karl.task.env import OUTCOME_NAMES, OUTCOME_RUNNING, OUTCOME_SUCCESS, OUTCOME_TIMEOUT
+from karl.task.config import EnvConfig, load_env_config
 
 SUPPORTED_VERSION = 1
 #: Outcome columns of every table (percent of episodes).

@@ -4,7 +4,7 @@
 renders depth + segmentation from the wrist camera, and runs
 :class:`~karl.perception.rendered.RenderedPerception` (language target → mask → cold
 registration, then frame-to-frame tracking; seeded re-registration with the EKF mean after a
-loss).  Called as the ``perceive`` hook of :meth:`karl.sim.batched_sim.BatchedSim.step`, it
+loss).  Called as the ``perceive`` hook of :meth:`karl.task.env.BatchedEnv.step`, it
 replaces the oracle with real rendered perception — Algorithm 1's perception branch.
 """
 
@@ -23,7 +23,7 @@ from karl.sim.scene import build_scene
 
 
 class RenderedMeasurement:
-    """Perception on rendered frames for a single-env :class:`BatchedSim`."""
+    """Perception on rendered frames for a single-env :class:`BatchedEnv`."""
 
     def __init__(self, obj: ObjectSpec, request: str, scene: str = "simple", seed: int = 0) -> None:
         self.model, self.info = build_scene(obj, SceneConfig(object=obj.name, scene=scene, visual=True), mode="kinematic")

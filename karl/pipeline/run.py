@@ -24,8 +24,8 @@ from typing import Any, Callable
 import numpy as np
 
 from karl.errors import KarlError
-from karl.sim.batched_sim import OUTCOME_NAMES, BatchedSim
-from karl.sim.env_config import load_env_config
+from karl.task.env import OUTCOME_NAMES, BatchedEnv
+from karl.task.config import load_env_config
 
 ROBOTS = ("ur5e",)
 CONTROLLERS = ("auto", "policy", "pbvs")
@@ -66,7 +66,7 @@ def run_episode(
         object=object_name, motions={motion: 1.0}, scene=scene, workspace=workspace, episode_time=max_time,
         physics_check=physics_check, start="home", object_start="near", control_hz=control_hz,
     )
-    sim = BatchedSim(1, cfg, seed=seed)
+    sim = BatchedEnv(1, cfg, seed=seed)
     perceive = None
     if perception == "rendered":
         from karl.pipeline.perception_loop import RenderedMeasurement

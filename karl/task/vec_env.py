@@ -1,4 +1,4 @@
-"""Stable-baselines3 ``VecEnv`` over :class:`~karl.sim.batched_sim.BatchedSim`.
+"""Stable-baselines3 ``VecEnv`` over :class:`~karl.task.env.BatchedEnv`.
 
 SB3 contract (``stable_baselines3/common/vec_env/base_vec_env.py``):
 
@@ -24,11 +24,11 @@ import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices
 
-from karl.control.observation import OBS_BOUND, OBS_DIM
-from karl.control.rewards import TERM_NAMES, RewardWeights
+from karl.task.observation import OBS_BOUND, OBS_DIM
+from karl.task.rewards import TERM_NAMES, RewardWeights
 from karl.objects.spec import ObjectSpec
-from karl.sim.batched_sim import OUTCOME_NAMES, OUTCOME_SUCCESS, BatchedSim
-from karl.sim.env_config import EnvConfig
+from karl.task.env import OUTCOME_NAMES, OUTCOME_SUCCESS, BatchedEnv
+from karl.task.config import EnvConfig
 
 OBSERVATION_SPACE = spaces.Box(-OBS_BOUND, OBS_BOUND, (OBS_DIM,), np.float32)
 ACTION_SPACE = spaces.Box(-1.0, 1.0, (7,), np.float32)
@@ -45,7 +45,7 @@ class KarlVecEnv(VecEnv):
         seed: int | None = 0,
         obj: ObjectSpec | None = None,
     ) -> None:
-        self.sim = BatchedSim(num_envs, cfg, reward_weights, seed=seed, obj=obj)
+        self.sim = BatchedEnv(num_envs, cfg, reward_weights, seed=seed, obj=obj)
         self.render_mode = None
         super().__init__(self.sim.n, OBSERVATION_SPACE, ACTION_SPACE)
         self._actions: np.ndarray | None = None

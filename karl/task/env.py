@@ -1,8 +1,8 @@
 """The batched eye-on-hand simulation: N envs stepped together in kinematic mode.
 
-:class:`BatchedSim` holds all per-env state as (N, ...) numpy arrays and one ``MjData``
-per env sharing one ``MjModel``.  It has no auto-reset; :class:`~karl.sim.vec_env.KarlVecEnv`
-(SB3) and :class:`~karl.sim.gym_env.KarlEnv` (gymnasium) are thin views on it.
+:class:`BatchedEnv` holds all per-env state as (N, ...) numpy arrays and one ``MjData``
+per env sharing one ``MjModel``.  It has no auto-reset; :class:`~karl.task.vec_env.KarlVecEnv`
+(SB3) and :class:`~karl.task.gym_env.KarlEnv` (gymnasium) are thin views on it.
 
 One control step (``dt = 1 / control_hz``):
 
@@ -40,8 +40,8 @@ import mujoco
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from karl.control.observation import OBS_DIM, build_observation
-from karl.control.rewards import DEFAULT_WEIGHTS, TERM_NAMES, RewardInputs, RewardTable, RewardWeights
+from karl.task.observation import OBS_DIM, build_observation
+from karl.task.rewards import DEFAULT_WEIGHTS, TERM_NAMES, RewardInputs, RewardTable, RewardWeights
 from karl.errors import KarlError
 from karl.geometry import invert, make_T, transform_points
 from karl.geometry.jit import make_T_batch, mat_to_quat_batch, njit
@@ -50,10 +50,11 @@ from karl.objects.spec import ObjectSpec
 from karl.perception.oracle import OracleNoise, oracle_observe
 from karl.sim.collisions import CollisionWorker, collide_batch
 from karl.sim.config import SceneConfig, get_motion, get_workspace, load_camera_config, load_robot_config
-from karl.sim.env_config import EnvConfig
+from karl.task.config import EnvConfig
 from karl.sim.motion import ObjectMotion
 from karl.sim.scene import build_scene
-from karl.sim.step_kernels import SYMMETRY_CODES, arm_frames, closure_errors, grasp_errors
+from karl.sim.arm_frames import arm_frames
+from karl.task.kernels import SYMMETRY_CODES, closure_errors, grasp_errors
 
 #: Grasp selection in the env: every grasp of an object inside the workspaces is within the
 #: UR5e's reach and above the table by construction, so only approaches from below (more than
@@ -63,7 +64,7 @@ ENV_GRASP_SELECTION = GraspSelectionConfig(
     max_approach_up_deg=17.5, min_tcp_height=-1.0, min_palm_height=-1.0, reach_radius=10.0
 )
 
-#: Episode outcome codes (``BatchedSim.outcome``).
+#: Episode outcome codes (``BatchedEnv.outcome``).
 OUTCOME_RUNNING = 0
 OUTCOME_SUCCESS = 1
 OUTCOME_TIMEOUT = 2
@@ -99,13 +100,13 @@ def _clean_actions(a: np.ndarray) -> np.ndarray:
     return out
 
 
-#: External perception for :meth:`BatchedSim.step`: (sim, T_world_cam (N, 4, 4)) → (T_meas, has_pose).
-Perceive = Callable[["BatchedSim", np.ndarray], tuple[np.ndarray, np.ndarray]]
+#: External perception for :meth:`BatchedEnv.step`: (sim, T_world_cam (N, 4, 4)) → (T_meas, has_pose).
+Perceive = Callable[["BatchedEnv", np.ndarray], tuple[np.ndarray, np.ndarray]]
 
 
 @dataclass
 class StepResult:
-    """Arrays returned by :meth:`BatchedSim.step` (N envs)."""
+    """Arrays returned by :meth:`BatchedEnv.step` (N envs)."""
 
     obs: np.ndarray  # (N, 49) float32
     reward: np.ndarray  # (N,) float32
@@ -114,7 +115,7 @@ class StepResult:
     terms: dict[str, np.ndarray]  # weighted reward terms (N,)
 
 
-class BatchedSim:
+class BatchedEnv:
     """N kinematic-mode eye-on-hand envs sharing one ``MjModel``.
 
     Args:
@@ -135,7 +136,7 @@ class BatchedSim:
     ) -> None:
         if not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
             raise KarlError(f"number of envs must be a positive integer (got {num_envs!r})")
-        from karl.sim.env_config import load_env_config
+        from karl.task.config import load_env_config
 
         self.cfg = cfg or load_env_config()
         self.n = int(num_envs)

@@ -1,7 +1,7 @@
 """Gymnasium single-env view of the batched simulation (one env, no auto-reset).
 
 Observation: ``Box(-inf, inf, (49,), float32)``, laid out as in
-:mod:`karl.control.observation`.  Action: ``Box(-1, 1, (7,), float32)``: six joint speed
+:mod:`karl.task.observation`.  Action: ``Box(-1, 1, (7,), float32)``: six joint speed
 commands (scaled by ``robot.toml:arm.command_scale`` to rad/s) and the gripper command
 (> 0 closes).  ``terminated`` = success, collision, tracking failure or exhausted grasp
 attempts; ``truncated`` = the episode time limit.  ``info`` carries ``outcome``,
@@ -15,11 +15,11 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from karl.control.rewards import RewardWeights
+from karl.task.rewards import RewardWeights
 from karl.objects.spec import ObjectSpec
-from karl.sim.batched_sim import OUTCOME_NAMES, OUTCOME_SUCCESS, BatchedSim
-from karl.sim.env_config import EnvConfig
-from karl.sim.vec_env import ACTION_SPACE, OBSERVATION_SPACE
+from karl.task.env import OUTCOME_NAMES, OUTCOME_SUCCESS, BatchedEnv
+from karl.task.config import EnvConfig
+from karl.task.vec_env import ACTION_SPACE, OBSERVATION_SPACE
 
 
 class KarlEnv(gym.Env):
@@ -34,7 +34,7 @@ class KarlEnv(gym.Env):
         self.observation_space = OBSERVATION_SPACE
         self.action_space = ACTION_SPACE
         self._cfg, self._weights, self._obj = cfg, reward_weights, obj
-        self.sim = BatchedSim(1, cfg, reward_weights, seed=0, obj=obj)
+        self.sim = BatchedEnv(1, cfg, reward_weights, seed=0, obj=obj)
 
     @property
     def dt(self) -> float:

@@ -1,4 +1,4 @@
-"""Compiled per-env loops of :class:`~karl.sim.batched_sim.BatchedSim`'s step: frames and grasp errors.
+"""Compiled per-env loops of :class:`~karl.task.env.BatchedEnv`'s step: grasp and closure errors.
 
 At a few hundred envs a numpy expression on (N, 4, 4) arrays costs a few microseconds of call
 overhead whatever N is, and one control step used to chain hundreds of them.  These loops do
@@ -18,42 +18,9 @@ import math
 import numpy as np
 
 from karl.geometry.jit import njit, njit_helper
-from karl.sim.kinematics import dh_fk
 
 #: Object symmetry codes for :func:`grasp_errors` (``ObjectSpec.symmetric``).
 SYMMETRY_CODES = {"none": 0, "z": 1, "full": 2}
-
-def arm_frames(q, base_pos, T_tool0_tcp, T_tool0_cam, kp_tool0):
-    """``(T_world_tool0, T_world_tcp, T_world_cam, P_g)`` for joint angles ``q`` (N, 6) rad."""
-    return _frames(dh_fk(q), base_pos, T_tool0_tcp, T_tool0_cam, kp_tool0)
-
-
-@njit
-def _frames(T, base_pos, T_tool0_tcp, T_tool0_cam, kp_tool0):
-    # T: fresh flange poses in the base frame, moved to the world frame in place
-    n, nk = T.shape[0], kp_tool0.shape[0]
-    tcp = np.zeros((n, 4, 4))
-    cam = np.zeros((n, 4, 4))
-    P_g = np.empty((n, nk, 3))
-    for e in range(n):
-        for i in range(3):
-            T[e, i, 3] += base_pos[i]
-        for i in range(3):
-            for j in range(4):
-                a = T[e, i, 3] if j == 3 else 0.0
-                b = a
-                for k in range(3):
-                    a += T[e, i, k] * T_tool0_tcp[k, j]
-                    b += T[e, i, k] * T_tool0_cam[k, j]
-                tcp[e, i, j] = a
-                cam[e, i, j] = b
-            for m in range(nk):
-                P_g[e, m, i] = (T[e, i, 0] * kp_tool0[m, 0] + T[e, i, 1] * kp_tool0[m, 1]
-                                + T[e, i, 2] * kp_tool0[m, 2] + T[e, i, 3])
-        tcp[e, 3, 3] = 1.0
-        cam[e, 3, 3] = 1.0
-    return T, tcp, cam, P_g
-
 
 @njit
 def grasp_errors(T_world_obj, T_obj_target, kp_tcp, P_g, T_world_tcp):
