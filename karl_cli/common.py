@@ -31,9 +31,45 @@ def handle_errors(fn: F) -> F:
     return wrapper  # type: ignore[return-value]
 
 
+def _strict(data: Any) -> Any:
+    """``data`` with every non-finite float replaced by None (strict JSON has no NaN)."""
+    import math
+
+    import numpy as np
+
+    if isinstance(data, dict):
+        return {k: _strict(v) for k, v in data.items()}
+    if isinstance(data, (list, tuple)):
+        return [_strict(v) for v in data]
+    if isinstance(data, np.ndarray):
+        return _strict(data.tolist())
+    if isinstance(data, np.generic):
+        data = data.item()
+    if isinstance(data, float) and not math.isfinite(data):
+        return None
+    return data
+
+
 def print_json(data: Any) -> None:
-    """Machine-readable output on stdout (everything human goes to stderr)."""
-    sys.stdout.write(json.dumps(data, indent=2, default=_default) + "\n")
+    """Machine-readable output on stdout (strict JSON; everything human goes to stderr)."""
+    sys.stdout.write(json.dumps(_strict(data), indent=2, default=_default, allow_nan=False) + "\n")
+
+
+def check_output_file(path: Any) -> None:
+    """Fail now, in one line, if a file cannot be written at ``path`` (before any long work)."""
+    import os
+    from pathlib import Path
+
+    path = Path(path)
+    if path.is_dir():
+        raise KarlError(f"--out {path} is a directory: give a file name")
+    parent = path.parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise KarlError(f"--out {path}: {parent} is a file, not a folder")
+    if not os.access(parent, os.W_OK):
+        raise KarlError(f"--out {path}: {parent} is not writable")
 
 
 def write_json_atomic(path: Any, data: Any) -> None:
@@ -47,7 +83,7 @@ def write_json_atomic(path: Any, data: Any) -> None:
     fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
     try:
         with os.fdopen(fd, "w") as f:
-            json.dump(data, f, indent=2, default=_default)
+            json.dump(_strict(data), f, indent=2, default=_default, allow_nan=False)
             f.write("\n")
         os.replace(tmp, path)
     finally:

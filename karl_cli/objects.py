@@ -1,4 +1,4 @@
-"""``karl objects list`` / ``karl objects show NAME``: what the registry holds."""
+"""``karl objects list`` / ``karl objects show NAME`` / ``karl objects sets``: what the registry holds."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from karl.objects.registry import REGISTRY_ENV, ObjectEntry, find_object, list_objects
+from karl.objects.registry import REGISTRY_ENV, ObjectEntry, find_object, list_objects, normalize_name
 from karl_cli.common import handle_errors, print_json
 
 app = typer.Typer(help="List and inspect registered objects.", no_args_is_help=True)
@@ -20,6 +20,12 @@ RegistryOpt = Annotated[
     typer.Option("--registry", envvar=REGISTRY_ENV, help="User registry folder (default: the user data dir)."),
 ]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print a JSON document instead of a table.")]
+SetOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--set", help="Only these objects: builtin, procedural, train, heldout, all, or names (comma-separated)."
+    ),
+]
 
 
 def _pool_status(e: ObjectEntry) -> dict:
@@ -50,6 +56,8 @@ def entry_dict(e: ObjectEntry, *, details: bool = False) -> dict:
             collision_parts=len(m.collision_parts), decomposition=m.decomposition, watertight=m.watertight,
             keypoints=len(m.keypoints), created=m.created,
         )
+        if m.generator:
+            d["generator"] = dict(m.generator)
     return d
 
 
@@ -59,9 +67,16 @@ def _mm(size) -> str:
 
 @app.command("list")
 @handle_errors
-def list_command(registry: RegistryOpt = None, json: JsonOpt = False) -> None:
-    """List names, aliases, size, mass and grasp-pool status of every object."""
-    rows = [entry_dict(e) for e in list_objects(registry)]
+def list_command(registry: RegistryOpt = None, json: JsonOpt = False, set_: SetOpt = None) -> None:
+    """List names, aliases, size, mass and grasp-pool status of every object (or of one set)."""
+    entries = list_objects(registry)
+    if set_ is not None:
+        from karl.objects.sets import resolve_objects
+
+        order = {normalize_name(n): k for k, n in enumerate(resolve_objects(set_, registry))}
+        entries = [e for e in entries if normalize_name(e.name) in order]
+        entries.sort(key=lambda e: order[normalize_name(e.name)])
+    rows = [entry_dict(e) for e in entries]
     if json:
         print_json(rows)
         return
@@ -98,6 +113,8 @@ def show_command(
             v = ", ".join(f"{x:.4g}" if isinstance(x, float) else str(x) for x in v)
         elif isinstance(v, float):
             v = f"{v:.4g}"
+        elif isinstance(v, dict):
+            v = ", ".join(f"{a}={b:.4g}" if isinstance(b, float) else f"{a}={b}" for a, b in v.items())
         t.add_row(k, str(v))
     if g["status"] == "verified":
         t.add_row("grasps", f"{g['verified']} verified of {g['candidates']} candidates "
@@ -108,3 +125,20 @@ def show_command(
     out.print(t)
 
 
+@app.command("sets")
+@handle_errors
+def sets_command(registry: RegistryOpt = None, json: JsonOpt = False) -> None:
+    """List the named object sets (builtin, procedural, train, heldout, all) and their members."""
+    from karl.objects.sets import SET_NAMES, resolve_objects
+
+    sets = {name: resolve_objects(name, registry) for name in SET_NAMES}
+    if json:
+        print_json(sets)
+        return
+    t = Table(title="karl object sets")
+    t.add_column("set")
+    t.add_column("objects")
+    t.add_column("members")
+    for name, members in sets.items():
+        t.add_row(name, str(len(members)), ", ".join(members))
+    out.print(t)

@@ -8,15 +8,15 @@ import numpy as np
 import pytest
 
 from karl.geometry import make_T
-from karl.grasping import load_grasp_pool, run_trial, verify_grasps
+from karl.grasping import load_grasp_pool, load_target, run_trial, verify_grasps
 from karl.grasping.gripper_rig import GripperRig
 from karl.grasping.verify import VerifyConfig, hold_rate
-from karl.objects import find_object, list_objects, load_object
+from karl.objects import find_object, list_objects
 
 
 @pytest.fixture(scope="module")
 def can():
-    obj = load_object("soda can")
+    obj = load_target("soda can")
     pool = load_grasp_pool(find_object("soda can").grasps_file)
     return obj, pool, GripperRig(obj)
 
@@ -58,7 +58,9 @@ def test_shipped_pools_meet_the_targets():
         assert np.all(pool.held[: pool.n_held]) and not np.any(pool.held[pool.n_held:])
         assert np.all(np.diff(pool.score[: pool.n_held]) <= 1e-12)
         assert pool.seconds <= 60.0, (e.name, pool.seconds)
-        assert len(pool) == 200
+        # 200 candidates were asked for; a slim procedural shape may yield fewer collision-free ones
+        assert 100 <= len(pool) <= 200, e.name
+        assert len(pool) == 200 or e.meta.generator, e.name
 
 
 @pytest.mark.slow

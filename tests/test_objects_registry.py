@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from karl.errors import UnknownNameError
+from karl.grasping import load_target
 from karl.objects import BUILTIN_DIR, GeomPart, find_object, list_objects, load_object
 from karl.objects.registry import normalize_name, slug
 from karl.sim.config import SceneConfig
@@ -56,7 +57,7 @@ def test_slug_and_normalize():
 
 @pytest.mark.parametrize("name", BUILTINS)
 def test_object_spec_from_registry(name):
-    obj = load_object(name)
+    obj = load_target(name)  # the spec with its verified grasp pool loaded
     coll = [p for p in obj.parts if not p.visual_only]
     vis = [p for p in obj.parts if p.visual_only]
     assert coll and all(isinstance(p, GeomPart) and p.kind == "mesh" and p.mesh_file.is_file() for p in coll)

@@ -11,7 +11,8 @@ render time:
 * accuracy on scripted trajectories of every motion pattern (camera static at home or slowly
   moving): translation, symmetry-aware rotation, ADD-S, the fraction of in-view frames with a pose;
   targets (objects ≤ 5 cm/s): median ≤ 1 cm, ≤ 5°, kept ≥ 95%;
-* the oracle's batched cost per env.
+* the oracle's batched cost per env, and the cost of one call of the re-registration sampler
+  (:mod:`karl.perception.registration_model`) for 1024 envs.
 
 The result is a JSON-able dict; ``targets`` lists every target with its measured value.
 """
@@ -50,6 +51,23 @@ def _oracle_cost(n_envs: int, seed: int) -> float:
     for _ in range(reps):
         oracle_observe(T_obj, T_cam, rng, keypoints_obj=kp)
     return (time.perf_counter() - t0) / reps / n_envs * 1e6
+
+
+def _reregistration_cost(n_envs: int, seed: int) -> float:
+    """µs per call of the re-registration sampler for ``n_envs`` envs (the shipped table)."""
+    from karl.perception.registration_model import load_registration_model
+
+    m = load_registration_model()
+    rng = np.random.default_rng(seed)
+    obj = rng.integers(0, len(m.names), n_envs).astype(np.int32)
+    seeded = rng.random(n_envs) < 0.5
+    pos, rot, u = rng.uniform(0, 0.3, n_envs), rng.uniform(0, 1.2, n_envs), rng.random(n_envs)
+    m.sample(obj, seeded, pos, rot, u)
+    reps = 200
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        m.sample(obj, seeded, pos, rot, u)
+    return (time.perf_counter() - t0) / reps * 1e6
 
 
 def bench_perception(
@@ -200,6 +218,7 @@ def bench_perception(
         "registration": registration,
         "seeded_success_rate": seeded_success,
         "oracle": {"us_per_env_1024": _oracle_cost(1024, seed)},
+        "reregistration_model": {"us_per_call_1024": _reregistration_cost(1024, seed)},
         "targets": targets,
         "wall_s": time.perf_counter() - t_start,
     }

@@ -21,8 +21,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from karl.task.observation import OBS_DIM
 from karl.errors import KarlError
+from karl.task.observation import OBS_LAYOUT, obs_dim
 
 FORMAT = "karl-policy-v1"
 ACT_DIM = 7
@@ -32,12 +32,20 @@ class PolicyFileError(KarlError):
     """A policy file is missing, corrupt or does not match this observation/action layout."""
 
 
-def build_policy_net(net_arch: tuple[int, ...], log_std_init: float = 0.0):
+def layout_of(dim: int) -> int:
+    """Observation layout (:mod:`karl.task.observation`) with ``dim`` values."""
+    for layout in (1, 2):
+        if obs_dim(layout) == dim:
+            return layout
+    raise ValueError(f"no observation layout has {dim} values")
+
+
+def build_policy_net(net_arch: tuple[int, ...], log_std_init: float = 0.0, layout: int = OBS_LAYOUT):
     """The SB3 ``ActorCriticPolicy`` used by karl (ELU MLP, separate pi/vf heads)."""
     from gymnasium import spaces
     from stable_baselines3.common.policies import ActorCriticPolicy
 
-    obs_space = spaces.Box(-np.inf, np.inf, (OBS_DIM,), np.float32)
+    obs_space = spaces.Box(-np.inf, np.inf, (obs_dim(layout),), np.float32)
     act_space = spaces.Box(-1.0, 1.0, (ACT_DIM,), np.float32)
     return ActorCriticPolicy(
         obs_space, act_space, lambda _: 0.0,
@@ -69,10 +77,11 @@ def read_policy_file(path: Path) -> dict[str, Any]:
         raise PolicyFileError(f"{path} is not a readable karl policy file ({type(e).__name__}: {e})") from None
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         raise PolicyFileError(f"{path} is not a karl policy file (format {FORMAT!r} expected)")
-    if data.get("obs_dim") != OBS_DIM or data.get("act_dim") != ACT_DIM:
+    known = {obs_dim(k): k for k in (1, 2)}
+    if data.get("obs_dim") not in known or data.get("act_dim") != ACT_DIM:
         raise PolicyFileError(
             f"{path} was trained for obs {data.get('obs_dim')}/act {data.get('act_dim')}; "
-            f"this karl uses obs {OBS_DIM}/act {ACT_DIM}"
+            f"this karl knows obs {sorted(known)} (layouts 1, 2)/act {ACT_DIM}"
         )
     return data
 
@@ -88,10 +97,16 @@ class KarlPolicy:
     epsilon: float
     meta: dict[str, Any]
 
+    @property
+    def obs_layout(self) -> int:
+        """The observation layout this policy reads (1: 49 values, 2: 51)."""
+        return layout_of(self.obs_mean.shape[0])
+
     @classmethod
     def load(cls, path: str | Path) -> "KarlPolicy":
         data = read_policy_file(Path(path))
-        net = build_policy_net(tuple(data["net_arch"]), float(data.get("log_std_init", 0.0)))
+        layout = layout_of(int(data["obs_dim"]))
+        net = build_policy_net(tuple(data["net_arch"]), float(data.get("log_std_init", 0.0)), layout)
         try:
             net.load_state_dict(data["policy_state"])
         except (RuntimeError, KeyError) as e:
@@ -107,7 +122,7 @@ class KarlPolicy:
         return np.clip(z, -self.clip_obs, self.clip_obs).astype(np.float32)
 
     def act(self, obs: np.ndarray) -> np.ndarray:
-        """Deterministic actions (N, 7) in [−1, 1] for raw observations (N, 49)."""
+        """Deterministic actions (N, 7) in [−1, 1] for raw observations (N, obs_dim)."""
         with torch.no_grad():
             x = torch.as_tensor(self.normalize(np.atleast_2d(obs)))
             a = self.net._predict(x, deterministic=True).numpy()

@@ -34,7 +34,6 @@ from stable_baselines3.common.vec_env import VecNormalize
 from torch import nn
 
 from karl.control.curriculum import Curriculum, StageConfig
-from karl.task.observation import OBS_DIM
 from karl.control.policy import ACT_DIM, read_policy_file, save_policy_file
 from karl.task.rewards import TERM_NAMES
 from karl.errors import KarlError
@@ -74,7 +73,7 @@ def _policy_payload(model: PPO, venv: VecNormalize, ppo_cfg, meta: dict, *, chec
     data: dict[str, Any] = {
         "net_arch": list(ppo_cfg.net_arch),
         "log_std_init": float(ppo_cfg.log_std_init),
-        "obs_dim": OBS_DIM,
+        "obs_dim": int(venv.observation_space.shape[0]),
         "act_dim": ACT_DIM,
         "policy_state": {k: v.detach().clone() for k, v in model.policy.state_dict().items()},
         "obs_mean": torch.as_tensor(rms.mean),
@@ -95,7 +94,7 @@ def _policy_payload(model: PPO, venv: VecNormalize, ppo_cfg, meta: dict, *, chec
 
 def _load_into(model: PPO, venv: VecNormalize, data: dict[str, Any], *, checkpoint: bool) -> None:
     model.policy.load_state_dict(data["policy_state"])
-    rms = RunningMeanStd(shape=(OBS_DIM,))
+    rms = RunningMeanStd(shape=venv.observation_space.shape)
     rms.mean = np.asarray(data["obs_mean"], np.float64)
     rms.var = np.asarray(data["obs_var"], np.float64)
     rms.count = float(data.get("obs_count", 1e4))

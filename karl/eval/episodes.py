@@ -1,45 +1,101 @@
-"""Run a controller on N batched envs for a fixed number of episodes and tabulate outcomes.
+"""Run a controller on batched envs for an exact set of episodes and tabulate outcomes.
 
-Each env slot runs its own quota of episodes (``ceil(episodes / n_envs)``, trimmed so the
-total is exact) so short episodes are not over-represented.  Outcomes follow the paper's
-metrics (percent of episodes): success, timeout, collision, tracking failure, plus
-karl's grasp failure (attempts exhausted); total failure = 100 − success.
+Episodes are numbered 0 … N−1; episode ``k`` draws its start, motion, loss schedule and noise from
+the stream keyed by ``(seed, row, k)`` (:mod:`karl.task.env`), whichever env slot runs it and
+whatever the method's control rate — so every method meets the same N episodes.  Slots take the
+next episode number as they finish and stop once all N have started, so short episodes are not
+over-represented.  Outcomes follow the paper's metrics (:mod:`karl.task.outcomes`); rates carry
+95 % Wilson intervals (:mod:`karl.eval.stats`).
 """
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from karl.task.rewards import RewardWeights
-from karl.task.env import OUTCOME_NAMES, OUTCOME_RUNNING, BatchedEnv
+from karl.eval.stats import percentiles, wilson_interval
 from karl.task.config import EnvConfig
+from karl.task.env import BatchedEnv
+from karl.task.outcomes import OUTCOME_NAMES, OUTCOME_RUNNING, OUTCOME_SUCCESS
+from karl.task.rewards import RewardWeights
 
 Controller = Callable[[BatchedEnv, np.ndarray], np.ndarray]
+
+#: Per-episode records kept by :func:`run_episodes` (arrays ordered by episode number).
+RECORDS = ("outcome", "time_to_grasp", "ever_lost", "peak_tcp_speed", "premature", "closures")
 
 
 @dataclass
 class EvalResult:
+    """Outcomes of ``episodes`` episodes (arrays indexed by episode number)."""
+
     episodes: int
-    rates: dict[str, float]  # percent per outcome name
-    median_time_to_grasp: float  # s (successful episodes)
-    ever_lost_rate: float  # percent of episodes in which the object left the view at least once
     wall_s: float
-    outcome_codes: np.ndarray = field(default_factory=lambda: np.zeros(0, int))  # per episode, ``OUTCOME_*``
-    times_to_grasp: np.ndarray = field(default_factory=lambda: np.zeros(0))  # per episode, s (NaN: no grasp)
+    outcome_codes: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
+    times_to_grasp: np.ndarray = field(default_factory=lambda: np.zeros(0))  # s, NaN: no grasp
+    ever_lost: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    peak_tcp_speed: np.ndarray = field(default_factory=lambda: np.zeros(0))  # m/s
+    premature: np.ndarray = field(default_factory=lambda: np.zeros(0, int))  # premature grasps per episode
+    closures: np.ndarray = field(default_factory=lambda: np.zeros(0, int))  # closures started per episode
+    conditions: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def rates(self) -> dict[str, float]:
+        """Percent of episodes per outcome name."""
+        return outcome_rates(self.outcome_codes)
+
+    @property
+    def median_time_to_grasp(self) -> float | None:
+        ok = self.outcome_codes == OUTCOME_SUCCESS
+        return float(np.median(self.times_to_grasp[ok])) if ok.any() else None
 
     def as_dict(self) -> dict[str, Any]:
-        return {
-            "episodes": self.episodes,
-            **{f"{k}_pct": v for k, v in self.rates.items()},
-            "total_failure_pct": 100.0 - self.rates.get("success", 0.0),
-            "median_time_to_grasp_s": self.median_time_to_grasp,
-            "ever_lost_pct": self.ever_lost_rate,
-            "wall_s": self.wall_s,
-        }
+        return summarise(self)
+
+    @staticmethod
+    def concat(parts: list["EvalResult"]) -> "EvalResult":
+        """Pool several results (e.g. the rows of a table, or one result per object)."""
+        cat = lambda name: np.concatenate([getattr(p, name) for p in parts])  # noqa: E731
+        return EvalResult(sum(p.episodes for p in parts), sum(p.wall_s for p in parts), cat("outcome_codes"),
+                          cat("times_to_grasp"), cat("ever_lost"), cat("peak_tcp_speed"), cat("premature"),
+                          cat("closures"), dict(parts[0].conditions) if parts else {})
+
+
+def outcome_rates(codes: np.ndarray) -> dict[str, float]:
+    """Percent of episodes per outcome name (NaN-free: 0 episodes give 0.0 and count 0)."""
+    n = max(int(codes.size), 1)
+    return {name: 100.0 * float(np.sum(codes == code)) / n for code, name in OUTCOME_NAMES.items()
+            if code != OUTCOME_RUNNING}
+
+
+def summarise(res: EvalResult) -> dict[str, Any]:
+    """JSON-able summary: ``<outcome>_pct`` with ``<outcome>_ci95`` (Wilson, percent), total failure,
+    time to grasp, ever-lost and premature-grasp rates, peak TCP speed p50 / p95 / max."""
+    n = int(res.outcome_codes.size)
+    out: dict[str, Any] = {"episodes": n}
+    for code, name in OUTCOME_NAMES.items():
+        if code == OUTCOME_RUNNING:
+            continue
+        k = int(np.sum(res.outcome_codes == code))
+        lo, hi = wilson_interval(k, n)
+        out[f"{name}_pct"] = 100.0 * k / n if n else None
+        out[f"{name}_ci95"] = [None if lo is None else 100.0 * lo, None if hi is None else 100.0 * hi]
+    out["total_failure_pct"] = None if out["success_pct"] is None else 100.0 - out["success_pct"]
+    ok = res.outcome_codes == OUTCOME_SUCCESS
+    t50, t95 = percentiles(res.times_to_grasp[ok], (50, 95)) if ok.any() else (None, None)
+    out["median_time_to_grasp_s"] = t50
+    out["p95_time_to_grasp_s"] = t95
+    out["ever_lost_pct"] = 100.0 * float(np.mean(res.ever_lost)) if n else None
+    out["premature_grasp_pct"] = 100.0 * float(np.mean(res.premature > 0)) if n else None
+    out["closures_per_episode"] = float(np.mean(res.closures)) if n else None
+    p50, p95, pmax = percentiles(res.peak_tcp_speed, (50, 95, 100)) if n else (None, None, None)
+    out["peak_tcp_speed_m_s"] = {"p50": p50, "p95": p95, "max": pmax}
+    out["wall_s"] = res.wall_s
+    return out
 
 
 def policy_controller(policy) -> Controller:
@@ -53,41 +109,54 @@ def run_episodes(
     *,
     n_envs: int = 64,
     seed: int = 0,
+    row: int = 0,
     reward_weights: RewardWeights | None = None,
+    obj=None,
     on_progress: Callable[[int, int], None] | None = None,
 ) -> EvalResult:
-    """Evaluate ``controller`` on ``episodes`` episodes of ``cfg``'s distribution."""
-    import time
-
+    """Evaluate ``controller`` on episodes 0 … ``episodes``−1 of ``(seed, row)`` (module docstring)."""
+    if episodes < 1:
+        raise ValueError(f"episodes must be ≥ 1 (got {episodes})")
     t0 = time.perf_counter()
     n_envs = max(1, min(n_envs, episodes))
-    sim = BatchedEnv(n_envs, cfg, reward_weights, seed=seed)
-    quota = np.full(n_envs, episodes // n_envs)
-    quota[: episodes % n_envs] += 1
-    done_count = np.zeros(n_envs, int)
-    outcomes: list[int] = []
-    ttg: list[float] = []
-    lost: list[bool] = []
+    sim = BatchedEnv(n_envs, cfg, reward_weights, seed=seed, obj=obj, row=row)
+    rec = {k: np.zeros(episodes) for k in RECORDS}
+    rec["time_to_grasp"][:] = np.nan
+    done = 0
+    active = np.ones(n_envs, bool)
     obs = sim._obs.copy()
-    active = quota > 0
-    while active.any():
-        r = sim.step(controller(sim, obs))
-        fin = np.flatnonzero((r.terminated | r.truncated) & active)
-        for i in fin:
-            outcomes.append(int(sim.outcome[i]))
-            ttg.append(float(sim.time_to_grasp[i]))
-            lost.append(bool(sim.ever_lost[i]))
-        done_count[fin] += 1
-        active = done_count < quota
-        if fin.size:
-            sim.reset(fin)
-            if on_progress:
-                on_progress(len(outcomes), episodes)
-        obs = sim._obs.copy()
-    oc = np.array(outcomes)
-    rates = {
-        name: 100.0 * float(np.mean(oc == code)) for code, name in OUTCOME_NAMES.items() if code != OUTCOME_RUNNING
+    try:
+        while active.any():
+            r = sim.step(controller(sim, obs))
+            fin = np.flatnonzero((r.terminated | r.truncated) & active)
+            if fin.size:
+                ep = sim.episode_index[fin]
+                for k in RECORDS:
+                    rec[k][ep] = getattr(sim, k)[fin]
+                done += fin.size
+                more = fin[: max(0, episodes - sim._next_episode)]
+                stop = np.setdiff1d(fin, more)
+                active[stop] = False
+                if more.size:
+                    sim.reset(more)
+                if on_progress:
+                    on_progress(done, episodes)
+            obs = sim._obs.copy()
+    finally:
+        sim.close()
+    return EvalResult(
+        episodes, time.perf_counter() - t0, rec["outcome"].astype(int), rec["time_to_grasp"],
+        rec["ever_lost"].astype(bool), rec["peak_tcp_speed"], rec["premature"].astype(int),
+        rec["closures"].astype(int), conditions(cfg, sim.obj.name),
+    )
+
+
+def conditions(cfg: EnvConfig, object_name: str) -> dict[str, Any]:
+    """What a number was measured under: object, arm limits, judge, perception, time limit."""
+    return {
+        "object": object_name, "limit_profile": cfg.limit_profile, "judge": cfg.judge,
+        "perception": "oracle (calibrated noise) + measured re-registration model"
+        if cfg.reacquire == "reregister" else "oracle (calibrated noise), no re-registration",
+        "control_hz": cfg.control_hz, "episode_time_s": cfg.episode_time, "workspace": cfg.workspace,
+        "motions": dict(cfg.motions), "blackout_prob": cfg.blackout_prob,
     }
-    t = np.array(ttg)
-    med = float(np.nanmedian(t)) if np.isfinite(t).any() else float("nan")
-    return EvalResult(len(oc), rates, med, 100.0 * float(np.mean(lost)), time.perf_counter() - t0, oc, t)

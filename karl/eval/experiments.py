@@ -6,14 +6,16 @@ overrides per row, e.g. a motion pattern or a workspace), with the published suc
 for comparison.  :func:`run_experiment` evaluates every method on every row with
 :func:`karl.eval.episodes.run_episodes` and returns the table as a JSON-able dict:
 
-``{"experiment", "title", "seed", "episodes", "physics_check", "rows": [{"row", "method",
-"label", "success_pct", "timeout_pct", "collision_pct", "tracking_failure_pct",
-"grasp_failure_pct", "total_failure_pct", "median_time_to_grasp_s", "paper_success_pct", ...}]}``
+``{"experiment", "title", "seed", "episodes_per_row", "judge", "conditions", "rows": [{"row",
+"method", "label", "episodes", "success_pct", "success_ci95", "timeout_pct", "timeout_ci95",
+"collision_pct", "tracking_failure_pct", "grasp_failure_pct", "total_failure_pct",
+"median_time_to_grasp_s", "premature_grasp_pct", "peak_tcp_speed_m_s": {"p50", "p95", "max"},
+"paper_success_pct", "per_object"?: {...}}]}`` — every rate with its 95 % Wilson interval.
 
 For ``time-limit`` each method runs once with the 35 s limit and each row reports the share of
 episodes grasped within ``time_limit_s``.  With ``pooled`` (``tracking-loss``) a last row pools
-the episodes of all rows.  Row ``r`` of method ``m`` uses seed ``seed + 1000 r``: every method
-meets the same object starts and motions.
+the episodes of all rows.  Every episode is keyed by ``(seed, row, episode number)``, so every
+method meets the same starts, motions, losses and noise, whatever its control rate.
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ import numpy as np
 
 from karl.config import builtin_path, check_version, read_toml
 from karl.errors import ConfigError, UnknownNameError
-from karl.task.env import OUTCOME_NAMES, OUTCOME_RUNNING, OUTCOME_SUCCESS, OUTCOME_TIMEOUT
+from karl.task.outcomes import OUTCOME_NAMES, OUTCOME_RUNNING, OUTCOME_SUCCESS, OUTCOME_TIMEOUT
 from karl.task.config import EnvConfig, load_env_config
 
 SUPPORTED_VERSION = 1
@@ -112,21 +114,22 @@ def get_experiment(name: str, path: Path | None = None) -> Experiment:
     return exps[name]
 
 
-def _rates(outcomes: np.ndarray) -> dict[str, float]:
-    rates = {f"{n}_pct": 100.0 * float(np.mean(outcomes == code)) if outcomes.size else float("nan")
-             for code, n in OUTCOME_NAMES.items() if code != OUTCOME_RUNNING}
-    rates["total_failure_pct"] = 100.0 - rates["success_pct"]
-    return rates
+def _cell(row: str, method: Method, res, paper: float | None, per_object: dict[str, Any] | None = None) -> dict[str, Any]:
+    from karl.eval.episodes import summarise
+
+    cell = {"row": row, "method": method.name, "label": method.label, **summarise(res), "paper_success_pct": paper}
+    if per_object:
+        cell["per_object"] = per_object
+    return cell
 
 
-def _cell(row: str, method: Method, outcomes: np.ndarray, times: np.ndarray, paper: float | None) -> dict[str, Any]:
-    ok = outcomes == OUTCOME_SUCCESS
-    return {
-        "row": row, "method": method.name, "label": method.label, "episodes": int(outcomes.size),
-        **_rates(outcomes),
-        "median_time_to_grasp_s": float(np.median(times[ok])) if ok.any() else float("nan"),
-        "paper_success_pct": paper,
-    }
+def _object_summary(res) -> dict[str, Any]:
+    from karl.eval.episodes import summarise
+
+    s = summarise(res)
+    keep = ("episodes", "success_pct", "success_ci95", "timeout_pct", "collision_pct", "tracking_failure_pct",
+            "median_time_to_grasp_s")
+    return {k: s[k] for k in keep}
 
 
 def run_experiment(
@@ -135,67 +138,94 @@ def run_experiment(
     episodes: int | None = None,
     seed: int = 0,
     n_envs: int = 128,
-    physics_check: bool = False,
+    judge: str = "physics",
+    objects: str | None = None,
     on_progress: Callable[[str, int, int], None] | None = None,
     path: Path | None = None,
 ) -> dict[str, Any]:
     """Evaluate every method on every row of experiment ``name``; returns the table (module docstring).
 
     ``episodes`` overrides the per-row episode counts (rows with their own count are scaled by
-    the same factor, so pooled rows keep their proportions).  ``on_progress(cell, done, total)``
-    is called as episodes finish.
+    the same factor, so pooled rows keep their proportions).  ``judge`` is the grasp judge
+    (``physics`` by default, ``kinematic`` the training judge).  ``objects`` (a name or a set:
+    ``builtin``, ``heldout``, ``all`` …) splits each cell's episodes evenly over those objects and
+    reports them per object and pooled; by default the env's object.  Episode ``k`` of row ``r`` and
+    object ``j`` is keyed by ``(seed, 100 r + j, k)``: every method meets the same episodes.
+    ``on_progress(cell, done, total)`` is called as episodes finish.
     """
     from karl.assets import policy_path
     from karl.control.policy import KarlPolicy
-    from karl.eval.episodes import policy_controller, run_episodes
+    from karl.eval.episodes import EvalResult, policy_controller, run_episodes
     from karl.eval.stage_eval import method_settings
+    from karl.objects.sets import resolve_objects
 
     exp = get_experiment(name, path)
     if episodes is not None and episodes < 1:
         raise ConfigError(f"--episodes must be ≥ 1 (got {episodes})")
+    if n_envs < 1:
+        raise ConfigError(f"--envs must be ≥ 1 (got {n_envs})")
     scale = None if episodes is None else episodes / exp.episodes
     counts = {r.name: (r.episodes or exp.episodes) if scale is None
               else max(1, round((r.episodes or exp.episodes) * scale)) for r in exp.rows}
+    names = resolve_objects(objects) if objects else [load_env_config().replace(**exp.base_env).object]
     policies: dict[str, KarlPolicy] = {}
-    cells: list[dict[str, Any]] = []
-    pooled: dict[str, list[np.ndarray]] = {}
-    for m_i, method in enumerate(exp.methods):
+    for method in exp.methods:  # load every policy before any long work
         if method.policy not in policies:
             p = Path(method.policy) if method.policy.endswith(".pt") else policy_path(method.policy)
             policies[method.policy] = KarlPolicy.load(p)
+    cells: list[dict[str, Any]] = []
+    conditions: dict[str, Any] = {}
+    for method in exp.methods:
         pol = policies[method.policy]
+        pooled: list[EvalResult] = []
+        pooled_obj: dict[str, list[EvalResult]] = {}
         for r_i, row in enumerate(exp.rows):
             n = counts[row.name]
-            cfg = exp.env_config(row, method)
-            if "lost_pose_source" in method.env:  # a test-time ablation: keep only the control rate
-                cfg = method_settings(cfg, pol.meta).replace(lost_pose_source=method.env["lost_pose_source"])
-            else:
-                cfg = method_settings(cfg, pol.meta)
-            cfg = cfg.replace(physics_check=physics_check)
+            cfg = method_settings(exp.env_config(row, method), pol.meta, pol.obs_layout)
+            for key in ("lost_pose_source", "reacquire", "grasp_guard", "max_seeded_attempts"):  # test-time variants
+                if key in method.env:
+                    cfg = cfg.replace(**{key: method.env[key]})
+            cfg = cfg.replace(judge=judge)
             label = f"{method.label} · {row.name}"
-            res = run_episodes(
-                policy_controller(pol), cfg, n, n_envs=n_envs, seed=seed + 1000 * r_i,
-                on_progress=(lambda d, t, label=label: on_progress(label, d, t)) if on_progress else None,
-            )
-            oc, tt = res.outcome_codes, res.times_to_grasp
+            per_obj = np.full(len(names), n // len(names))
+            per_obj[: n % len(names)] += 1
+            parts: list[EvalResult] = []
+            done_before = 0
+            for j, obj_name in enumerate(names):
+                if per_obj[j] == 0:
+                    continue
+                res = run_episodes(
+                    policy_controller(pol), cfg.replace(object=obj_name), int(per_obj[j]), n_envs=n_envs,
+                    seed=seed, row=100 * r_i + j,
+                    on_progress=(lambda d, t, label=label, b=done_before: on_progress(label, b + d, n))
+                    if on_progress else None,
+                )
+                done_before += int(per_obj[j])
+                parts.append(res)
+                pooled_obj.setdefault(obj_name, []).append(res)
+            res = EvalResult.concat(parts)
+            conditions = {**res.conditions, "objects": names}
+            conditions.pop("object", None)
+            by_obj = {nm: _object_summary(p) for nm, p in zip(names, parts)} if len(names) > 1 else None
             paper = exp.paper.get(method.name)
             if exp.time_limits:
                 for k, limit in enumerate(exp.time_limits):
                     # grasped after the limit: a timeout under a `limit`-second episode
-                    oc_t = np.where((oc == OUTCOME_SUCCESS) & ~(tt <= limit), OUTCOME_TIMEOUT, oc)
-                    cell = _cell(f"{limit:g} s", method, oc_t, tt, paper[k] if paper else None)
+                    oc = res.outcome_codes
+                    oc_t = np.where((oc == OUTCOME_SUCCESS) & ~(res.times_to_grasp <= limit), OUTCOME_TIMEOUT, oc)
+                    res_t = EvalResult(**{**res.__dict__, "outcome_codes": oc_t})
+                    cell = _cell(f"{limit:g} s", method, res_t, paper[k] if paper else None)
                     cell["time_limit_s"] = limit
                     cells.append(cell)
             else:
-                cells.append(_cell(row.name, method, oc, tt, paper[r_i] if paper else None))
-                pooled.setdefault(method.name, []).extend([oc, tt])
+                cells.append(_cell(row.name, method, res, paper[r_i] if paper else None, by_obj))
+                pooled.append(res)
         if exp.pooled:
-            oc = np.concatenate(pooled[method.name][0::2])
-            tt = np.concatenate(pooled[method.name][1::2])
             paper = exp.paper.get(method.name)
-            cells.append(_cell(exp.pooled, method, oc, tt, paper[-1] if paper else None))
+            by_obj = ({nm: _object_summary(EvalResult.concat(v)) for nm, v in pooled_obj.items()}
+                      if len(names) > 1 else None)
+            cells.append(_cell(exp.pooled, method, EvalResult.concat(pooled), paper[-1] if paper else None, by_obj))
     return {
         "experiment": exp.name, "title": exp.title, "seed": seed, "n_envs": n_envs,
-        "episodes_per_row": counts,
-        "physics_check": physics_check, "rows": cells,
+        "episodes_per_row": counts, "judge": judge, "conditions": conditions, "rows": cells,
     }

@@ -16,15 +16,22 @@ def default_policy_path(curriculum: str) -> Path:
     return policy_path(curriculum)
 
 
-def method_settings(cfg, meta: dict[str, Any]):
-    """Keep what belongs to the *method* a policy was trained with: its control rate and its
-    pose source while the object is out of view (EKF for KARL, last seen pose for EARL).
-    The task distribution (motions, workspace, time limit, blackouts) stays the stage's."""
+#: Env settings that belong to the *method*, not to the task: kept from the policy's training.
+METHOD_KEYS = ("control_hz", "lost_pose_source", "reacquire", "grasp_guard", "max_seeded_attempts")
+
+
+def method_settings(cfg, meta: dict[str, Any], obs_layout: int | None = None):
+    """Keep what belongs to the *method* a policy was trained with (:data:`METHOD_KEYS`: control
+    rate, pose source while lost — EKF for KARL, last seen pose for EARL —, re-registration, the
+    premature-grasp guard) and the observation layout it reads.  The task distribution (motions,
+    workspace, time limit, blackouts, objects, judge) stays ``cfg``'s."""
+    if obs_layout is not None:
+        cfg = cfg.replace(obs_layout=obs_layout)
     name, stage = meta.get("curriculum"), meta.get("stage")
     if name is None or stage is None:
         return cfg
     trained = load_curriculum(name).stage(int(stage)).env_config()
-    return cfg.replace(control_hz=trained.control_hz, lost_pose_source=trained.lost_pose_source)
+    return cfg.replace(**{k: getattr(trained, k) for k in METHOD_KEYS})
 
 
 def evaluate_stage(
@@ -35,17 +42,19 @@ def evaluate_stage(
     episodes: int = 1000,
     seed: int = 0,
     n_envs: int = 128,
-    physics_check: bool = False,
+    judge: str = "physics",
     on_progress=None,
 ) -> dict[str, Any]:
+    """Evaluate a policy (default: the curriculum's shipped one) on ``episodes`` episodes of ``stage``'s
+    distribution, judged by ``judge`` (``physics`` by default; ``kinematic`` is the training judge)."""
     cur = load_curriculum(curriculum)
     st = cur.stage(stage)
     path = Path(policy) if policy else default_policy_path(curriculum)
     pol = KarlPolicy.load(path)
-    cfg = method_settings(st.env_config(), pol.meta).replace(physics_check=physics_check)
+    cfg = method_settings(st.env_config(), pol.meta, pol.obs_layout).replace(judge=judge)
     res = run_episodes(
         policy_controller(pol), cfg, episodes, n_envs=n_envs, seed=seed, reward_weights=st.reward,
         on_progress=on_progress,
     )
     return {"curriculum": curriculum, "stage": stage, "policy": str(path), "seed": seed,
-            "physics_check": physics_check, **res.as_dict()}
+            "judge": judge, "conditions": res.conditions, **res.as_dict()}

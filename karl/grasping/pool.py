@@ -1,4 +1,5 @@
-"""Grasp pools: sample, verify in physics, rank and store next to the object (``grasps.npz``).
+"""Grasp pools: sample, verify in physics, rank and store next to the object (``grasps.npz``);
+load an object together with its pool (:func:`load_target`).
 
 File layout (``numpy.savez``; G candidates, sorted best first, held ones before the rest):
 
@@ -22,10 +23,15 @@ Final score = analytic × held fraction × exp(-drift / 5 mm).  Ranking runs twi
 first pass (nominal + ``n_perturbed`` trials each) the ``refine_top`` best grasps get
 ``refine_trials`` more perturbed trials, so the head of the pool is ordered by a measured
 hold rate rather than by a lucky 5 of 5.
+
+The registry (:mod:`karl.objects.registry`) only records where a pool lives
+(``ObjectSpec.grasps_file``); reading it happens here, in :func:`load_target` /
+:func:`with_grasp_pool`, so that ``objects`` never imports ``grasping``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
 from collections.abc import Callable
@@ -35,6 +41,8 @@ from pathlib import Path
 import numpy as np
 
 from karl.errors import KarlError
+from karl.objects.registry import load_object, spec_from_entry
+from karl.objects.spec import ObjectSpec
 
 POOL_VERSION = 1
 
@@ -106,6 +114,49 @@ def load_grasp_pool(path: Path) -> GraspPool:
         raise GraspPoolError(f"cannot read grasp pool {path}: {e}") from None
 
 
+def with_grasp_pool(obj: ObjectSpec, *, only_held: bool = True, require: bool = True) -> ObjectSpec:
+    """``obj`` with its grasp pool loaded from ``obj.grasps_file`` into ``T_obj_grasp`` / ``grasp_scores``.
+
+    Grasps are TCP poses (G, 4, 4) in the object frame, best first.  A spec without a pool
+    file (the primitives, with their analytic grasps) comes back unchanged unless it has no
+    grasps at all.
+
+    Args:
+        obj: from :func:`karl.objects.load_object` (or any spec).
+        only_held: keep only the grasps that held in physics verification.
+        require: raise when the result has no grasp (the env and the pipeline need one).
+    Raises:
+        GraspPoolError: unreadable pool, or no grasp while ``require``.
+    """
+    if obj.grasps_file is not None:
+        pool = load_grasp_pool(obj.grasps_file)
+        sel = pool.held if only_held else np.ones(len(pool), bool)
+        obj = dataclasses.replace(obj, T_obj_grasp=pool.T_obj_grasp[sel], grasp_scores=pool.score[sel])
+    if require and len(obj.T_obj_grasp) == 0:
+        where = f" ({obj.grasps_file} holds no verified grasp)" if obj.grasps_file else ""
+        raise GraspPoolError(f"object {obj.name!r} has no grasp pool{where}: run `karl grasps {obj.name!r}`")
+    return obj
+
+
+def load_target(
+    name: str, registry: Path | str | None = None, *, only_held: bool = True, require: bool = True
+) -> ObjectSpec:
+    """The target object ``name`` (name, alias or primitive) with its verified grasp pool loaded.
+
+    This is the loader for callers that grasp the object (the env, the pipeline, evaluations);
+    :func:`karl.objects.load_object` gives the same spec without grasps.
+
+    Args:
+        name: object name or alias (case-insensitive); ``box``/``cylinder``/``sphere`` too.
+        registry: user registry folder (default: see :func:`karl.objects.user_registry_dir`).
+        only_held: keep only grasps that held in physics verification.
+        require: raise :class:`GraspPoolError` when the object has no grasp.
+    Raises:
+        UnknownNameError: no such object.  GraspPoolError: see :func:`with_grasp_pool`.
+    """
+    return with_grasp_pool(load_object(name, registry), only_held=only_held, require=require)
+
+
 def rank(T, width, analytic, held, trials_held, trials, drift, seed=0, seconds=0.0) -> GraspPool:
     """Final scores and best-first order (held before failed)."""
     frac = trials_held / np.maximum(1, trials)
@@ -145,7 +196,6 @@ def build_grasp_pool(
     from karl.grasping.gripper_rig import GripperRig
     from karl.grasping.sampling import AntipodalSampler
     from karl.grasping.verify import VerifyConfig, perturb, run_trial, verify_grasps
-    from karl.objects.registry import spec_from_entry
 
     if n <= 0:
         raise GraspPoolError(f"number of candidates must be positive (got {n})")

@@ -21,7 +21,7 @@ Algorithm (:class:`AntipodalSampler`):
 Scores in [0, 1]: the mean of the two friction-cone alignments and of a torque term
 ``exp(-r / torque_length)``, ``r`` being the distance of the centre of mass from the grasp axis.
 
-Ray casting uses MuJoCo's ``mj_rayMesh`` (BVH over the mesh triangles, face normals).
+Ray casting uses MuJoCo's ``mj_rayMesh`` (:class:`karl.objects.raycast.MeshRaycaster`, BVH over the mesh triangles).
 """
 
 from __future__ import annotations
@@ -34,7 +34,8 @@ import mujoco
 import numpy as np
 import trimesh
 
-from karl.objects.mesh_import import MeshImportError
+from karl.objects.gripper_fit import check_fits_gripper as max_antipodal_check  # noqa: F401 - moved, re-exported
+from karl.objects.raycast import MeshRaycaster
 from karl.objects.spec import ObjectSpec
 
 
@@ -92,45 +93,6 @@ class SamplerConfig:
     def validate(self) -> None:
         if self.friction <= 0 or self.min_width <= 0 or self.n_surface <= 0 or self.n_approach <= 0:
             raise ValueError("friction, min_width, n_surface and n_approach must be positive")
-
-
-class MeshRaycaster:
-    """Ray casting against a triangle mesh (object frame) with MuJoCo's ``mj_rayMesh``."""
-
-    def __init__(self, mesh: trimesh.Trimesh) -> None:
-        spec = mujoco.MjSpec()
-        m = spec.add_mesh(name="m")
-        m.uservert = np.asarray(mesh.vertices, float).ravel()
-        m.userface = np.asarray(mesh.faces, np.int32).ravel()
-        m.inertia = mujoco.mjtMeshInertia.mjMESH_INERTIA_SHELL
-        g = spec.worldbody.add_geom(type=mujoco.mjtGeom.mjGEOM_MESH, meshname="m")
-        g.contype = g.conaffinity = 0
-        try:
-            self.model = spec.compile()
-        except ValueError as e:
-            raise MeshImportError(f"MuJoCo cannot load the mesh for ray casting: {e}") from None
-        self.data = mujoco.MjData(self.model)
-        mujoco.mj_kinematics(self.model, self.data)
-        self._n = np.zeros(3)
-
-    def cast(
-        self, origins: np.ndarray, dirs: np.ndarray, max_dist: float | np.ndarray = np.inf
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """First hits of rays ``origins + t dirs`` (R, 3) within ``max_dist`` (scalar or (R,)):
-        distances (R,) (inf = none) and face normals (R, 3)."""
-        R = len(origins)
-        dist = np.full(R, np.inf)
-        nrm = np.zeros((R, 3))
-        lim = np.broadcast_to(np.asarray(max_dist, float), (R,))
-        m, d, n = self.model, self.data, self._n
-        origins = np.ascontiguousarray(origins, float)
-        dirs = np.ascontiguousarray(dirs, float)
-        for i in range(R):
-            t = mujoco.mj_rayMesh(m, d, 0, origins[i], dirs[i], n)
-            if 0 <= t <= lim[i]:
-                dist[i] = t
-                nrm[i] = n
-        return dist, nrm
 
 
 def _random_in_cone(axis: np.ndarray, half_angle: float, rng: np.random.Generator) -> np.ndarray:
@@ -237,19 +199,6 @@ def antipodal_pairs(
         clear = ~np.isfinite(back)
         idx, p1, p2, dd = idx[clear], p1[clear], p2[clear], dd[clear]
     return AntipodalPairs(p1, p2, dd, 0.5 * (c1[idx] + c2[idx]))
-
-
-def max_antipodal_check(mesh: trimesh.Trimesh, max_width: float, *, name: str = "mesh", n_points: int = 1500) -> None:
-    """Raise :class:`MeshImportError` when no antipodal pair of ``mesh`` is narrower than ``max_width``."""
-    caster = MeshRaycaster(mesh)
-    rng = np.random.default_rng(0)
-    pairs = antipodal_pairs(mesh, caster, n_points, rng, friction=1.0, max_width=max_width)
-    if len(pairs.width) == 0:
-        ext = 1000 * (mesh.bounds[1] - mesh.bounds[0])
-        raise MeshImportError(
-            f"{name}: too large for the 2F-85: no antipodal contact pair narrower than {1000 * max_width:.0f} mm "
-            f"(size {ext[0]:.0f} × {ext[1]:.0f} × {ext[2]:.0f} mm)"
-        )
 
 
 def grasp_frames(

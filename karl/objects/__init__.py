@@ -1,9 +1,12 @@
 """Objects: the simulator-facing :class:`ObjectSpec`, the registry and mesh import.
 
 ``load_object("mug")`` resolves names and aliases (case-insensitive) over the user registry
-and the built-in objects in ``assets/objects/``; ``register_object`` imports a mesh file.
-Mesh import (:mod:`karl.objects.mesh_import`, trimesh + CoACD) and the built-in object
-generator (:mod:`karl.objects.builtin`) load lazily.
+and the built-in objects in ``assets/objects/``, without the grasp pool (the object *with* its
+pool comes from :func:`karl.grasping.load_target`); ``register_object`` imports a mesh file.
+``resolve_objects("train")`` expands the named object sets (:mod:`karl.objects.sets`).
+Mesh import (:mod:`karl.objects.mesh_import`, trimesh + CoACD), the built-in object
+generator (:mod:`karl.objects.builtin`), the procedural objects
+(:mod:`karl.objects.procedural`) and the sets load lazily.
 """
 
 from karl.objects.registry import (
@@ -38,9 +41,11 @@ __all__ = [
     "known_names",
     "list_objects",
     "load_object",
+    "object_sets",
     "primitive_object",
     "register_object",
     "remove_object",
+    "resolve_objects",
     "user_registry_dir",
 ]
 
@@ -54,4 +59,8 @@ def __getattr__(name: str):
         from karl.objects.builtin import generate_builtin
 
         return generate_builtin
+    if name in ("resolve_objects", "object_sets"):
+        from karl.objects import sets
+
+        return getattr(sets, name)
     raise AttributeError(f"module 'karl.objects' has no attribute {name!r}")

@@ -3,7 +3,10 @@
 :class:`ObjectSpec` is the contract between the object registry (``karl.objects``) and
 scene assembly (``karl.sim.scene``): geometry for collision and rendering, mass, the
 resting height on the table and a grasp set.  Built-in primitives (box, cylinder,
-sphere) are defined here so that the simulator works before any registry exists.
+sphere) are defined here so that the simulator works before any registry exists; they
+carry a small analytic grasp set.  A registry object's spec only says where its verified
+grasp pool lives (``grasps_file``); :func:`karl.grasping.load_target` loads it into
+``T_obj_grasp`` / ``grasp_scores``.
 
 Frames: the object frame ``obj`` has its origin at the object's reference point
 (centre of the bounding box for primitives) with z up when the object rests upright.
@@ -51,7 +54,8 @@ class ObjectSpec:
         mass: kg.
         rest_height: height (m) of the object-frame origin above the table when upright.
         extent: half extents (m) of the axis-aligned bounding box in the object frame.
-        T_obj_grasp: grasp poses (G, 4, 4) of the TCP frame in the object frame.
+        T_obj_grasp: grasp poses (G, 4, 4) of the TCP frame in the object frame; (0, 4, 4) for a
+            registry object until its pool is loaded (:func:`karl.grasping.load_target`).
         rgba: display colour.
         keypoints_obj: (K, 3) object keypoints (m, object frame) used for visibility.
         symmetric: "none" | "z" (continuous about z) | "full" (sphere), for pose errors.
@@ -60,6 +64,8 @@ class ObjectSpec:
         grasp_scores: (G,) quality of each grasp in ``T_obj_grasp`` (higher is better), if known.
         com: centre of mass (m, object frame).
         inertia: (3, 3) inertia tensor about the centre of mass (kg m², object axes), if known.
+        grasps_file: the object's grasp pool file (``grasps.npz``), if it has one; read by
+            :mod:`karl.grasping.pool`, never by the registry.
     """
 
     name: str
@@ -76,6 +82,7 @@ class ObjectSpec:
     grasp_scores: np.ndarray | None = None
     com: tuple[float, float, float] = (0.0, 0.0, 0.0)
     inertia: np.ndarray | None = None
+    grasps_file: Path | None = None
 
     @property
     def diameter(self) -> float:

@@ -7,7 +7,8 @@ Stages (see ``docs/perception.md`` for what replaces which network of the paper)
 2. :class:`SegmentationMaskTracker` — mask frame to frame, loss detection (ToMP);
 3. :class:`IcpRegistrar` — hypotheses + point-to-plane ICP + depth/mask scoring (FoundationPose);
 4. :class:`IcpPoseTracker` — frame-to-frame ICP (BundleTrack + R2D2);
-5. :func:`oracle_observe` — ground truth + measured noise, frustum/occlusion visibility.
+5. :func:`oracle_observe` — ground truth + measured noise, frustum/occlusion visibility;
+   :mod:`karl.perception.registration_model` — measured success/latency of re-registration for the oracle env.
 
 Importing this package sets ``MUJOCO_GL=egl`` unless it is already set (MuJoCo reads the
 variable once, on its first import).

@@ -7,8 +7,10 @@
    with each pose and bridges the steps without one.  ``perception="oracle"`` uses the
    calibrated oracle instead (as in training and batched evaluation).
 3. The controller (the shipped KARL policy, or the PBVS baseline) maps the observation to
-   joint speeds and a gripper command; each closure is confirmed in MuJoCo physics (close,
-   stabilise, lift, finger-opening test), and a failed one reopens for another attempt.
+   joint speeds and a gripper command, limited by the arm's motion-limit profile (``cell_safe``
+   by default: TCP ≤ 0.25 m/s).  Each closure is an event judged in MuJoCo physics inside the
+   episode (the fingers close while the arm keeps moving, then a 10 cm lift and a 1 s hold); a
+   failed one reopens for another attempt.
 
 The episode starts with the robot at home and the object in the camera's view (the initial
 registration needs it), then moves with the chosen pattern.
@@ -46,7 +48,8 @@ def run_episode(
     out: Path | None = None,
     video: bool = True,
     max_time: float = 35.0,
-    physics_check: bool = True,
+    judge: str = "physics",
+    limit_profile: str = "cell_safe",
     on_step: Callable[[int, int], None] | None = None,
 ) -> dict[str, Any]:
     """Run one episode; writes ``out/summary.json`` (and ``out/rollout.mp4``)."""
@@ -61,11 +64,11 @@ def run_episode(
     from karl.perception.language import known_objects, resolve_target
 
     object_name = resolve_target(request, known_objects())
-    ctl_name, act, control_hz = _controller(controller, policy_path)
-    cfg = load_env_config().replace(
+    ctl_name, act, method = _controller(controller, policy_path)
+    cfg = method(load_env_config().replace(
         object=object_name, motions={motion: 1.0}, scene=scene, workspace=workspace, episode_time=max_time,
-        physics_check=physics_check, start="home", object_start="near", control_hz=control_hz,
-    )
+        judge=judge, start="home", object_start="near", limit_profile=limit_profile,
+    ))
     sim = BatchedEnv(1, cfg, seed=seed)
     perceive = None
     if perception == "rendered":
@@ -100,10 +103,12 @@ def run_episode(
         "object": sim.obj.name, "robot": robot, "controller": ctl_name, "motion": motion, "scene": scene,
         "seed": seed, "outcome": OUTCOME_NAMES[int(sim.outcome[0])],
         "time_to_grasp_s": None if np.isnan(sim.time_to_grasp[0]) else float(sim.time_to_grasp[0]),
-        "grasp_attempts": int(sim.attempts[0]) + int(sim.success[0]),
+        "grasp_attempts": int(sim.closures[0]),
         "episode_time_s": len(trace) * cfg.dt, "frames_lost": int(sum(not t["visible"] for t in trace)),
         "final_dist_m": float(sim.dist[0]), "wall_s": time.perf_counter() - t0, "perception": perception,
-        "request": request, "control_hz": cfg.control_hz,
+        "request": request, "control_hz": cfg.control_hz, "judge": cfg.judge, "limit_profile": cfg.limit_profile,
+        "peak_tcp_speed_m_s": float(sim.peak_tcp_speed[0]), "closures": int(sim.closures[0]),
+        "premature_grasps": int(sim.premature[0]),
     }
     if perceive is not None:
         summary["perception_status"] = dict(perceive.status)
@@ -124,27 +129,20 @@ def run_episode(
 
 
 def _controller(name: str, policy_path: Path | None):
+    """(name, act(sim, obs), method(cfg) → cfg with the controller's own settings)."""
     from karl.control.pbvs import PBVSController
 
     if name in ("auto", "policy"):
         try:
             from karl.assets import policy_path as shipped
             from karl.control.policy import KarlPolicy
+            from karl.eval.stage_eval import method_settings
 
             pol = KarlPolicy.load(policy_path or shipped("karl"))
-            hz = _trained_rate(pol.meta)
-            return "policy", (lambda sim, obs: pol.act(obs)), hz
+            return "policy", (lambda sim, obs: pol.act(obs)), (lambda cfg: method_settings(cfg, pol.meta,
+                                                                                           pol.obs_layout))
         except KarlError:
             if name == "policy":
                 raise
     pbvs = PBVSController()
-    return "pbvs", (lambda sim, obs: pbvs.act(sim)), load_env_config().control_hz
-
-
-def _trained_rate(meta: dict) -> float:
-    """The control rate the policy's last training stage ran at (Hz)."""
-    from karl.control.curriculum import load_curriculum
-
-    if meta.get("curriculum") is None or meta.get("stage") is None:
-        return load_env_config().control_hz
-    return load_curriculum(meta["curriculum"]).stage(int(meta["stage"])).env_config().control_hz
+    return "pbvs", (lambda sim, obs: pbvs.act(sim)), (lambda cfg: cfg)

@@ -28,6 +28,8 @@ class ArmConfig:
     acceleration_limit: tuple[float, ...]
     home: tuple[float, ...]
     base_pos: tuple[float, float, float]
+    #: Name of the default motion-limit profile (a ``[limits.NAME]`` table), see :meth:`RobotConfig.limits`.
+    limit_profile: str = "cell_safe"
 
     def validate(self) -> None:
         for name in ("lower", "upper", "velocity_limit", "command_scale", "acceleration_limit", "home"):
@@ -51,13 +53,105 @@ class GripperConfig:
     def validate(self) -> None:
         if not 0 < self.stroke <= 0.2 or self.speed <= 0 or self.force <= 0:
             raise ConfigError("gripper stroke/speed/force must be positive (stroke ≤ 0.2 m)")
+        if not 0 <= self.hold_min_opening < self.stroke:
+            raise ConfigError("gripper.hold_min_opening must be in [0, stroke) m")
+
+
+@dataclass(frozen=True)
+class GraspJudgeConfig:
+    """``robot.toml [grasp_judge]``: the in-episode grasp test (reference facts §8 "success test").
+
+    Used by :func:`karl.sim.grasp_physics.judge_hold` and :class:`karl.sim.physics.PhysicsGraspCheck`.
+
+    Attributes:
+        lift_height: m the TCP is lifted (scripted) once the fingers have closed.
+        min_rise: m the object must have risen above its height when closing began.
+        hold_time: s the lifted object is held before it is judged.
+        max_start_penetration: m a finger may sink into the object when the grasp begins; deeper
+            means the fingers began inside the object (pads on a side wider than the stroke, a
+            large offset along the closing axis), which no real gripper reaches, so whatever
+            MuJoCo's penetration recovery does next is no grasp.
+    """
+
+    lift_height: float
+    min_rise: float
+    hold_time: float
+    max_start_penetration: float
+
+    def validate(self) -> None:
+        if not 0 < self.lift_height <= 0.5:
+            raise ConfigError("grasp_judge.lift_height must be in (0, 0.5] m")
+        if not 0 < self.min_rise <= self.lift_height:
+            raise ConfigError("grasp_judge.min_rise must be in (0, lift_height] m")
+        if not 0 <= self.hold_time <= 10:
+            raise ConfigError("grasp_judge.hold_time must be in [0, 10] s")
+        if not 0 < self.max_start_penetration <= 0.05:
+            raise ConfigError("grasp_judge.max_start_penetration must be in (0, 0.05] m")
+
+
+@dataclass(frozen=True)
+class LimitProfile:
+    """One motion-limit profile (``robot.toml [limits.NAME]``), applied by
+    :func:`karl.sim.limits.limit_joint_velocity`.
+
+    ``tcp_speed`` (m/s): bound on the TCP's linear speed in the base frame;
+    ``joint_speed`` (6,) rad/s: bound on each joint's speed (also the scale of the policy's
+    joint-speed action in [-1, 1]); ``joint_acceleration`` (6,) rad/s²: bound on each joint's
+    speed change per second.
+    """
+
+    name: str
+    description: str
+    tcp_speed: float
+    joint_speed: tuple[float, ...]
+    joint_acceleration: tuple[float, ...]
+
+    def validate(self) -> None:
+        for f in ("joint_speed", "joint_acceleration"):
+            v = getattr(self, f)
+            if len(v) != 6:
+                raise ConfigError(f"limits.{self.name}.{f} needs 6 values (one per UR5e joint)")
+            if any(not (x > 0 and np.isfinite(x)) for x in v):
+                raise ConfigError(f"limits.{self.name}.{f} must be positive and finite")
+        if not (self.tcp_speed > 0 and np.isfinite(self.tcp_speed)):
+            raise ConfigError(f"limits.{self.name}.tcp_speed must be positive and finite")
 
 
 @dataclass(frozen=True)
 class RobotConfig:
+    """``robot.toml``: the arm, its motion-limit profiles and the gripper."""
+
     version: int
     arm: ArmConfig
     gripper: GripperConfig
+    #: The in-episode grasp test (``[grasp_judge]``).
+    grasp_judge: GraspJudgeConfig
+    #: Named motion-limit profiles (``[limits.NAME]``); :meth:`limits` picks one.
+    profiles: dict[str, LimitProfile] = field(default_factory=dict)
+
+    def validate(self) -> None:
+        if not self.profiles:
+            raise ConfigError("robot config needs at least one [limits.NAME] motion-limit profile")
+        if self.arm.limit_profile not in self.profiles:
+            raise ConfigError(
+                f"arm.limit_profile {self.arm.limit_profile!r} is not a [limits.*] profile; "
+                f"known: {', '.join(sorted(self.profiles))}"
+            )
+        for p in self.profiles.values():
+            if any(v > hw + 1e-9 for v, hw in zip(p.joint_speed, self.arm.velocity_limit)):
+                raise ConfigError(f"limits.{p.name}.joint_speed exceeds arm.velocity_limit")
+
+    @property
+    def limit_names(self) -> tuple[str, ...]:
+        return tuple(sorted(self.profiles))
+
+    def limits(self, name: str | None = None) -> LimitProfile:
+        """Motion-limit profile ``name`` (``arm.limit_profile`` when None); an unknown name is an
+        :class:`~karl.errors.UnknownNameError` listing the known ones."""
+        name = self.arm.limit_profile if name is None else name
+        if name not in self.profiles:
+            raise UnknownNameError("limit profile", name, self.profiles)
+        return self.profiles[name]
 
 
 @dataclass(frozen=True)
@@ -181,8 +275,15 @@ def _named_tables(data: dict, key: str, cls: type, where: str) -> dict:
 @lru_cache(maxsize=8)
 def load_robot_config(path: Path | None = None) -> RobotConfig:
     path = path or builtin_path("robot")
-    data = read_toml(path)
+    data = dict(read_toml(path))
     check_version(data, SUPPORTED_VERSION, str(path))
+    if "profiles" in data:
+        raise ConfigError(f"{path}: unknown top-level key 'profiles' (motion-limit profiles are [limits.NAME])")
+    limits = data.pop("limits", None)
+    if not isinstance(limits, dict) or not limits or not all(isinstance(t, dict) for t in limits.values()):
+        raise ConfigError(f"{path}: needs at least one [limits.NAME] motion-limit profile table")
+    # [limits.NAME] tables → RobotConfig.profiles[NAME], each profile carrying its name
+    data["profiles"] = {name: {**t, "name": name} for name, t in limits.items()}
     return from_dict(RobotConfig, data, str(path))
 
 
@@ -212,6 +313,12 @@ def load_motions(path: Path | None = None) -> dict[str, MotionConfig]:
     if set(data) - {"version", "motions"}:
         raise ConfigError(f"{path}: unknown top-level keys {sorted(set(data) - {'version', 'motions'})}")
     return _named_tables(data, "motions", MotionConfig, str(path))
+
+
+def get_limit_profile(name: str | None = None) -> LimitProfile:
+    """Motion-limit profile by name from the built-in ``robot.toml`` (``arm.limit_profile``, i.e.
+    ``cell_safe``, when None); unknown names list the allowed ones."""
+    return load_robot_config().limits(name)
 
 
 def get_workspace(name: str) -> Workspace:

@@ -15,6 +15,9 @@ from karl.sim.config import SCENES, load_motions, load_workspaces
 START_MODES = ("home", "center", "random")
 OBJECT_STARTS = ("boundary", "near")
 LOST_SOURCES = ("ekf", "last")
+JUDGES = ("kinematic", "physics")
+REACQUIRE = ("reregister", "none")
+OBS_LAYOUTS = (1, 2)
 
 
 @dataclass(frozen=True)
@@ -24,30 +27,38 @@ class EnvConfig:
     See ``karl/config/env.toml`` for the meaning of each key.
     """
 
-    version: int = 1
+    version: int = 2
     object: str = "cylinder"
     scene: str = "simple"
     workspace: str = "W_EARL"
     motions: dict[str, float] = field(default_factory=lambda: {"linear": 0.7, "random": 0.3})
     control_hz: float = 10.0
     episode_time: float = 35.0
+    limit_profile: str = "cell_safe"
     start: str = "center"
     start_noise: float = 0.15
     object_start: str = "boundary"
     near_radius: float = 0.12
-    view_loss_reset_after: float = -1.0
+    tracking_failure_after: float = -1.0
     terminate_on_collision: bool = True
+    close_threshold: float = 0.5
     close_distance: float = 0.025
-    close_max_joint_speed: float = 0.6
-    physics_check: bool = False
+    close_max_rel_speed: float = 0.08
+    judge: str = "kinematic"
+    settle_time: float = 0.2
+    lift_height: float = 0.10
+    hold_time: float = 1.0
+    max_grasp_attempts: int = 0
+    grasp_guard: bool = True
     blackout_prob: float = 0.0
     blackout_time: tuple[float, float] = (1.0, 3.0)
-    blackout_start: tuple[float, float] = (2.0, 8.0)
+    blackout_start: tuple[float, float] = (1.0, 4.0)
     oracle_noise: bool = True
     lost_pose_source: str = "ekf"
-    close_threshold: float = 0.5
-    reopen_delay: float = 0.5
-    max_grasp_attempts: int = 3
+    reacquire: str = "reregister"
+    tracker_bridge_s: float = 0.3
+    max_seeded_attempts: int = 3
+    obs_layout: int = 2
     collision_worker: bool = False
 
     def validate(self) -> None:
@@ -74,8 +85,27 @@ class EnvConfig:
             raise ConfigError("control_hz and episode_time must be positive")
         if not 0 <= self.blackout_prob <= 1:
             raise ConfigError("blackout_prob must be in [0, 1]")
-        if self.max_grasp_attempts < 1:
-            raise ConfigError("max_grasp_attempts must be ≥ 1")
+        if self.max_grasp_attempts < 0:
+            raise ConfigError("max_grasp_attempts must be ≥ 0 (0: unlimited inside the time limit)")
+        if self.judge not in JUDGES:
+            raise UnknownNameError("grasp judge", self.judge, JUDGES)
+        if self.reacquire not in REACQUIRE:
+            raise UnknownNameError("re-acquisition mode", self.reacquire, REACQUIRE)
+        if self.obs_layout not in OBS_LAYOUTS:
+            raise UnknownNameError("observation layout", str(self.obs_layout), [str(x) for x in OBS_LAYOUTS])
+        for name in ("close_distance", "close_max_rel_speed", "lift_height"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"{name} must be positive (got {getattr(self, name)})")
+        for name in ("settle_time", "hold_time", "tracker_bridge_s"):
+            if not getattr(self, name) >= 0:
+                raise ConfigError(f"{name} must be ≥ 0 s (got {getattr(self, name)})")
+        for name in ("blackout_time", "blackout_start"):
+            lo, hi = getattr(self, name)
+            if not 0 <= lo <= hi:
+                raise ConfigError(f"{name} must be an increasing pair of times ≥ 0 s (got {[lo, hi]})")
+        from karl.sim.config import load_robot_config
+
+        load_robot_config().limits(self.limit_profile)  # unknown profile: one-line error
 
     @property
     def dt(self) -> float:
@@ -96,5 +126,5 @@ class EnvConfig:
 def load_env_config(path: Path | None = None) -> EnvConfig:
     path = path or builtin_path("env")
     data = read_toml(path)
-    check_version(data, 1, str(path))
+    check_version(data, 2, str(path))
     return from_dict(EnvConfig, data, str(path))

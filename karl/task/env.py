@@ -1,33 +1,32 @@
-"""The batched eye-on-hand simulation: N envs stepped together in kinematic mode.
+"""The batched eye-on-hand task: N envs stepped together on one MuJoCo model (kinematic world).
 
-:class:`BatchedEnv` holds all per-env state as (N, ...) numpy arrays and one ``MjData``
-per env sharing one ``MjModel``.  It has no auto-reset; :class:`~karl.task.vec_env.KarlVecEnv`
-(SB3) and :class:`~karl.task.gym_env.KarlEnv` (gymnasium) are thin views on it.
+:class:`BatchedEnv` holds all per-env state as (N, ...) numpy arrays; it has no auto-reset.
+:class:`~karl.task.vec_env.KarlVecEnv` (SB3) and :class:`~karl.task.gym_env.KarlEnv` (gymnasium)
+are thin views on it.  One control step (``dt = 1 / control_hz``) is the paper's loop
+(Algorithm 1), one named stage after another (:meth:`BatchedEnv.step`):
 
-One control step (``dt = 1 / control_hz``):
+1. **arm**: the policy's joint action in [−1, 1] is scaled to the motion-limit profile's joint
+   speed and limited (joint speed, TCP speed, joint acceleration; the whole vector is scaled so its
+   direction is kept, :func:`karl.sim.limits.limit_joint_velocity`), then integrated.  During the
+   scripted settle / lift / hold after a closure the lift command replaces the policy's.
+2. **gripper**: a gripper action above ``close_threshold`` starts a closure (the premature-grasp
+   guard may refuse it); the grasp is an event of several steps (:mod:`karl.task.grasp_event`).
+3. **object**: the scripted motion advances (paused while the object is being lifted).
+4. **kinematics**: flange, TCP, camera and gripper keypoints from the UR5e DH chain.
+5. **collisions**: MuJoCo ``mj_collision`` per env (optionally in a worker process).
+6. **perception**: the oracle's mask presence (camera frustum, occlusion, forced blackouts) and
+   pose; after a loss the pose comes back only through the tracker's bridge or a re-registration
+   (:mod:`karl.task.reacquisition`); the EKF is updated with every fresh pose.
+7. **estimate**: the fresh pose, or while there is none the EKF belief (KARL) or the last seen pose
+   (EARL); grasp selection on it, keypoints and errors.
+8. **grasp event**: closing / settle / lift / hold advance and the judge decides.
+9. **reward**: the eight terms (:mod:`karl.task.rewards`).
+10. **termination**: collision (outranks a success on the same step), success, tracking failure
+    (:mod:`karl.task.outcomes`); running out of time *truncates* (PPO bootstraps on it).
 
-1. Arm: commanded joint speeds ``a[:, :6] · command_scale`` (rad/s) are followed within the
-   UR5e acceleration limit, integrated, and clipped to the joint limits.
-2. Gripper: ``a[:, 6] > close_threshold`` closes (latched).  A closure *succeeds* when every gripper
-   keypoint is within ``close_distance`` of the grasp keypoints of the true object pose and
-   the arm is nearly still (and, with ``physics_check``, when MuJoCo physics confirms the
-   object is held after a 10 cm lift).  A failed closure reopens after ``reopen_delay``
-   (KARL's grasp-failure recovery); after ``max_grasp_attempts`` failures the episode ends.
-3. Object: the scripted motion advances.
-4. Kinematics: flange poses from the UR5e DH chain for all envs at once (numpy); TCP,
-   keypoints and camera are fixed offsets read from the MuJoCo model.
-5. Collisions: MuJoCo ``mj_kinematics`` + ``mj_collision`` per env; any robot contact other
-   than the fingers touching the object counts (fingers are tested at their open position).
-6. Perception (oracle, :mod:`karl.perception.oracle`): visibility from the camera frustum,
-   depth range and, with obstacles, occlusion rays; the pose with the noise calibrated from
-   the rendered pipeline; the EKF is updated with it.  While the object is out of view the
-   observation uses the EKF belief (KARL) or the last seen pose (EARL), per
-   ``lost_pose_source``.
-7. Reward (the eight terms), termination, truncation at ``episode_time``.
-
-Termination vs truncation: success, collision (if ``terminate_on_collision``), view lost
-longer than ``view_loss_reset_after`` and exhausted grasp attempts *terminate*; running out
-of time *truncates* (PPO bootstraps on it).
+Every episode's random numbers (start, motion, blackout schedule, perception noise, registration
+outcomes) come from its own stream keyed by ``(seed, row, episode index)``
+(:mod:`karl.sim.keyed_random`), so every method meets the same episodes whatever its control rate.
 """
 
 from __future__ import annotations
@@ -40,53 +39,55 @@ import mujoco
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from karl.task.observation import OBS_DIM, build_observation
-from karl.task.rewards import DEFAULT_WEIGHTS, TERM_NAMES, RewardInputs, RewardTable, RewardWeights
 from karl.errors import KarlError
 from karl.geometry import invert, make_T, transform_points
 from karl.geometry.jit import make_T_batch, mat_to_quat_batch, njit
 from karl.grasping.select import BatchedGraspSelector, GraspSelectionConfig
 from karl.objects.spec import ObjectSpec
 from karl.perception.oracle import OracleNoise, oracle_observe
+from karl.sim import keyed_random as kr
+from karl.sim.arm_frames import arm_frames
 from karl.sim.collisions import CollisionWorker, collide_batch
 from karl.sim.config import SceneConfig, get_motion, get_workspace, load_camera_config, load_robot_config
-from karl.task.config import EnvConfig
+from karl.sim.limits import JointLimiter
 from karl.sim.motion import ObjectMotion
 from karl.sim.scene import build_scene
-from karl.sim.arm_frames import arm_frames
+from karl.task.config import EnvConfig
+from karl.task.grasp_event import (
+    PHASE_CLOSING, PHASE_HOLD, PHASE_LIFT, PHASE_OPEN, PHASE_REOPENING, PHASE_SETTLE, KinematicJudge,
+    PhysicsJudge, kinematic_lift_time,
+)
 from karl.task.kernels import SYMMETRY_CODES, closure_errors, grasp_errors
+from karl.task.observation import build_observation, obs_dim
+from karl.task.outcomes import (
+    OUTCOME_COLLISION, OUTCOME_GRASP_FAIL, OUTCOME_NAMES, OUTCOME_RUNNING, OUTCOME_SUCCESS, OUTCOME_TIMEOUT,
+    OUTCOME_TRACKING,
+)
+from karl.task.reacquisition import Reacquisition
+from karl.task.rewards import DEFAULT_WEIGHTS, TERM_NAMES, RewardInputs, RewardTable, RewardWeights
+
+__all__ = ["BatchedEnv", "StepResult", "OUTCOME_NAMES", "OUTCOME_RUNNING", "OUTCOME_SUCCESS", "OUTCOME_TIMEOUT",
+           "OUTCOME_COLLISION", "OUTCOME_TRACKING", "OUTCOME_GRASP_FAIL"]
 
 #: Grasp selection in the env: every grasp of an object inside the workspaces is within the
 #: UR5e's reach and above the table by construction, so only approaches from below (more than
-#: asin(0.3) ≈ 17.5° above horizontal) are ruled out.  The shipped policies were trained with
-#: exactly this rule; stricter reachability changes their targets mid-approach.
+#: asin(0.3) ≈ 17.5° above horizontal) are ruled out.
 ENV_GRASP_SELECTION = GraspSelectionConfig(
     max_approach_up_deg=17.5, min_tcp_height=-1.0, min_palm_height=-1.0, reach_radius=10.0
 )
 
-#: Episode outcome codes (``BatchedEnv.outcome``).
-OUTCOME_RUNNING = 0
-OUTCOME_SUCCESS = 1
-OUTCOME_TIMEOUT = 2
-OUTCOME_COLLISION = 3
-OUTCOME_TRACKING = 4
-OUTCOME_GRASP_FAIL = 5
-OUTCOME_NAMES = {
-    OUTCOME_RUNNING: "running",
-    OUTCOME_SUCCESS: "success",
-    OUTCOME_TIMEOUT: "timeout",
-    OUTCOME_COLLISION: "collision",
-    OUTCOME_TRACKING: "tracking_failure",
-    OUTCOME_GRASP_FAIL: "grasp_failure",
-}
+#: Random streams of an episode (:mod:`karl.sim.keyed_random`); one number per purpose.
+STREAM_START = 1
+STREAM_BLACKOUT = 2
+STREAM_REGISTRATION = 3
+STREAM_NEAR = 4
+
 
 def _resolve_object(name: str) -> ObjectSpec:
-    """Object by registry name or alias (primitives ``box``/``cylinder``/``sphere`` always exist)."""
-    try:
-        from karl.objects.registry import load_object
-    except ImportError:  # registry not installed: primitives only
-        from karl.objects.spec import primitive_object as load_object
-    return load_object(name)
+    """Object with its grasp pool, by registry name or alias (primitives always exist)."""
+    from karl.grasping import load_target
+
+    return load_target(name)
 
 
 @njit
@@ -100,7 +101,7 @@ def _clean_actions(a: np.ndarray) -> np.ndarray:
     return out
 
 
-#: External perception for :meth:`BatchedEnv.step`: (sim, T_world_cam (N, 4, 4)) → (T_meas, has_pose).
+#: External perception for :meth:`BatchedEnv.step`: (env, T_world_cam (N, 4, 4)) → (T_meas, mask).
 Perceive = Callable[["BatchedEnv", np.ndarray], tuple[np.ndarray, np.ndarray]]
 
 
@@ -108,7 +109,7 @@ Perceive = Callable[["BatchedEnv", np.ndarray], tuple[np.ndarray, np.ndarray]]
 class StepResult:
     """Arrays returned by :meth:`BatchedEnv.step` (N envs)."""
 
-    obs: np.ndarray  # (N, 49) float32
+    obs: np.ndarray  # (N, obs_dim) float32
     reward: np.ndarray  # (N,) float32
     terminated: np.ndarray  # (N,) bool
     truncated: np.ndarray  # (N,) bool
@@ -116,14 +117,15 @@ class StepResult:
 
 
 class BatchedEnv:
-    """N kinematic-mode eye-on-hand envs sharing one ``MjModel``.
+    """N kinematic-world eye-on-hand envs sharing one ``MjModel``.
 
     Args:
         num_envs: number of envs (≥ 1).
         cfg: environment settings.
         reward_weights: weights of the eight reward terms.
-        seed: seed of the env-owned random generator.
+        seed: the run's seed; with ``row`` it keys every episode's random stream.
         obj: the target object (default: resolved from ``cfg.object``).
+        row: experiment row (or any integer) that separates the episode streams of one seed.
     """
 
     def __init__(
@@ -133,76 +135,115 @@ class BatchedEnv:
         reward_weights: RewardWeights | None = None,
         seed: int | None = 0,
         obj: ObjectSpec | None = None,
+        row: int = 0,
     ) -> None:
         if not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
             raise KarlError(f"number of envs must be a positive integer (got {num_envs!r})")
         from karl.task.config import load_env_config
 
         self.cfg = cfg or load_env_config()
-        self.n = int(num_envs)
+        self.n = n = int(num_envs)
         self.robot_cfg = load_robot_config()
         self.cam_cfg = load_camera_config()
+        self.profile = self.robot_cfg.limits(self.cfg.limit_profile)
         self.obj = obj or _resolve_object(self.cfg.object)
+        if len(self.obj.T_obj_grasp) == 0:
+            raise KarlError(f"object {self.obj.name!r} has no grasp pool: generate one with `karl grasps`")
         self.workspace = get_workspace(self.cfg.workspace)
-        self.rng = np.random.default_rng(seed)
         self.reward_table = RewardTable(reward_weights or DEFAULT_WEIGHTS)
         self._configure_motions()
+        self.obs_dim = obs_dim(self.cfg.obs_layout)
 
         self.model, self.info = build_scene(
             self.obj, SceneConfig(object=self.obj.name, scene=self.cfg.scene, visual=False), mode="kinematic"
         )
         self.data = mujoco.MjData(self.model)  # scratch for the MuJoCo pass, one env at a time
-        self._qpos = np.tile(self.info.home_qpos, (self.n, 1))
+        self._qpos = np.tile(self.info.home_qpos, (n, 1))
         self._init_frames()
         self._init_collision_tables()
+        self._limiter = JointLimiter(self.profile, self.T_tool0_tcp[:3, 3])
 
         arm = self.robot_cfg.arm
         self.q_lower = np.asarray(arm.lower)
         self.q_upper = np.asarray(arm.upper)
         self.qvel_limit = np.asarray(arm.velocity_limit)
-        self.cmd_scale = np.asarray(arm.command_scale)
-        self.acc_limit = np.asarray(arm.acceleration_limit)
+        #: rad/s per unit of joint action: the profile's joint speed.
+        self.cmd_scale = np.asarray(self.profile.joint_speed, float)
         self.home = np.asarray(arm.home)
         self.base_pos = np.asarray(arm.base_pos)
+        g = self.robot_cfg.gripper
+        self.closing_time = g.stroke / g.speed  # s, the 2F-85 from open to closed
+        self.lift_time = kinematic_lift_time(self.cfg.settle_time, self.cfg.lift_height, self.profile.tcp_speed,
+                                             self.cfg.hold_time)
 
-        n = self.n
+        # ---- per-env state
         self.q = np.tile(self.home, (n, 1))
         self.qvel = np.zeros((n, 6))
-        self.closed = np.zeros(n, bool)
-        self.reopen_timer = np.zeros(n)
-        self.attempts = np.zeros(n, int)
+        self.phase = np.zeros(n, np.int8)
+        self.phase_t = np.zeros(n)  # s in the current phase
+        self.closed = np.zeros(n, bool)  # gripper commanded closed (observation's b)
+        self.attempts = np.zeros(n, int)  # failed grasps
+        self.closures = np.zeros(n, int)  # closures started
+        self.premature = np.zeros(n, int)  # closures refused by the guard or started on a stale estimate
         self.steps = np.zeros(n, int)
-        self.lost_time = np.zeros(n)
+        self.lost_time = np.zeros(n)  # s since the last fresh perception pose
         self.blackout = np.zeros((n, 2))  # start, end (s)
         self.motion = ObjectMotion(n, self.workspace, self.obj.rest_height)
         self.motion_id = np.zeros(n, int)
         self.grasp_idx = np.full(n, -1)
-        self.T_obj_target = np.tile(np.eye(4), (n, 1, 1))  # selected grasp (flip resolved), object frame
+        self.T_obj_target = np.tile(np.eye(4), (n, 1, 1))
         self.T_world_obj_est = np.tile(np.eye(4), (n, 1, 1))
+        self.T_world_obj_true = np.tile(np.eye(4), (n, 1, 1))
         self.P_o = np.zeros((n, 4, 3))
         self.P_o_prev = np.zeros((n, 4, 3))
         self.dist = np.zeros(n)
         self.rot_err = np.zeros(n)
-        self.visible = np.ones(n, bool)
+        self.visible = np.ones(n, bool)  # mask present this step
+        self.has_pose = np.ones(n, bool)  # a fresh perception pose this step
         self.collision = np.zeros(n, bool)
         self.outcome = np.zeros(n, int)
         self.success = np.zeros(n, bool)
         self.time_to_grasp = np.full(n, np.nan)
         self.ever_lost = np.zeros(n, bool)
-        self._obs = np.zeros((n, OBS_DIM), np.float32)
+        self.peak_tcp_speed = np.zeros(n)  # m/s, max over the episode
+        self.p_tcp_prev = np.zeros((n, 3))
+        self.episode_index = np.full(n, -1, np.int64)
+        self.keys = np.zeros(n, np.uint64)
+        self._obs = np.zeros((n, self.obs_dim), np.float32)
         self._P_g_cache = np.zeros((n, 4, 3))
+        self._lift_z_goal = np.zeros(n)
+        self._lift_T_tcp_obj = np.tile(np.eye(4), (n, 1, 1))
         #: Weighted reward terms summed over the running episode, (8, N) in ``TERM_NAMES`` order.
         self.episode_term_sums = np.zeros((len(TERM_NAMES), n))
-        #: The same as ``{term name: (N,) row view}``.
         self.episode_terms = dict(zip(TERM_NAMES, self.episode_term_sums))
         from karl.estimation.batched import BatchedPoseEKF
+        from karl.estimation.gating import grasp_allowed_for
 
+        self._grasp_allowed = grasp_allowed_for
         self.ekf = BatchedPoseEKF(n)
-        self.oracle_noise = OracleNoise(n, self.rng)
+        self.seed(seed, row)
+        self.oracle_noise = OracleNoise(n, np.random.default_rng(0))
         oc = self.oracle_noise.cfg
-        # noise-free oracle for ``oracle_noise = false``: no bias either
         self._oracle_cfg = oc if self.cfg.oracle_noise else dataclasses.replace(oc, pos_bias_cam=(0.0, 0.0, 0.0))
-        self._physics = None
+        self.kin_judge = KinematicJudge(n, self.cfg.close_distance, self.cfg.close_max_rel_speed)
+        #: With the physics judge: one ``(object, episode, kinematic verdict, physics verdict, reason)``
+        #: per finished closure, so the two judges can be compared on the same closures.
+        self.closure_log: list[tuple[str, int, bool, bool, str]] = []
+        self._kin_verdict = np.zeros(n, bool)
+        self.phys_judge: PhysicsJudge | None = None
+        if self.cfg.judge == "physics":
+            self.phys_judge = PhysicsJudge(self.obj, self.cfg.scene)
+            self.closing_time = self.phys_judge.closing_time
+        sampler = None
+        if self.cfg.reacquire == "reregister":
+            from karl.perception.registration_model import load_registration_model
+
+            reg = load_registration_model()
+            obj_index = reg.object_index([self.obj.name])
+            sampler = lambda name, seeded, pe, re, u: reg.sample(  # noqa: E731
+                np.broadcast_to(obj_index, u.shape), seeded, pe, re, u)
+        self.reacq = Reacquisition(n, self.obj.name, mode=self.cfg.reacquire, bridge_s=self.cfg.tracker_bridge_s,
+                                   max_seeded=self.cfg.max_seeded_attempts, sampler=sampler)
         # The step's small batched products are fastest on one BLAS thread, and the second core
         # belongs to the collision worker: an idle OpenBLAS thread spinning on it would slow both.
         self._blas_limit = threadpool_limits(1, user_api="blas")
@@ -213,8 +254,7 @@ class BatchedEnv:
         """Motion patterns and their probabilities from ``cfg.motions``."""
         names = list(self.cfg.motions)
         probs = np.array([self.cfg.motions[m] for m in names], float)
-        self._motion_probs = probs / probs.sum()
-        self._motion_cdf = np.cumsum(self._motion_probs)
+        self._motion_cdf = np.cumsum(probs / probs.sum())
         self._motions = [get_motion(m) for m in names]
 
     def _init_frames(self) -> None:
@@ -241,7 +281,6 @@ class BatchedEnv:
 
     def _init_collision_tables(self) -> None:
         info = self.info
-        self._is_robot = info.geom_is_robot
         self._is_pad = info.geom_is_pad
         self._is_obj = info.geom_is_object
         self._has_obstacles = info.obstacle_geoms.size > 0
@@ -251,55 +290,77 @@ class BatchedEnv:
         if self.cfg.collision_worker and not self._has_obstacles:
             self._worker = CollisionWorker(self.obj, self.cfg.scene, self.n, self.model.nq)
 
-        self._ray_group = np.array([1, 0, 0, 0, 0, 0], dtype=np.uint8)  # static world only
+    def seed(self, seed: int | None, row: int | None = None) -> None:
+        """Key the episode streams with ``(seed, row)`` and restart the episode counter at 0.
 
-    def seed(self, seed: int | None) -> None:
-        """Re-seed every random stream the sim owns (motions, starts, oracle noise)."""
-        self.rng = np.random.default_rng(seed)
-        self.oracle_noise.rng = self.rng
+        The next episodes started by :meth:`reset` are episodes 0, 1, 2 … of that key, in the order
+        the envs are reset; episode ``k`` is the same whichever env slot or method runs it.
+        """
+        self._seed = int(np.random.SeedSequence().entropy % (2**31)) if seed is None else int(seed)
+        if self._seed < 0:
+            raise KarlError(f"seed must be ≥ 0 (got {self._seed})")
+        self._row = getattr(self, "_row", 0) if row is None else int(row)
+        self._next_episode = 0
 
     # ------------------------------------------------------------------ reset
     def reset(self, idx: np.ndarray) -> np.ndarray:
-        """Reset envs ``idx`` (others untouched); returns the full (N, 49) observation."""
+        """Start the next episodes in envs ``idx`` (others untouched); returns the full observation."""
         idx = np.asarray(idx, dtype=int).reshape(-1)
         k = idx.size
         if k == 0:
             return self._obs
-        cfg, rng = self.cfg, self.rng
+        if self.phys_judge is not None:
+            self.phys_judge.end_all(idx)
+        ep = self._next_episode + np.arange(k, dtype=np.int64)
+        self._next_episode += k
+        self.episode_index[idx] = ep
+        keys = kr.episode_keys(self._seed, self._row, ep)
+        self.keys[idx] = keys
+        cfg = self.cfg
+        u = kr.uniform(keys, 0, STREAM_START, 8)  # (k, 8): 6 joints, motion pick, spare
         q = np.tile(self.home, (k, 1))
         if cfg.start == "center":
-            q += rng.normal(0.0, 0.03, (k, 6))
+            q += 0.03 * kr.normal(keys, 0, STREAM_START + 100, 6)
         elif cfg.start == "random":
-            q += rng.uniform(-cfg.start_noise, cfg.start_noise, (k, 6))
+            q += cfg.start_noise * (2.0 * u[:, :6] - 1.0)
         self.q[idx] = q
         self.qvel[idx] = 0.0
+        self.phase[idx] = PHASE_OPEN
+        self.phase_t[idx] = 0.0
         self.closed[idx] = False
-        self.reopen_timer[idx] = 0.0
         self.attempts[idx] = 0
+        self.closures[idx] = 0
+        self.premature[idx] = 0
         self.steps[idx] = 0
         self.lost_time[idx] = 0.0
         self.outcome[idx] = OUTCOME_RUNNING
         self.success[idx] = False
         self.time_to_grasp[idx] = np.nan
         self.ever_lost[idx] = False
+        self.peak_tcp_speed[idx] = 0.0
         self.episode_term_sums[:, idx] = 0.0
-        mid = np.minimum(np.searchsorted(self._motion_cdf, rng.random(k), side="right"), len(self._motions) - 1)
+        mid = np.minimum(np.searchsorted(self._motion_cdf, u[:, 6], side="right"), len(self._motions) - 1)
         self.motion_id[idx] = mid
-        self.motion.reset_mixed(idx, self._motions, mid, rng)
+        self.motion.reset_mixed(idx, self._motions, mid, keys)
         if cfg.object_start == "near":
-            self._place_near(idx)
-        has_bo = rng.random(k) < cfg.blackout_prob
-        start = rng.uniform(*cfg.blackout_start, k)
-        dur = rng.uniform(*cfg.blackout_time, k)
+            self._place_near(idx, keys)
+        b = kr.uniform(keys, 0, STREAM_BLACKOUT, 3)
+        has_bo = b[:, 0] < cfg.blackout_prob
+        start = cfg.blackout_start[0] + b[:, 1] * (cfg.blackout_start[1] - cfg.blackout_start[0])
+        dur = cfg.blackout_time[0] + b[:, 2] * (cfg.blackout_time[1] - cfg.blackout_time[0])
         self.blackout[idx, 0] = np.where(has_bo, start, np.inf)
         self.blackout[idx, 1] = np.where(has_bo, start + dur, np.inf)
-        # kinematics + initial registration (oracle)
+        # kinematics + initial registration (oracle; Algorithm 1 starts with the object registered)
         frames = self._frames(idx)
+        self.p_tcp_prev[idx] = frames[1][:, :3, 3]
         T_world_obj = make_T_batch(self.motion.p_world_obj[idx], self.motion.q_world_obj[idx])
-        self.oracle_noise.reset(idx)
+        self.T_world_obj_true[idx] = T_world_obj
+        self.oracle_noise.reset_keyed(idx, keys)
         T_meas, _ = self._observe(idx, T_world_obj, frames[2], None)
+        self.reacq.reset(idx)
         self._register(idx, T_meas, frames)
         self.visible[idx] = True
+        self.has_pose[idx] = True
         return self._obs
 
     def set_estimate(self, idx: np.ndarray, T_world_obj: np.ndarray) -> None:
@@ -322,27 +383,28 @@ class BatchedEnv:
         self._P_g_cache[idx] = P_g
         self._write_obs(idx)
 
-    def _place_near(self, idx: np.ndarray) -> None:
+    def _place_near(self, idx: np.ndarray, keys: np.ndarray) -> None:
         """Stage-0 start: object close below the camera's view, still inside the workspace."""
         p = self._frames(idx)[1][:, :3, 3].copy()
         r = self.cfg.near_radius
-        p[:, :2] += self.rng.uniform(-r, r, (idx.size, 2))
+        u = kr.uniform(keys, 0, STREAM_NEAR, 3)
+        p[:, :2] += r * (2.0 * u[:, :2] - 1.0)
         lo, hi = self.motion.lower, self.motion.upper
         p = np.clip(p, lo, hi)
         planar = self.motion.planar[idx]
-        p[planar, 2] = lo[2]
-        p[~planar, 2] = self.rng.uniform(lo[2], min(hi[2], lo[2] + 0.15), (~planar).sum())
+        z = lo[2] + u[:, 2] * (min(hi[2], lo[2] + 0.15) - lo[2])
+        p[:, 2] = np.where(planar, lo[2], z)
         self.motion.p_world_obj[idx] = p
 
     # ------------------------------------------------------------------ helpers
-    def _frames(self, idx: np.ndarray | slice = slice(None)):
+    def _frames(self, idx: np.ndarray | slice = slice(None), q: np.ndarray | None = None):
         """``(T_world_tool0, T_world_tcp, T_world_cam, P_g)`` of envs ``idx`` (:func:`arm_frames`)."""
-        return arm_frames(self.q[idx], self.base_pos, self.T_tool0_tcp, self.T_tool0_cam, self.kp_tool0)
+        q = self.q[idx] if q is None else q
+        return arm_frames(q, self.base_pos, self.T_tool0_tcp, self.T_tool0_cam, self.kp_tool0)
 
     def _select_grasp(self, idx: np.ndarray | slice, T_world_tcp: np.ndarray) -> None:
-        """``SelectBestGrasp`` on the estimated object pose (:class:`karl.grasping.BatchedGraspSelector`):
-        nearest reachable pool grasp, flip-symmetric, with hysteresis.  Envs where no grasp is
-        reachable keep their previous target."""
+        """``SelectBestGrasp`` on the estimated object pose: nearest reachable pool grasp,
+        flip-symmetric, with hysteresis.  Envs where no grasp is reachable keep their target."""
         gi, T_target = self._selector(self.T_world_obj_est[idx], T_world_tcp, self.grasp_idx[idx])
         ok = gi >= 0
         self.T_obj_target[idx] = np.where(ok[:, None, None], T_target, self.T_obj_target[idx])
@@ -351,24 +413,24 @@ class BatchedEnv:
     def _observe(
         self, idx: np.ndarray | slice, T_world_obj: np.ndarray, T_world_cam: np.ndarray, occluded: np.ndarray | None
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Oracle perception (:func:`karl.perception.oracle.oracle_observe`): the true pose with
-        the calibrated, temporally correlated camera-frame noise, and the visibility flag."""
+        """Oracle perception: the true pose with the calibrated, temporally correlated camera-frame
+        noise, and the mask-present flag."""
         noise = self.oracle_noise.e[idx] if self.cfg.oracle_noise else np.zeros((len(T_world_obj), 6))
         return oracle_observe(
-            T_world_obj, T_world_cam, self.rng, keypoints_obj=self.kp_obj, occluded=occluded, noise=noise,
+            T_world_obj, T_world_cam, None, keypoints_obj=self.kp_obj, occluded=occluded, noise=noise,
             cfg=self._oracle_cfg, camera_cfg=self.cam_cfg,
         )
 
     def _write_states(self, qpos: np.ndarray) -> None:
         """Kinematic states (arm joints, object pose; fingers open) into ``qpos`` (N, nq).
 
-        Fingers stay at the open position for contact tests: in kinematic mode a closure is
-        decided by the grasp test, and closed kinematic fingers would overlap the object."""
+        Fingers stay at the open position for contact tests: in the kinematic world a closure is
+        decided by the grasp judge, and closed kinematic fingers would overlap the object."""
         qpos[:] = self.info.home_qpos
         qpos[:, self.info.arm_qpos_adr] = self.q
         oa = self.info.object_qpos_adr
-        qpos[:, oa : oa + 3] = self.motion.p_world_obj
-        qpos[:, oa + 3 : oa + 7] = self.motion.q_world_obj
+        qpos[:, oa : oa + 3] = self.T_world_obj_true[:, :3, 3]
+        qpos[:, oa + 3 : oa + 7] = mat_to_quat_batch(self.T_world_obj_true)
 
     def _mujoco_pass(self, occlusion: tuple | None = None) -> np.ndarray:
         """Collisions of this step, in-process (and the occlusion rays, see :func:`collide_batch`)."""
@@ -380,7 +442,8 @@ class BatchedEnv:
         """Observation rows ``idx`` (all when None) from the current state."""
         build_observation(
             self._P_g_cache, self.P_o, self.P_o_prev, self.q, self.qvel, self.closed, self.q_lower, self.q_upper,
-            self.qvel_limit, out=self._obs, rows=idx,
+            self.qvel_limit, out=self._obs, rows=idx, layout=self.cfg.obs_layout,
+            pos_sigma3=self.ekf.pos_sigma3 if self.cfg.obs_layout >= 2 else None, lost_time=self.lost_time,
         )
 
     # ------------------------------------------------------------------ step
@@ -388,117 +451,293 @@ class BatchedEnv:
         """Advance all envs by one control step.  ``action`` (N, 7) in [−1, 1].
 
         ``perceive`` replaces the oracle: called after the motion, kinematics and contacts of
-        this step, it returns ``(T_world_obj_meas (N, 4, 4), has_pose (N,) bool)`` — e.g. the
-        rendered perception pipeline of ``karl run``.
+        this step, it returns ``(T_world_obj_meas (N, 4, 4), mask (N,) bool)`` — e.g. the
+        rendered perception pipeline of ``karl run`` (which then also decides re-registration).
         """
         a = np.asarray(action)
         if a.shape != (self.n, 7):
             raise KarlError(f"action must have shape ({self.n}, 7), got {a.shape}")
         a = _clean_actions(np.ascontiguousarray(a, dtype=float))
-        cfg, dt = self.cfg, self.cfg.dt
-        # 1. arm
+        dt = self.cfg.dt
+        self.steps += 1
+        t = self.steps * dt
+        self._command_arm(a, dt)                                       # 1
+        close_now = self._command_gripper(a)                           # 2
+        self._move_object(dt)                                          # 3
+        frames = self._kinematics(dt)                                  # 4
+        occluded = self._start_collisions()                            # 5
+        T_meas, mask = self._perceive(perceive, frames, occluded, t)   # 6
+        dist_prev, rot_prev = self._estimate(T_meas, frames)           # 7
+        lifted = np.isin(self.phase, (PHASE_SETTLE, PHASE_LIFT, PHASE_HOLD))
+        held, closure_failed = self._grasp_event(close_now, frames, dt, t)  # 8
+        if self._worker is not None:
+            self._worker.help(self.model, self.data, self._is_pad, self._is_obj)
+            self.collision = self._worker.wait()
+        # the scripted lift carries the object in the hand: its contacts are the judge's business
+        self.collision &= ~lifted
+        reward, terms = self._reward(close_now, closure_failed, held, mask, dist_prev, rot_prev)  # 9
+        term, trunc = self._terminate(held, t)                         # 10
+        self._write_obs()
+        return StepResult(self._obs, reward.astype(np.float32), term, trunc, terms)
+
+    # -- 1. arm
+    def _command_arm(self, a: np.ndarray, dt: float) -> None:
+        """Policy (or scripted lift) joint speeds through the motion-limit profile, integrated."""
         qd_cmd = a[:, :6] * self.cmd_scale
-        dv = np.clip(qd_cmd - self.qvel, -self.acc_limit * dt, self.acc_limit * dt)
-        qvel = np.clip(self.qvel + dv, -self.qvel_limit, self.qvel_limit)
+        scripted = (self.phase == PHASE_SETTLE) | (self.phase == PHASE_LIFT) | (self.phase == PHASE_HOLD)
+        if scripted.any():
+            qd_cmd[scripted] = 0.0
+            lifting = np.flatnonzero(self.phase == PHASE_LIFT)
+            if lifting.size:
+                qd_cmd[lifting] = self._lift_command(lifting)
+        qvel = self._limiter(self.q, self.qvel, qd_cmd, dt)
         q = self.q + qvel * dt
         at_lim = (q <= self.q_lower) | (q >= self.q_upper)
         self.q = np.clip(q, self.q_lower, self.q_upper)
         self.qvel = np.where(at_lim, 0.0, qvel)
-        # 2. gripper command (latched; reopens after a failed attempt)
-        self.reopen_timer = np.maximum(self.reopen_timer - dt, 0.0)
-        reopen = self.closed & (self.reopen_timer <= 0) & ~self.success
-        self.closed &= ~reopen
-        close_now = (a[:, 6] > cfg.close_threshold) & ~self.closed
-        # 3. object
-        self.motion.step(dt, self.rng)
-        self.steps += 1
-        t = self.steps * dt
-        # 4. kinematics
-        _, T_world_tcp, T_world_cam, P_g = self._frames()
-        self._P_g_cache = P_g
-        T_world_obj = make_T_batch(self.motion.p_world_obj, self.motion.q_world_obj)
-        # 5. perception (oracle) + EKF
+
+    def _lift_command(self, idx: np.ndarray) -> np.ndarray:
+        """Joint speeds (rad/s) that move the TCP straight up towards its lift goal, orientation held:
+        damped least squares ``q̇ = Jᵀ(JJᵀ + λ²I)⁻¹ [0, 0, v_z, 0, 0, 0]``, ``v_z`` P-controlled and
+        capped at the profile's TCP speed."""
+        eps = 1e-6
+        q = self.q[idx]
+        k = idx.size
+        Q = np.concatenate([q[:, None, :], q[:, None, :] + eps * np.eye(6)[None]], axis=1).reshape(-1, 6)
+        T = self._frames(q=Q)[1].reshape(k, 7, 4, 4)
+        J = np.zeros((k, 6, 6))
+        J[:, :3] = np.transpose((T[:, 1:, :3, 3] - T[:, :1, :3, 3]) / eps, (0, 2, 1))
+        dR = T[:, 1:, :3, :3] @ np.transpose(T[:, :1, :3, :3], (0, 1, 3, 2))
+        J[:, 3:] = np.transpose(0.5 * np.stack([dR[..., 2, 1] - dR[..., 1, 2], dR[..., 0, 2] - dR[..., 2, 0],
+                                                dR[..., 1, 0] - dR[..., 0, 1]], -1) / eps, (0, 2, 1))
+        z = T[:, 0, 2, 3]
+        vz = np.clip(4.0 * (self._lift_z_goal[idx] - z), 0.0, self.profile.tcp_speed)
+        twist = np.zeros((k, 6))
+        twist[:, 2] = vz
+        A = J @ np.transpose(J, (0, 2, 1)) + 0.05**2 * np.eye(6)
+        return np.einsum("kji,kj->ki", J, np.linalg.solve(A, twist[..., None])[..., 0])
+
+    # -- 2. gripper
+    def _command_gripper(self, a: np.ndarray) -> np.ndarray:
+        """Closure requests: (N,) bool, closures that start this step (the guard may refuse)."""
+        want = (a[:, 6] > self.cfg.close_threshold) & (self.phase == PHASE_OPEN)
+        if not want.any():
+            return want
+        stale = self.lost_time > self.ekf.cfg.grasp_guard.fresh_s
+        if self.cfg.grasp_guard:
+            allowed = self._grasp_allowed(self.ekf) | ~stale
+            refused = want & ~allowed
+            self.premature += refused
+            want &= allowed
+        else:
+            self.premature += want & stale
+        return want
+
+    # -- 3. object
+    def _move_object(self, dt: float) -> None:
+        lifted = (self.phase == PHASE_SETTLE) | (self.phase == PHASE_LIFT) | (self.phase == PHASE_HOLD)
+        self.motion.step(dt, self.keys, paused=lifted)
+        self.T_world_obj_true = make_T_batch(self.motion.p_world_obj, self.motion.q_world_obj)
+
+    # -- 4. kinematics
+    def _kinematics(self, dt: float) -> tuple:
+        frames = self._frames()
+        p_tcp = frames[1][:, :3, 3]
+        self.tcp_speed = np.linalg.norm(p_tcp - self.p_tcp_prev, axis=1) / dt
+        self.peak_tcp_speed = np.maximum(self.peak_tcp_speed, self.tcp_speed)
+        self._v_tcp = (p_tcp - self.p_tcp_prev) / dt
+        self.p_tcp_prev = p_tcp
+        self._P_g_cache = frames[3]
+        return frames
+
+    # -- 5. collisions
+    def _start_collisions(self) -> np.ndarray | None:
         occluded = None
         if self._worker is not None:
             self._write_states(self._worker.qpos)
             self._worker.start()
         elif self._has_obstacles:  # occlusion rays on the way through the MuJoCo pass
             occluded = np.zeros((self.n, len(self.kp_obj)), bool)
-            kp_world = transform_points(T_world_obj, self.kp_obj)
+            kp_world = transform_points(self.T_world_obj_true, self.kp_obj)
             self.collision = self._mujoco_pass((self.info.camera, kp_world, self.info.object_body, occluded))
         else:
             self.collision = self._mujoco_pass()
+        return occluded
+
+    # -- 6. perception
+    def _perceive(self, perceive: Perceive | None, frames: tuple, occluded, t: float):
+        T_world_cam = frames[2]
         in_blackout = (t >= self.blackout[:, 0]) & (t < self.blackout[:, 1])
-        self.oracle_noise.sample()
+        self.oracle_noise.sample_keyed(self.keys, self.steps)
         if perceive is None:
-            T_meas, visible = self._observe(slice(None), T_world_obj, T_world_cam, occluded)
-        else:
-            T_meas, visible = perceive(self, T_world_cam)
-        visible = visible & ~in_blackout
-        self.ekf.predict(dt)
-        self.ekf.update(T_meas[:, :3, 3], mat_to_quat_batch(T_meas), visible)
-        if cfg.lost_pose_source == "ekf":
-            T_lost = self.ekf.T_world_obj
-        else:
-            T_lost = self.T_world_obj_est
-        self.T_world_obj_est = np.where(visible[:, None, None], T_meas, T_lost)
-        self.lost_time = np.where(visible, 0.0, self.lost_time + dt)
-        self.ever_lost |= ~visible
-        # grasp target on the estimate
+            T_meas, mask = self._observe(slice(None), self.T_world_obj_true, T_world_cam, occluded)
+            mask = mask & ~in_blackout
+            pos_err = np.linalg.norm(self.ekf.p - self.T_world_obj_true[:, :3, 3], axis=1)
+            R_rel = np.transpose(self.ekf.T_world_obj[:, :3, :3], (0, 2, 1)) @ self.T_world_obj_true[:, :3, :3]
+            rot_err = np.arccos(np.clip((np.trace(R_rel, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0))
+            u = kr.uniform(self.keys, self.reacq.attempts, STREAM_REGISTRATION, 1)[:, 0]
+            has_pose = self.reacq.step(self.cfg.dt, mask, pos_err, rot_err, u)
+        else:  # the rendered pipeline decides tracking and re-registration itself
+            T_meas, mask = perceive(self, T_world_cam)
+            mask = mask & ~in_blackout
+            has_pose = mask
+        self.ekf.predict(self.cfg.dt)
+        self.ekf.update(T_meas[:, :3, 3], mat_to_quat_batch(T_meas), has_pose)
+        self.visible = mask
+        self.has_pose = has_pose
+        self.lost_time = np.where(has_pose, 0.0, self.lost_time + self.cfg.dt)
+        self.ever_lost |= ~mask
+        return T_meas, mask
+
+    # -- 7. estimate
+    def _estimate(self, T_meas: np.ndarray, frames: tuple) -> tuple[np.ndarray, np.ndarray]:
+        T_lost = self.ekf.T_world_obj if self.cfg.lost_pose_source == "ekf" else self.T_world_obj_est
+        self.T_world_obj_est = np.where(self.has_pose[:, None, None], T_meas, T_lost)
+        _, T_world_tcp, _, P_g = frames
         self._select_grasp(slice(None), T_world_tcp)
         self.P_o_prev = self.P_o
         dist_prev, rot_prev = self.dist, self.rot_err
         self.P_o, self.dist, self.rot_err = grasp_errors(
             self.T_world_obj_est, self.T_obj_target, self.kp_tcp, P_g, T_world_tcp
         )
-        # closure test against the true object pose, up to the object's symmetry (a can turned
-        # about its axis is the same can: a grasp planned on any such orientation is as good)
-        err_true = closure_errors(
-            T_world_obj, self.T_world_obj_est, self.T_obj_target, self.kp_tcp, P_g, self._symmetry
-        )
-        still = np.abs(self.qvel).max(axis=1) < cfg.close_max_joint_speed
-        close_ok = close_now & (err_true < cfg.close_distance) & still
-        held = close_ok.copy()
-        if cfg.physics_check and close_ok.any():
-            held[close_ok] = self._physics_confirm(np.where(close_ok)[0])
-        if self._worker is not None:
-            self._worker.help(self.model, self.data, self._is_pad, self._is_obj)
-            self.collision = self._worker.wait()
-        failed = close_now & ~held
-        self.closed |= close_now
-        self.attempts += failed
-        self.reopen_timer = np.where(failed, cfg.reopen_delay, self.reopen_timer)
+        return dist_prev, rot_prev
+
+    # -- 8. grasp event
+    def _grasp_event(self, close_now: np.ndarray, frames: tuple, dt: float, t: float):
+        """Advance the grasp phases (:mod:`karl.task.grasp_event`); returns (held, closure_failed)."""
+        _, T_world_tcp, _, P_g = frames
+        n = self.n
+        held = np.zeros(n, bool)
+        failed = np.zeros(n, bool)
+        self.phase_t += dt
+        # closures that start now
+        if close_now.any():
+            s = np.flatnonzero(close_now)
+            self.phase[s] = PHASE_CLOSING
+            self.phase_t[s] = 0.0
+            self.closures[s] += 1
+            self.kin_judge.begin(s)
+            if self.phys_judge is not None:
+                for i in s.tolist():
+                    m = self.motion
+                    self.phys_judge.begin(i, self.q[i] - self.qvel[i] * dt, self.qvel[i], m.p_world_obj[i],
+                                          m.q_world_obj[i], m.v_world[i], m.w_world[i])
+        self.closed = self.phase != PHASE_OPEN
+        self.closed &= self.phase != PHASE_REOPENING
+        closing = self.phase == PHASE_CLOSING
+        if closing.any():
+            err_true = closure_errors(self.T_world_obj_true, self.T_world_obj_est, self.T_obj_target, self.kp_tcp,
+                                      P_g, self._symmetry)
+            rel_speed = np.linalg.norm(self._v_tcp - self.motion.v_world, axis=1)
+            self.kin_judge.observe(closing, err_true, rel_speed)
+        if self.phys_judge is not None:
+            self._advance_physics(dt)
+        end_close = closing & (self.phase_t >= self.closing_time - 1e-9)
+        if end_close.any():
+            e = np.flatnonzero(end_close)
+            if self.phys_judge is None:
+                ok = self.kin_judge.ok[e]
+                held[e[ok]] = True
+                self.time_to_grasp[e[ok]] = t + self.lift_time
+            else:
+                ok = np.array([self.phys_judge.closure_holds(i) for i in e.tolist()], bool)
+                self.phase[e[ok]] = PHASE_SETTLE
+                self.phase_t[e[ok]] = 0.0
+                self._kin_verdict[e] = self.kin_judge.ok[e]
+                self._log_closures(e[~ok], False)
+            failed[e[~ok]] = True
+        if self.phys_judge is not None:
+            settle_end = (self.phase == PHASE_SETTLE) & (self.phase_t >= self.cfg.settle_time - 1e-9)
+            if settle_end.any():
+                e = np.flatnonzero(settle_end)
+                self.phase[e] = PHASE_LIFT
+                self.phase_t[e] = 0.0
+                self._lift_z_goal[e] = T_world_tcp[e, 2, 3] + self.cfg.lift_height
+            lift_end = (self.phase == PHASE_LIFT) & (
+                (T_world_tcp[:, 2, 3] >= self._lift_z_goal - 0.003)
+                | (self.phase_t >= 3.0 * self.cfg.lift_height / self.profile.tcp_speed + 0.5))
+            self.phase[lift_end] = PHASE_HOLD
+            self.phase_t[lift_end] = 0.0
+            hold_end = (self.phase == PHASE_HOLD) & (self.phase_t >= self.cfg.hold_time - 1e-9)
+            if hold_end.any():
+                e = np.flatnonzero(hold_end)
+                ok = np.array([self.phys_judge.hold_verdict(i) for i in e.tolist()], bool)
+                self._log_closures(e[ok], True)
+                self._log_closures(e[~ok], False)
+                held[e[ok]] = True
+                self.time_to_grasp[e[ok]] = t
+                failed[e[~ok]] = True
+        if failed.any():
+            e = np.flatnonzero(failed)
+            self.phase[e] = PHASE_REOPENING
+            self.phase_t[e] = 0.0
+            self.attempts[e] += 1
+            if self.phys_judge is not None:
+                self.phys_judge.end_all(e)
+        reopened = (self.phase == PHASE_REOPENING) & (self.phase_t >= self.closing_time - 1e-9)
+        self.phase[reopened] = PHASE_OPEN
+        self.phase_t[reopened] = 0.0
+        self.closed = (self.phase != PHASE_OPEN) & (self.phase != PHASE_REOPENING)
         self.success |= held
-        self.time_to_grasp = np.where(held, t, self.time_to_grasp)
-        self.visible = visible
-        # 7. reward
+        return held, failed
+
+    def _log_closures(self, idx: np.ndarray, physics_ok: bool) -> None:
+        for i in idx.tolist():
+            self.closure_log.append((self.obj.name, int(self.episode_index[i]), bool(self._kin_verdict[i]),
+                                     physics_ok, self.phys_judge.reasons.get(i, "")))
+
+    def _advance_physics(self, dt: float) -> None:
+        """Step the physics sessions of envs in a closure; lifted objects follow physics."""
+        pj = self.phys_judge
+        m = self.motion
+        for i in list(pj.sessions):
+            ph = int(self.phase[i])
+            if ph == PHASE_OPEN or ph == PHASE_REOPENING:
+                pj.end(i)
+                continue
+            st = pj.advance(i, self.q[i], dt, True, m.p_world_obj[i], m.q_world_obj[i], m.v_world[i], m.w_world[i])
+            if ph in (PHASE_SETTLE, PHASE_LIFT, PHASE_HOLD) and st.finite:
+                self.T_world_obj_true[i] = st.T_world_obj
+
+    # -- 9. reward
+    def _reward(self, close_now, closure_failed, held, mask, dist_prev, rot_prev):
         x = RewardInputs(
             dist=self.dist, dist_prev=dist_prev, rot_err=self.rot_err, rot_err_prev=rot_prev,
-            collision=self.collision, visible=visible, closed=close_now, close_ok=close_ok,
-            grasp_success=held, qvel=self.qvel,
+            collision=self.collision, visible=mask, closed=closure_failed, close_ok=np.zeros(self.n, bool),
+            grasp_success=held & ~self.collision, qvel=self.qvel,
         )
         reward, terms = self.reward_table(x)
         for k, v in terms.items():
             self.episode_terms[k] += v
-        # termination / truncation
-        term = held.copy()
-        outcome = np.where(held, OUTCOME_SUCCESS, OUTCOME_RUNNING)
+        return reward, terms
+
+    # -- 10. termination
+    def _terminate(self, held: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
+        cfg = self.cfg
+        outcome = np.full(self.n, OUTCOME_RUNNING)
+        term = np.zeros(self.n, bool)
         if cfg.terminate_on_collision:
-            c = self.collision & ~term
-            outcome = np.where(c, OUTCOME_COLLISION, outcome)
-            term |= c
-        if cfg.view_loss_reset_after >= 0:
-            lost = (self.lost_time > cfg.view_loss_reset_after) & ~term
-            outcome = np.where(lost, OUTCOME_TRACKING, outcome)
+            term |= self.collision
+            outcome[self.collision] = OUTCOME_COLLISION
+        # the kinematic judge's success counts only if the lift and hold fit in the time limit
+        in_time = ~(self.time_to_grasp > cfg.episode_time + 1e-9)
+        ok = held & ~term & in_time
+        outcome[ok] = OUTCOME_SUCCESS
+        term |= ok
+        late = held & ~term & ~in_time
+        self.success &= ~late
+        if cfg.tracking_failure_after >= 0:
+            lost = (self.lost_time > cfg.tracking_failure_after) & ~term
+            outcome[lost] = OUTCOME_TRACKING
             term |= lost
-        gf = (self.attempts >= cfg.max_grasp_attempts) & ~term
-        outcome = np.where(gf, OUTCOME_GRASP_FAIL, outcome)
-        term |= gf
-        trunc = (self.steps >= cfg.max_steps) & ~term
-        outcome = np.where(trunc, OUTCOME_TIMEOUT, outcome)
+        if cfg.max_grasp_attempts > 0:
+            gf = (self.attempts >= cfg.max_grasp_attempts) & ~term
+            outcome[gf] = OUTCOME_GRASP_FAIL
+            term |= gf
+        trunc = ((self.steps >= cfg.max_steps) | late) & ~term
+        outcome[trunc] = OUTCOME_TIMEOUT
         self.outcome = outcome
-        self._write_obs()
-        return StepResult(self._obs, reward.astype(np.float32), term, trunc, terms)
+        return term, trunc
 
     def close(self) -> None:
         """Stop the collision worker, if any."""
@@ -509,24 +748,10 @@ class BatchedEnv:
             self._blas_limit.restore_original_limits()
             self._blas_limit = None
 
-    # ------------------------------------------------------------------ physics
-    def _physics_confirm(self, idx: np.ndarray) -> np.ndarray:
-        from karl.sim.physics import PhysicsGraspCheck
-
-        if self._physics is None:
-            self._physics = PhysicsGraspCheck(self.obj, self.cfg.scene)
-        out = np.zeros(idx.size, bool)
-        for k, i in enumerate(idx):
-            out[k] = self._physics.check(
-                q=self.q[i], p_world_obj=self.motion.p_world_obj[i], q_world_obj=self.motion.q_world_obj[i],
-                v_world=self.motion.v_world[i],
-            ).held
-        return out
-
     # ------------------------------------------------------------------ views
     def true_T_world_obj(self) -> np.ndarray:
         """Ground-truth object poses (N, 4, 4)."""
-        return make_T(self.motion.p_world_obj, self.motion.q_world_obj)
+        return self.T_world_obj_true.copy()
 
     def T_world_tcp(self) -> np.ndarray:
         """TCP poses (N, 4, 4)."""

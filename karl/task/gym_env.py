@@ -19,7 +19,7 @@ from karl.task.rewards import RewardWeights
 from karl.objects.spec import ObjectSpec
 from karl.task.env import OUTCOME_NAMES, OUTCOME_SUCCESS, BatchedEnv
 from karl.task.config import EnvConfig
-from karl.task.vec_env import ACTION_SPACE, OBSERVATION_SPACE
+from karl.task.vec_env import ACTION_SPACE, observation_space
 
 
 class KarlEnv(gym.Env):
@@ -31,10 +31,10 @@ class KarlEnv(gym.Env):
         self, cfg: EnvConfig | None = None, reward_weights: RewardWeights | None = None, obj: ObjectSpec | None = None
     ) -> None:
         super().__init__()
-        self.observation_space = OBSERVATION_SPACE
-        self.action_space = ACTION_SPACE
         self._cfg, self._weights, self._obj = cfg, reward_weights, obj
         self.sim = BatchedEnv(1, cfg, reward_weights, seed=0, obj=obj)
+        self.observation_space = observation_space(self.sim.cfg.obs_layout)
+        self.action_space = ACTION_SPACE
 
     @property
     def dt(self) -> float:
@@ -57,6 +57,8 @@ class KarlEnv(gym.Env):
             "visible": bool(s.visible[0]),
             "collision": bool(s.collision[0]),
             "dist": float(s.dist[0]),
+            "phase": int(s.phase[0]),
+            "tcp_speed": float(s.tcp_speed[0]),
             "reward_terms": {k: float(v[0]) for k, v in r.terms.items()},
         }
         return r.obs[0].copy(), float(r.reward[0]), bool(r.terminated[0]), bool(r.truncated[0]), info

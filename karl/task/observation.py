@@ -1,6 +1,6 @@
 """The controller's observation, shared by training, evaluation and ``karl run``.
 
-Layout (float32, 49 values; all positions in the world frame, metres)::
+Layout 1 (float32, 49 values; all positions in the world frame, metres)::
 
     index   symbol  meaning                                                unit
     0:12    P_g     gripper keypoints (2 fingertip centres, 2 palm points)  m
@@ -12,6 +12,15 @@ Layout (float32, 49 values; all positions in the world frame, metres)::
 
 ``P_o`` are the same four keypoints placed at the selected grasp pose of the *estimated*
 object pose (perception when visible, the EKF belief when lost).
+
+Layout 2 (51 values, the default since the real-task milestone) appends the estimate's uncertainty,
+so that a growing uncertainty can make the policy more conservative (KARL §IV-B)::
+
+    49      σ_p     EKF 3σ position radius, clipped to [0, 1]               m
+    50      τ       time since the last fresh perception pose / 3 s, ≤ 1    –
+
+Policies record the layout they were trained with (``obs_layout`` in their metadata); layout 1 is
+kept so the first milestone's policies still run.
 """
 
 from __future__ import annotations
@@ -29,6 +38,21 @@ OBS_TERMS: tuple[tuple[str, int], ...] = (
     ("b", 1),
 )
 OBS_DIM = sum(n for _, n in OBS_TERMS)
+#: Terms appended by layout 2.
+OBS_TERMS_V2: tuple[tuple[str, int], ...] = (("sigma_p", 1), ("tau", 1))
+#: The layout new policies are trained with.
+OBS_LAYOUT = 2
+#: τ's time scale (s).
+LOST_TIME_SCALE = 3.0
+
+
+def obs_dim(layout: int = OBS_LAYOUT) -> int:
+    """Observation length of ``layout`` (1: 49, 2: 51)."""
+    if layout == 1:
+        return OBS_DIM
+    if layout == 2:
+        return OBS_DIM + sum(n for _, n in OBS_TERMS_V2)
+    raise ValueError(f"unknown observation layout {layout} (known: 1, 2)")
 #: Observations are clipped to ±OBS_BOUND (no physical value comes close; guards against NaN blow-ups).
 OBS_BOUND = 10.0
 
@@ -45,6 +69,10 @@ def build_observation(
     qvel_limit: np.ndarray,
     out: np.ndarray | None = None,
     rows: np.ndarray | None = None,
+    *,
+    layout: int = 1,
+    pos_sigma3: np.ndarray | None = None,
+    lost_time: np.ndarray | None = None,
 ) -> np.ndarray:
     """Assemble (N, 49) observations (the layout above), clipped to ±:data:`OBS_BOUND`.
 
@@ -55,10 +83,11 @@ def build_observation(
         q_lower, q_upper, qvel_limit: (6,) limits.
         out: optional preallocated (N, 49) float32 buffer.
         rows: write only these env rows of ``out`` (from the same rows of the inputs); all if None.
+        layout: 1 or 2 (module docstring); layout 2 needs ``pos_sigma3`` (N,) m and ``lost_time`` (N,) s.
     """
     n = q.shape[0]
     if out is None:
-        out = np.empty((n, OBS_DIM), dtype=np.float32)
+        out = np.empty((n, obs_dim(layout)), dtype=np.float32)
     rows = np.arange(n) if rows is None else np.asarray(rows, dtype=np.int64).reshape(-1)
     _observation_rows(
         out, rows, np.ascontiguousarray(P_g, float), np.ascontiguousarray(P_o, float),
@@ -66,6 +95,12 @@ def build_observation(
         np.ascontiguousarray(gripper_closed, np.bool_), np.asarray(q_lower, float), np.asarray(q_upper, float),
         np.asarray(qvel_limit, float), OBS_BOUND,
     )
+    if layout == 2:
+        if pos_sigma3 is None or lost_time is None:
+            raise ValueError("observation layout 2 needs pos_sigma3 and lost_time")
+        sig = np.nan_to_num(np.asarray(pos_sigma3, float)[rows], nan=1.0, posinf=1.0)
+        out[rows, OBS_DIM] = np.clip(sig, 0.0, 1.0)
+        out[rows, OBS_DIM + 1] = np.clip(np.asarray(lost_time, float)[rows] / LOST_TIME_SCALE, 0.0, 1.0)
     return out
 
 

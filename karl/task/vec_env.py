@@ -24,13 +24,18 @@ import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices
 
-from karl.task.observation import OBS_BOUND, OBS_DIM
+from karl.task.observation import OBS_BOUND, OBS_LAYOUT, obs_dim
 from karl.task.rewards import TERM_NAMES, RewardWeights
 from karl.objects.spec import ObjectSpec
 from karl.task.env import OUTCOME_NAMES, OUTCOME_SUCCESS, BatchedEnv
 from karl.task.config import EnvConfig
 
-OBSERVATION_SPACE = spaces.Box(-OBS_BOUND, OBS_BOUND, (OBS_DIM,), np.float32)
+def observation_space(layout: int = OBS_LAYOUT) -> spaces.Box:
+    """The observation space of layout ``layout`` (:mod:`karl.task.observation`)."""
+    return spaces.Box(-OBS_BOUND, OBS_BOUND, (obs_dim(layout),), np.float32)
+
+
+OBSERVATION_SPACE = observation_space()
 ACTION_SPACE = spaces.Box(-1.0, 1.0, (7,), np.float32)
 
 
@@ -45,9 +50,11 @@ class KarlVecEnv(VecEnv):
         seed: int | None = 0,
         obj: ObjectSpec | None = None,
     ) -> None:
-        self.sim = BatchedEnv(num_envs, cfg, reward_weights, seed=seed, obj=obj)
+        from karl.task.multi import make_env
+
+        self.sim = make_env(num_envs, cfg, reward_weights, seed=seed, obj=obj)
         self.render_mode = None
-        super().__init__(self.sim.n, OBSERVATION_SPACE, ACTION_SPACE)
+        super().__init__(self.sim.n, observation_space(self.sim.cfg.obs_layout), ACTION_SPACE)
         self._actions: np.ndarray | None = None
         self._ep_return = np.zeros(self.num_envs)
         self._ep_len = np.zeros(self.num_envs, int)
@@ -85,6 +92,9 @@ class KarlVecEnv(VecEnv):
             ret, length = self._ep_return[done_idx].tolist(), self._ep_len[done_idx].tolist()
             outcome, ttg = sim.outcome[done_idx].tolist(), sim.time_to_grasp[done_idx].tolist()
             lost = sim.ever_lost[done_idx].tolist()
+            peak = sim.peak_tcp_speed[done_idx].tolist()
+            premature = sim.premature[done_idx].tolist()
+            closures = sim.closures[done_idx].tolist()
             terms = sim.episode_term_sums[:, done_idx].T.tolist()
             for k, i in enumerate(done_idx.tolist()):
                 infos[i] = {
@@ -95,6 +105,9 @@ class KarlVecEnv(VecEnv):
                     "is_success": outcome[k] == OUTCOME_SUCCESS,
                     "time_to_grasp": ttg[k],
                     "ever_lost": lost[k],
+                    "peak_tcp_speed": peak[k],
+                    "premature_grasps": premature[k],
+                    "closures": closures[k],
                     "reward_terms": dict(zip(TERM_NAMES, terms[k])),
                 }
             self._ep_return[done_idx] = 0

@@ -1,0 +1,522 @@
+"""The grasp as an event judged in MuJoCo physics, stepped in lock-step with the env.
+
+Reference facts §8 ("success test"): the fingers close at the 2F-85's speed while the policy
+keeps acting and the object keeps moving, then the TCP lifts 10 cm and holds 1 s; the grasp
+succeeds when both finger pads touch the object, the opening lies within the stroke, the object
+rose ≥ 7 cm and the state is finite.  This module is the physics side of that test:
+
+* :class:`GraspPhysics` owns one physics ``MjModel`` of the scene (full UR5e + parallel-jaw
+  2F-85, :func:`karl.sim.scene.build_scene` with ``mode="physics"``) for one object;
+* :meth:`GraspPhysics.begin` starts a :class:`GraspSession` (its own ``MjData``; many can be
+  live at once, one per env) from the arm state and the *true* object state;
+* :meth:`GraspSession.advance` steps physics for one control period:
+
+  - **arm**: the joint position servos track a linear interpolation from the current target
+    to ``q_next`` over the period, with velocity feed-forward (``ctrl = q_ref + (kv/kp)·q̇_ref``
+    cancels the servo's ``kv·q̇`` lag), so the physics arm moves as commanded (never frozen);
+  - **gripper**: both finger servos' targets move at the 2F-85's opening speed
+    (``gripper.speed``, m/s of opening change) towards closed when ``close`` else open;
+  - **object**: until the fingers have touched it, it is carried kinematically along its
+    scripted motion (``qpos``/``qvel`` set every substep, position interpolated linearly and
+    orientation along the geodesic to the given end pose); then it is released to physics
+    (contacts, gravity) and the scripted motion is ignored.  ``release="both_pads"`` (default)
+    releases it once both pads touch it, ``release="first_touch"`` at the first contact of any
+    finger geom (pad or the finger body behind it).  Why both pads: the env's objects float in
+    the air, and one pad reaching an off-centre object ``e`` before the other pushes it across for
+    ``2e / speed`` (0.13 s at ``e`` = 1 cm) while nothing holds it up, so it falls ~9 cm, out of
+    the 37.5 mm pads; whatever carries the real object (hand, conveyor) holds it until the grip
+    closes.  Palm or arm contacts never release it (they are collisions, the env's business);
+
+* :meth:`GraspSession.state` reads a :class:`GraspState`; :func:`judge_hold` turns it into a
+  :class:`HoldVerdict`.
+
+Opening and stroke.  The old check passed a can held at a 120 mm opening, beyond the 85 mm
+stroke, for two reasons: it read the opening from one slide (``max_opening − 2·dx·s₀``, wrong
+whenever the two fingers stop at different slides), and pads that start inside an object wider
+than the stroke are pushed apart against the slides' open limit, a constraint as soft as the
+stiff pad contact, so both slides ran 18 mm past it.  Here the opening is measured between the
+pads' inner faces (:meth:`GraspPhysics.pad_opening`), the physics model's open limit is moved in
+by ``(max_opening − stroke) / (2·dx)`` ≈ 0.5 mm so the fingers open to the 85 mm stroke rather
+than the chord model's 85.9 mm (the kinematic scene is unchanged), the judge requires
+``opening ≤ stroke``, and a start with a finger inside the object fails first
+(``fingers_inside_object``).
+
+Frames and units: world frame, metres, radians, seconds; quaternions wxyz; angular velocities
+in the world frame (converted to MuJoCo's body-frame free-joint velocity here).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from karl.errors import UnknownNameError
+from karl.geometry import quat_to_mat
+from karl.objects.spec import ObjectSpec
+from karl.sim.config import RobotConfig, SceneConfig, load_robot_config
+from karl.sim.kinematics import dh_fk
+from karl.sim.robot import ARM_JOINTS, FINGER_JOINTS
+from karl.sim.scene import build_scene
+
+#: Every reason :func:`judge_hold` can give, in the order it tests them (first failure wins).
+HOLD_REASONS = (
+    "non_finite",
+    "mujoco_warning",
+    "fingers_inside_object",
+    "no_contact",
+    "one_pad",
+    "opening_closed",
+    "opening_beyond_stroke",
+    "not_lifted",
+    "held",
+)
+
+
+@dataclass(frozen=True)
+class GraspState:
+    """One reading of a :class:`GraspSession` (world frame, m, s).
+
+    Attributes:
+        t: s of simulated time since :meth:`GraspPhysics.begin`.
+        pads_in_contact: how many of the two finger pads touch the object (0, 1 or 2).
+        opening: m between the two pads' inner faces along the closing axis.
+        T_world_obj: (4, 4) pose of the physics object.
+        released: the object has been released to physics (see ``release`` of :class:`GraspPhysics`).
+        finite: every ``qpos``/``qvel``/``act`` entry is finite.
+        warning: a MuJoCo warning counter (``data.warning[·].number``) rose since ``begin``.
+        object_height: m, z of the object frame's origin.
+        start_penetration: m, the deepest a finger (pad or finger back) was inside the object
+            when the session began (0 when no finger touched it).
+        q: (6,) rad, the physics arm's joint angles.
+        T_world_tcp: (4, 4) pose of the physics TCP.
+    """
+
+    t: float
+    pads_in_contact: int
+    opening: float
+    T_world_obj: np.ndarray
+    released: bool
+    finite: bool
+    warning: bool
+    object_height: float
+    start_penetration: float
+    q: np.ndarray
+    T_world_tcp: np.ndarray
+
+
+@dataclass(frozen=True)
+class HoldVerdict:
+    """Outcome of :func:`judge_hold`: ``held`` and the first failed test (one of :data:`HOLD_REASONS`)."""
+
+    held: bool
+    reason: str
+
+
+def judge_hold(state: GraspState, z_obj_at_close: float, cfg: RobotConfig | None = None) -> HoldVerdict:
+    """The success test on a session's state after lift and hold.
+
+    ``held`` = finite ∧ no MuJoCo warning ∧
+    ``start_penetration ≤ grasp_judge.max_start_penetration`` ∧
+    both pads touch the object ∧ ``gripper.hold_min_opening ≤ opening ≤ gripper.stroke`` ∧
+    ``object_height − z_obj_at_close ≥ grasp_judge.min_rise``.
+
+    The penetration test rejects grasps whose fingers began inside the object (pads on a side
+    wider than the stroke, a large offset along the closing axis): MuJoCo's recovery from such
+    a state can wedge the object between the pads, which no real gripper could reach.
+
+    Args:
+        state: the session's state at the end of the hold.
+        z_obj_at_close: m, the object's height when closing began.
+        cfg: robot config (``gripper`` and ``grasp_judge`` tables); the built-in one when None.
+    Returns:
+        The verdict; ``reason`` names the first failed test in :data:`HOLD_REASONS` order, or ``"held"``.
+    """
+    cfg = cfg or load_robot_config()
+    g = cfg.gripper
+    if not state.finite or not np.isfinite(state.opening) or not np.isfinite(state.object_height):
+        return HoldVerdict(False, "non_finite")
+    if state.warning:
+        return HoldVerdict(False, "mujoco_warning")
+    if state.start_penetration > cfg.grasp_judge.max_start_penetration:
+        return HoldVerdict(False, "fingers_inside_object")
+    if state.pads_in_contact == 0:
+        return HoldVerdict(False, "no_contact")
+    if state.pads_in_contact == 1:
+        return HoldVerdict(False, "one_pad")
+    if state.opening < g.hold_min_opening:
+        return HoldVerdict(False, "opening_closed")
+    if state.opening > g.stroke:
+        return HoldVerdict(False, "opening_beyond_stroke")
+    if state.object_height - z_obj_at_close < cfg.grasp_judge.min_rise:
+        return HoldVerdict(False, "not_lifted")
+    return HoldVerdict(True, "held")
+
+
+# --------------------------------------------------------------------------- arm motion helpers
+
+
+def flange_jacobian(q: np.ndarray, eps: float = 1e-6) -> np.ndarray:
+    """(6, 6) Jacobian of the flange (``tool0``) twist (linear; angular) in the base frame, by differences."""
+    q = np.asarray(q, float)
+    T0 = dh_fk(q[None])[0]
+    Ts = dh_fk(q[None] + eps * np.eye(6))
+    J = np.zeros((6, 6))
+    J[:3] = ((Ts[:, :3, 3] - T0[:3, 3]) / eps).T
+    for k in range(6):
+        dR = Ts[k, :3, :3] @ T0[:3, :3].T
+        J[3:, k] = 0.5 * np.array([dR[2, 1] - dR[1, 2], dR[0, 2] - dR[2, 0], dR[1, 0] - dR[0, 1]]) / eps
+    return J
+
+
+def dls_joint_velocity(q: np.ndarray, twist: np.ndarray, damping: float = 0.05) -> np.ndarray:
+    """Joint speeds (6,) rad/s for a flange twist (6,) (m/s; rad/s, base frame).
+
+    Damped least squares: ``q̇ = Jᵀ(JJᵀ + λ²I)⁻¹ v`` with ``λ = damping``.
+
+    A pure translation of the flange is the same translation of the TCP (it moves with no rotation).
+    """
+    J = flange_jacobian(q)
+    return J.T @ np.linalg.solve(J @ J.T + damping**2 * np.eye(6), np.asarray(twist, float))
+
+
+def lift_profile(t: np.ndarray | float, height: float, speed: float, accel: float) -> np.ndarray:
+    """Height (m) reached after ``t`` s of a rest-to-rest trapezoidal lift of ``height`` m.
+
+    Peak speed ``speed`` (m/s) and acceleration ``accel`` (m/s²); triangular when the lift is too
+    short to reach ``speed``.  Total duration: :func:`lift_duration`.
+    """
+    t = np.asarray(t, float)
+    v = min(speed, float(np.sqrt(accel * height)))
+    ta = v / accel
+    T = lift_duration(height, speed, accel)
+    up = 0.5 * accel * np.clip(t, 0, ta) ** 2
+    cruise = v * np.clip(t - ta, 0, T - 2 * ta)
+    down_t = np.clip(t - (T - ta), 0, ta)
+    down = v * down_t - 0.5 * accel * down_t**2
+    return np.minimum(up + cruise + down, height)
+
+
+def lift_duration(height: float, speed: float, accel: float) -> float:
+    """Duration (s) of :func:`lift_profile`."""
+    v = min(speed, float(np.sqrt(accel * height)))
+    return height / v + v / accel
+
+
+# --------------------------------------------------------------------------- physics world
+
+#: When a carried object is released to physics (see :class:`GraspPhysics`).
+RELEASE_RULES = ("both_pads", "first_touch")
+
+_EMPTY_I = np.zeros(0, int)
+_EMPTY_F = np.zeros(0)
+
+
+def _as_slice(idx: np.ndarray) -> slice | np.ndarray:
+    """A slice for consecutive indices (cheaper to assign through), else the indices."""
+    idx = np.asarray(idx, int)
+    if idx.size and np.array_equal(idx, np.arange(idx[0], idx[0] + idx.size)):
+        return slice(int(idx[0]), int(idx[0]) + idx.size)
+    return idx
+
+
+class GraspPhysics:
+    """One physics model of the scene for one object; hands out :class:`GraspSession` s.
+
+    Args:
+        obj: the target object (its collision parts are what the pads touch).
+        scene: ``"simple"`` or ``"complex"`` (obstacles).
+        robot_cfg: robot config; the built-in one when None.
+        release: when a carried object is released to physics: ``"both_pads"`` (both pads touch
+            it) or ``"first_touch"`` (any finger geom touches it).
+    """
+
+    def __init__(
+        self,
+        obj: ObjectSpec,
+        scene: str = "simple",
+        *,
+        robot_cfg: RobotConfig | None = None,
+        release: str = "both_pads",
+    ) -> None:
+        if release not in RELEASE_RULES:
+            raise UnknownNameError("release rule", release, RELEASE_RULES)
+        self.release = release
+        self.cfg = robot_cfg or load_robot_config()
+        self.obj = obj
+        self.model, self.info = build_scene(
+            obj, SceneConfig(object=obj.name, scene=scene, visual=False), mode="physics", robot_cfg=self.cfg
+        )
+        m, info, geo = self.model, self.info, self.info.gripper
+        # A blown-up state stays visible (non-finite, warning counted) instead of MuJoCo silently
+        # resetting the data to qpos0, which would look like a plausible state.
+        m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_AUTORESET)
+        J = mujoco.mjtObj
+        ax = geo.pad_closed[0] - geo.pad_open[0]
+        #: |d opening / d slide| / 2: each slide moves its pad's inner face by ``dx`` per metre.
+        self._dx = float(abs(ax[0]) / np.linalg.norm(ax))
+        #: slide displacement (m) where the opening equals the stroke: the physics model's open stop
+        self.slide_open = max(0.0, (geo.max_opening - self.cfg.gripper.stroke) / (2 * self._dx))
+        self.slide_closed = geo.slide_travel
+        #: slide speed (m/s) that changes the opening at ``gripper.speed``
+        self.slide_rate = self.cfg.gripper.speed / (2 * self._dx)
+        fj = np.array([mujoco.mj_name2id(m, J.mjOBJ_JOINT, j) for j in FINGER_JOINTS])
+        m.jnt_range[fj, 0] = self.slide_open
+        m.actuator_ctrlrange[info.gripper_actuators, 0] = self.slide_open
+        self._arm_act = np.array([mujoco.mj_name2id(m, J.mjOBJ_ACTUATOR, f"{j}_pos") for j in ARM_JOINTS])
+        self._arm_ctrl = _as_slice(self._arm_act)
+        self._grip_ctrl = _as_slice(info.gripper_actuators)
+        # position servo: force = kp (ctrl − q) − kv q̇  →  feed-forward ctrl = q_ref + (kv/kp) q̇_ref
+        self._ff = -m.actuator_biasprm[self._arm_act, 2] / m.actuator_gainprm[self._arm_act, 0]
+        self._gripper_base = mujoco.mj_name2id(m, J.mjOBJ_BODY, "gripper_base")
+        self._pad_half = float(geo.pad_half[1])  # pad half thickness along the closing axis
+        self._geom_is_finger = info.geom_is_pad.copy()  # pads + finger backs
+        self._geom_is_obj = info.geom_is_object.copy()
+        self._pad_of_geom = np.full(m.ngeom, -1, int)
+        self._pad_of_geom[info.pad_geoms] = [0, 1]
+
+    @property
+    def dt(self) -> float:
+        """Physics timestep (s)."""
+        return float(self.model.opt.timestep)
+
+    @property
+    def closing_time(self) -> float:
+        """s for the 2F-85 to close its full stroke: ``gripper.stroke / gripper.speed``."""
+        return self.cfg.gripper.stroke / self.cfg.gripper.speed
+
+    def begin(
+        self,
+        q: np.ndarray,
+        qvel: np.ndarray,
+        p_world_obj: np.ndarray,
+        q_world_obj: np.ndarray,
+        v_world_obj: np.ndarray,
+        w_world_obj: np.ndarray,
+    ) -> GraspSession:
+        """Start a session: arm at ``q`` (6,) rad moving at ``qvel`` (6,) rad/s, fingers open, object
+        at ``p_world_obj`` (3,) m / ``q_world_obj`` (4,) wxyz moving at ``v_world_obj`` (3,) m/s and
+        ``w_world_obj`` (3,) rad/s (world frame)."""
+        return GraspSession(self, q, qvel, p_world_obj, q_world_obj, v_world_obj, w_world_obj)
+
+    def pad_opening(self, data: mujoco.MjData) -> float:
+        """m between the pads' inner faces along the gripper's closing axis (from ``data``'s geom poses)."""
+        x = data.xmat[self._gripper_base].reshape(3, 3)[:, 0]
+        p0, p1 = data.geom_xpos[self.info.pad_geoms]
+        return float((p0 - p1) @ x - 2 * self._pad_half)
+
+
+class GraspSession:
+    """One grasp in progress (its own ``MjData``); made by :meth:`GraspPhysics.begin`.
+
+    ``data`` is public so callers (and tests) can inspect or perturb the physics state.
+    """
+
+    def __init__(
+        self, physics: GraspPhysics, q, qvel, p_world_obj, q_world_obj, v_world_obj, w_world_obj
+    ) -> None:
+        self.physics = ph = physics
+        m, info = ph.model, ph.info
+        self.data = d = mujoco.MjData(m)
+        self._warn0 = self._warnings()
+        q = np.asarray(q, float).reshape(6)
+        d.qpos[:] = info.home_qpos
+        d.qpos[info.arm_qpos_adr] = q
+        d.qvel[info.arm_dof_adr] = np.asarray(qvel, float).reshape(6)
+        d.qpos[info.finger_qpos_adr] = ph.slide_open
+        self._slide_cmd = ph.slide_open
+        d.ctrl[info.gripper_actuators] = ph.slide_open
+        d.ctrl[ph._arm_act] = q + ph._ff * d.qvel[info.arm_dof_adr]
+        self._q_target = q.copy()
+        self._p_obj = np.asarray(p_world_obj, float).reshape(3).copy()
+        self._q_obj = np.asarray(q_world_obj, float).reshape(4) / np.linalg.norm(q_world_obj)
+        self._set_object(self._p_obj, self._q_obj, v_world_obj, w_world_obj)
+        self.released = False
+        mujoco.mj_forward(m, d)
+        self.released = self._release_now()
+        #: most pads seen touching the object at the end of any control period
+        self.max_pads_in_contact = self._pad_count()
+        #: deepest finger–object penetration (m) at begin
+        self.start_penetration = self._finger_penetration()
+
+    # ------------------------------------------------------------------ stepping
+    def advance(
+        self,
+        q_next: np.ndarray,
+        duration: float,
+        close: bool,
+        p_obj_scripted: np.ndarray | None = None,
+        q_obj_scripted: np.ndarray | None = None,
+        v_obj: np.ndarray | None = None,
+        w_obj: np.ndarray | None = None,
+    ) -> GraspState:
+        """Step physics for one control period of ``duration`` s.
+
+        Args:
+            q_next: (6,) rad, the arm's joint target at the end of the period (the servo targets move
+                linearly from the current target to it).
+            duration: s, rounded to whole physics steps (at least one).
+            close: drive the fingers closed at the 2F-85's speed (else open).
+            p_obj_scripted, q_obj_scripted: the object's scripted pose (m; wxyz) at the end of the
+                period, used while it is still carried; None continues at ``v_obj``/``w_obj``.
+            v_obj, w_obj: its scripted linear (m/s) and angular (rad/s) velocity, world frame; None
+                derives them from the pose change.  All object arguments are ignored once released.
+        Returns:
+            :meth:`state` at the end of the period.
+        """
+        ph, d, m, info = self.physics, self.data, self.physics.model, self.physics.info
+        dt = ph.dt
+        n = max(1, int(round(duration / dt)))
+        T = n * dt
+        q_next = np.asarray(q_next, float).reshape(6)
+        dq = q_next - self._q_target
+        ff = ph._ff * dq / T
+        oa, od = info.object_qpos_adr, info.object_dof_adr
+        carry = not self.released
+        if carry:
+            p0, q0 = self._p_obj, self._q_obj
+            v = None if v_obj is None else np.asarray(v_obj, float).reshape(3)
+            w = None if w_obj is None else np.asarray(w_obj, float).reshape(3)
+            if p_obj_scripted is None:
+                p1 = p0 + T * (v if v is not None else 0.0)
+            else:
+                p1 = np.asarray(p_obj_scripted, float).reshape(3)
+            if q_obj_scripted is None:
+                q1 = q0.copy()
+                if w is not None:
+                    mujoco.mju_quatIntegrate(q1, quat_to_mat(q0).T @ w, T)
+            else:
+                q1 = np.asarray(q_obj_scripted, float) / np.linalg.norm(q_obj_scripted)
+            r_local = np.zeros(3)  # rotation q0 → q1 in q0's frame
+            mujoco.mju_subQuat(r_local, q1, q0)
+            v_lin = (p1 - p0) / T if v is None else v
+            w_body = r_local / T if w is None else quat_to_mat(q0).T @ w  # free joint: body-frame ω
+            dp = p1 - p0
+            qk = np.empty(4)
+        # servo targets for every substep: arm ramp (n, 6) with feed-forward, finger ramp (n,)
+        arm_ref = self._q_target + np.outer(np.arange(1, n + 1) / n, dq) + ff
+        sign = 1.0 if close else -1.0
+        slide = self._slide_cmd + sign * ph.slide_rate * dt * np.arange(1, n + 1)
+        slide = np.clip(slide, ph.slide_open, ph.slide_closed)
+        self._slide_cmd = float(slide[-1])
+        arm_sel, grip_sel, ctrl = ph._arm_ctrl, ph._grip_ctrl, d.ctrl
+        obj_pos, obj_quat = d.qpos[oa : oa + 3], d.qpos[oa + 3 : oa + 7]
+        obj_vel = d.qvel[od : od + 6]
+        if carry:
+            vel6 = np.concatenate([v_lin, w_body])
+        for k in range(n):
+            ctrl[arm_sel] = arm_ref[k]
+            ctrl[grip_sel] = slide[k]
+            if carry:
+                f = k / n
+                obj_pos[:] = p0 + f * dp
+                qk[:] = q0
+                mujoco.mju_quatIntegrate(qk, r_local, f)
+                obj_quat[:] = qk
+                obj_vel[:] = vel6
+            mujoco.mj_step(m, d)
+            if carry and d.ncon and self._release_now():
+                carry = False
+                self.released = True
+        if carry:  # still carried: end exactly on the scripted pose
+            d.qpos[oa : oa + 3] = p1
+            d.qpos[oa + 3 : oa + 7] = q1
+        if not self.released:
+            self._p_obj, self._q_obj = p1, q1
+        self._q_target = q_next
+        st = self.state()
+        self.max_pads_in_contact = max(self.max_pads_in_contact, st.pads_in_contact)
+        return st
+
+    # ------------------------------------------------------------------ readings
+    def state(self) -> GraspState:
+        """The session's current :class:`GraspState`."""
+        ph, d, info = self.physics, self.data, self.physics.info
+        oa = info.object_qpos_adr
+        finite = bool(np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all() and np.isfinite(d.act).all())
+        T_obj = np.full((4, 4), np.nan)
+        if finite:
+            quat = d.qpos[oa + 3 : oa + 7] / np.linalg.norm(d.qpos[oa + 3 : oa + 7])
+            R = np.empty(9)
+            mujoco.mju_quat2Mat(R, quat)
+            T_obj[:3, :3] = R.reshape(3, 3)
+            T_obj[:3, 3] = d.qpos[oa : oa + 3]
+            T_obj[3] = (0.0, 0.0, 0.0, 1.0)
+        tcp = info.tcp_site
+        T_tcp = np.eye(4)
+        T_tcp[:3, :3] = d.site_xmat[tcp].reshape(3, 3)
+        T_tcp[:3, 3] = d.site_xpos[tcp]
+        return GraspState(
+            t=float(d.time),
+            pads_in_contact=self._pad_count(),
+            opening=ph.pad_opening(d),
+            T_world_obj=T_obj,
+            released=self.released,
+            finite=finite,
+            warning=bool(np.any(self._warnings() > self._warn0)),
+            object_height=float(d.qpos[oa + 2]),
+            start_penetration=float(self.start_penetration),
+            q=d.qpos[info.arm_qpos_adr].copy(),
+            T_world_tcp=T_tcp,
+        )
+
+    # ------------------------------------------------------------------ internals
+    def _set_object(self, p, quat, v, w) -> None:
+        d, info = self.data, self.physics.info
+        oa, od = info.object_qpos_adr, info.object_dof_adr
+        d.qpos[oa : oa + 3] = p
+        d.qpos[oa + 3 : oa + 7] = quat
+        d.qvel[od : od + 3] = np.asarray(v, float).reshape(3)
+        d.qvel[od + 3 : od + 6] = quat_to_mat(quat).T @ np.asarray(w, float).reshape(3)
+
+    def _warnings(self) -> np.ndarray:
+        return np.array(self.data.warning.number, copy=True)
+
+    def _finger_object_contacts(self) -> tuple[np.ndarray, np.ndarray]:
+        """Finger geom (pad or back) and depth (m, > 0 = penetration) of each finger–object contact."""
+        n = self.data.ncon
+        if n == 0:
+            return _EMPTY_I, _EMPTY_F
+        g = self.data.contact.geom[:n]
+        ph = self.physics
+        fin, obj = ph._geom_is_finger[g], ph._geom_is_obj[g]
+        a, b = fin[:, 0] & obj[:, 1], fin[:, 1] & obj[:, 0]
+        sel = a | b
+        if not sel.any():
+            return _EMPTY_I, _EMPTY_F
+        geom = np.where(a, g[:, 0], g[:, 1])[sel]
+        return geom, -self.data.contact.dist[:n][sel]
+
+    def _release_now(self) -> bool:
+        if self.physics.release == "first_touch":
+            return self._finger_object_contacts()[0].size > 0
+        return self._pad_count() == 2
+
+    def _finger_penetration(self) -> float:
+        _, depth = self._finger_object_contacts()
+        if depth.size == 0:
+            return 0.0
+        return float(max(0.0, depth.max())) if np.isfinite(depth).all() else float("inf")
+
+    def _pad_count(self) -> int:
+        geom, _ = self._finger_object_contacts()
+        if geom.size == 0:
+            return 0
+        pad = self.physics._pad_of_geom[geom]
+        return int((pad == 0).any()) + int((pad == 1).any())
+
+
+__all__ = [
+    "HOLD_REASONS",
+    "RELEASE_RULES",
+    "GraspPhysics",
+    "GraspSession",
+    "GraspState",
+    "HoldVerdict",
+    "dls_joint_velocity",
+    "flange_jacobian",
+    "judge_hold",
+    "lift_duration",
+    "lift_profile",
+]

@@ -1,0 +1,104 @@
+"""Many objects in one batch: one :class:`~karl.task.env.BatchedEnv` per object, stepped together.
+
+Each object needs its own MuJoCo model (geometry, grasp pool, keypoints), so a batch over a
+distribution of shapes is a list of single-object envs, each with a contiguous block of the env
+slots.  :class:`MultiObjectEnv` offers the :class:`BatchedEnv` interface the SB3 and gymnasium
+views and the evaluation read (``step``, ``reset``, ``seed`` and the per-env state arrays, which
+it concatenates), so training over the object distribution needs no other change.
+Object ``k`` keys its episodes with row ``1000 · row + k``, so episodes stay reproducible.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from karl.task.config import EnvConfig
+from karl.task.env import BatchedEnv, StepResult
+from karl.task.rewards import RewardWeights
+
+#: Per-env arrays concatenated over the sub-envs (the attributes the views and evaluation read).
+_ARRAYS = (
+    "outcome", "time_to_grasp", "ever_lost", "success", "visible", "has_pose", "collision", "dist", "rot_err",
+    "phase", "closed", "attempts", "closures", "premature", "peak_tcp_speed", "tcp_speed", "lost_time", "steps",
+    "episode_index", "q", "qvel", "_obs",
+)
+
+
+def object_names(cfg: EnvConfig) -> list[str]:
+    """The objects ``cfg.object`` stands for: a name, an alias, or a set (``train``, ``heldout`` …)."""
+    from karl.objects.sets import resolve_objects
+
+    return resolve_objects(cfg.object)
+
+
+def make_env(num_envs: int, cfg: EnvConfig | None = None, reward_weights: RewardWeights | None = None,
+             *, seed: int | None = 0, obj=None, row: int = 0):
+    """A :class:`BatchedEnv` for one object, a :class:`MultiObjectEnv` for a set of them."""
+    from karl.task.config import load_env_config
+
+    cfg = cfg or load_env_config()
+    if obj is not None:
+        return BatchedEnv(num_envs, cfg, reward_weights, seed=seed, obj=obj, row=row)
+    names = object_names(cfg)
+    if len(names) == 1:
+        return BatchedEnv(num_envs, dataclasses.replace(cfg, object=names[0]), reward_weights, seed=seed, row=row)
+    return MultiObjectEnv(num_envs, cfg, names, reward_weights, seed=seed, row=row)
+
+
+class MultiObjectEnv:
+    """``num_envs`` slots split as evenly as possible over ``names`` (module docstring)."""
+
+    def __init__(self, num_envs: int, cfg: EnvConfig, names: list[str], reward_weights: RewardWeights | None = None,
+                 *, seed: int | None = 0, row: int = 0) -> None:
+        if num_envs < len(names):
+            names = names[:num_envs]
+        counts = np.full(len(names), num_envs // len(names))
+        counts[: num_envs % len(names)] += 1
+        # one collision worker process per object would oversubscribe the cores
+        sub_cfg = [dataclasses.replace(cfg, object=nm, collision_worker=False) for nm in names]
+        self.envs = [BatchedEnv(int(c), sc, reward_weights, seed=seed, row=1000 * row + k)
+                     for k, (c, sc) in enumerate(zip(counts, sub_cfg))]
+        self.names = names
+        self.cfg = cfg
+        self.n = int(num_envs)
+        self.bounds = np.concatenate([[0], np.cumsum(counts)])
+        self.object_id = np.repeat(np.arange(len(names)), counts)
+
+    def __getattr__(self, name: str):
+        if name in _ARRAYS:
+            return np.concatenate([getattr(e, name) for e in self.envs], axis=0)
+        if name == "episode_term_sums":
+            return np.concatenate([e.episode_term_sums for e in self.envs], axis=1)
+        raise AttributeError(name)
+
+    def _split(self, idx: np.ndarray):
+        for k, e in enumerate(self.envs):
+            lo, hi = self.bounds[k], self.bounds[k + 1]
+            sel = idx[(idx >= lo) & (idx < hi)]
+            yield k, e, sel - lo
+
+    def seed(self, seed: int | None, row: int | None = None) -> None:
+        for k, e in enumerate(self.envs):
+            e.seed(seed, None if row is None else 1000 * row + k)
+
+    def reset(self, idx: np.ndarray) -> np.ndarray:
+        idx = np.asarray(idx, int).reshape(-1)
+        for _, e, local in self._split(idx):
+            if local.size:
+                e.reset(local)
+        return self._obs
+
+    def step(self, action: np.ndarray) -> StepResult:
+        a = np.asarray(action)
+        parts = [e.step(a[self.bounds[k]: self.bounds[k + 1]]) for k, e in enumerate(self.envs)]
+        terms = {k: np.concatenate([p.terms[k] for p in parts]) for k in parts[0].terms}
+        return StepResult(
+            np.concatenate([p.obs for p in parts]), np.concatenate([p.reward for p in parts]),
+            np.concatenate([p.terminated for p in parts]), np.concatenate([p.truncated for p in parts]), terms,
+        )
+
+    def close(self) -> None:
+        for e in self.envs:
+            e.close()

@@ -1,0 +1,176 @@
+"""The real task: arm limits, the grasp as an event, per-episode seeding, losses and recovery."""
+
+import numpy as np
+import pytest
+
+from karl.control.pbvs import PBVSController
+from karl.eval.episodes import run_episodes
+from karl.task.config import load_env_config
+from karl.task.env import BatchedEnv
+from karl.task.grasp_event import PHASE_CLOSING, PHASE_OPEN, PHASE_REOPENING
+from karl.task.observation import obs_dim
+from karl.task.outcomes import OUTCOME_COLLISION, OUTCOME_SUCCESS, OUTCOME_TIMEOUT, OUTCOME_TRACKING
+
+
+def _pbvs(sim, obs):
+    return PBVSController().act(sim)
+
+
+def test_random_actions_never_break_the_cell_safe_limits():
+    cfg = load_env_config().replace(terminate_on_collision=False, episode_time=6.0)
+    sim = BatchedEnv(32, cfg, seed=5)
+    rng = np.random.default_rng(0)
+    qvel_prev = sim.qvel.copy()
+    for _ in range(cfg.max_steps):
+        sim.step(rng.uniform(-1, 1, (32, 7)) * np.array([1, 1, 1, 1, 1, 1, 0]))
+        assert np.abs(sim.qvel).max() <= 1.05 + 1e-9
+        assert np.abs(sim.qvel - qvel_prev).max() <= 1.4 * cfg.dt + 1e-9
+        qvel_prev = sim.qvel.copy()
+    # TCP speed measured from the positions the env integrated: within 2 % of 0.25 m/s
+    assert 0.15 < sim.peak_tcp_speed.max() <= 0.25 * 1.02
+
+
+def test_rated_profile_moves_faster_than_cell_safe():
+    peaks = {}
+    for profile in ("cell_safe", "ur5e_rated"):
+        cfg = load_env_config().replace(limit_profile=profile, terminate_on_collision=False, episode_time=3.0)
+        sim = BatchedEnv(16, cfg, seed=1)
+        a = np.zeros((16, 7))
+        a[:, 0] = 1.0  # base joint at full command: the whole arm swings
+        for _ in range(cfg.max_steps):
+            sim.step(a)
+        peaks[profile] = sim.peak_tcp_speed.max()
+    assert peaks["cell_safe"] <= 0.255 and peaks["ur5e_rated"] > 0.5
+
+
+def test_unknown_limit_profile_is_one_line_error():
+    from karl.errors import UnknownNameError
+
+    with pytest.raises(UnknownNameError, match="cell_safe"):
+        load_env_config().replace(limit_profile="turbo")
+
+
+def test_observation_layouts():
+    for layout, dim in ((1, 49), (2, 51)):
+        sim = BatchedEnv(2, load_env_config().replace(obs_layout=layout), seed=0)
+        assert sim._obs.shape == (2, dim) == (2, obs_dim(layout))
+    sim = BatchedEnv(2, load_env_config(), seed=0)
+    assert np.all(sim._obs[:, 49] <= 1.0) and np.all(sim._obs[:, 50] == 0.0)  # fresh pose: τ = 0
+
+
+def test_closure_takes_the_closing_time_and_pbvs_grasps_with_the_kinematic_judge():
+    cfg = load_env_config().replace(object_start="near", motions={"linear": 1.0}, episode_time=20.0,
+                                    tracking_failure_after=3.0)
+    res = run_episodes(_pbvs, cfg, 16, n_envs=16, seed=3)
+    ok = res.outcome_codes == OUTCOME_SUCCESS
+    assert ok.mean() >= 0.5
+    sim = BatchedEnv(1, cfg, seed=0)
+    # a grasp lasts at least closing + settle + lift + hold (≈ 0.57 + 0.2 + 0.6 + 1.0 s)
+    assert np.all(res.times_to_grasp[ok] >= sim.closing_time + sim.lift_time)
+    assert sim.closing_time == pytest.approx(0.085 / 0.15)
+
+
+def test_a_closure_far_from_the_object_fails_and_reopens():
+    cfg = load_env_config().replace(motions={"static": 1.0}, terminate_on_collision=False)
+    sim = BatchedEnv(4, cfg, seed=0)
+    a = np.zeros((4, 7))
+    a[:, 6] = 1.0
+    sim.step(a)
+    assert np.all(sim.phase == PHASE_CLOSING) and sim.closed.all()
+    n_close = int(np.ceil(sim.closing_time / cfg.dt))
+    a[:, 6] = -1.0
+    for _ in range(n_close):
+        sim.step(a)
+    assert np.all(sim.phase == PHASE_REOPENING) and np.all(sim.attempts == 1) and not sim.success.any()
+    for _ in range(n_close):
+        sim.step(a)
+    assert np.all(sim.phase == PHASE_OPEN) and not sim.closed.any()
+
+
+def test_collision_on_the_success_step_outranks_it():
+    cfg = load_env_config().replace(object_start="near", motions={"static": 1.0}, tracking_failure_after=3.0)
+    sim = BatchedEnv(8, cfg, seed=2)
+    for _ in range(cfg.max_steps):
+        a = PBVSController().act(sim)
+        r = sim.step(a)
+        held = sim.success & r.terminated
+        if held.any():
+            break
+    # force a collision on the step that succeeds
+    held_now = r.terminated & (sim.outcome == OUTCOME_SUCCESS)
+    assert held_now.any()
+    sim.collision[:] = True
+    term, _ = sim._terminate(held_now, 1.0)
+    assert np.all(sim.outcome[held_now] == OUTCOME_COLLISION)
+
+
+def test_episode_k_is_the_same_whatever_the_batch_and_the_control_rate():
+    base = load_env_config().replace(motions={"random": 0.5, "disruptive": 0.5}, blackout_prob=0.5)
+    a = BatchedEnv(3, base, seed=11)
+    b = BatchedEnv(7, base.replace(control_hz=20.0), seed=11)
+    # episode 2 sits in slot 2 of both: same start pose, object start and blackout schedule
+    assert np.allclose(a.q[2], b.q[2])
+    assert np.allclose(a.motion.p_world_obj[2], b.motion.p_world_obj[2])
+    assert np.allclose(a.blackout[2], b.blackout[2])
+    # reset slot 0 of b: it gets episode 7, a's slot 0 reset 4 times gets episodes 3..6 then 7
+    b.reset(np.array([0]))
+    for _ in range(5):
+        a.reset(np.array([0]))
+    assert a.episode_index[0] == b.episode_index[0] == 7
+    assert np.allclose(a.q[0], b.q[0]) and np.allclose(a.motion.p_world_obj[0], b.motion.p_world_obj[0])
+    c = BatchedEnv(3, base, seed=12)
+    assert not np.allclose(a.motion.p_world_obj[2], c.motion.p_world_obj[2])
+
+
+def _long_blackout(cfg):
+    return cfg.replace(motions={"static": 1.0}, blackout_prob=1.0, blackout_start=[0.5, 0.5],
+                       blackout_time=[1.5, 1.5], tracking_failure_after=3.0, terminate_on_collision=False,
+                       episode_time=8.0)
+
+
+def test_earl_never_recovers_a_long_loss_and_fails_tracking():
+    cfg = _long_blackout(load_env_config()).replace(reacquire="none", lost_pose_source="last", grasp_guard=False)
+    sim = BatchedEnv(8, cfg, seed=0)
+    a = np.zeros((8, 7))
+    a[:, 6] = -1
+    outcomes = np.zeros(8, int)
+    for _ in range(cfg.max_steps):
+        r = sim.step(a)
+        outcomes = np.where((outcomes == 0) & (r.terminated | r.truncated), sim.outcome, outcomes)
+    # the mask returns after 2 s (the camera still looks at the static object) but the pose never does
+    assert np.all(outcomes == OUTCOME_TRACKING)
+
+
+def test_karl_re_registers_after_a_long_loss():
+    cfg = _long_blackout(load_env_config())
+    sim = BatchedEnv(8, cfg, seed=0)
+    a = np.zeros((8, 7))
+    a[:, 6] = -1
+    outcomes = np.zeros(8, int)
+    for _ in range(cfg.max_steps):
+        r = sim.step(a)
+        outcomes = np.where((outcomes == 0) & (r.terminated | r.truncated), sim.outcome, outcomes)
+    assert np.all(sim.reacq.attempts >= 1)
+    # a static object and an EKF mean on it: the seeded registration recovers it in time in most episodes
+    assert np.mean(outcomes == OUTCOME_TIMEOUT) >= 0.75
+    assert np.mean(sim.reacq.recoveries >= 1) >= 0.75
+
+
+def test_short_gaps_are_bridged_by_the_tracker_without_registration():
+    cfg = _long_blackout(load_env_config()).replace(blackout_time=[0.2, 0.2], reacquire="none")
+    sim = BatchedEnv(4, cfg, seed=0)
+    a = np.zeros((4, 7))
+    a[:, 6] = -1
+    for _ in range(cfg.max_steps):
+        r = sim.step(a)
+    assert np.all(sim.outcome == OUTCOME_TIMEOUT) and np.all(r.truncated)
+
+
+@pytest.mark.slow
+def test_physics_judge_accepts_pbvs_grasps_inside_the_episode():
+    cfg = load_env_config().replace(object_start="near", motions={"linear": 1.0}, episode_time=20.0,
+                                    tracking_failure_after=3.0, judge="physics")
+    res = run_episodes(_pbvs, cfg, 8, n_envs=8, seed=3)
+    ok = res.outcome_codes == OUTCOME_SUCCESS
+    assert ok.mean() >= 0.5
+    assert np.all(res.times_to_grasp[ok] >= 0.085 / 0.15 + 0.2 + 0.4 + 1.0 - 0.1)
