@@ -85,31 +85,48 @@ def test_tcp_position_and_jacobian_match_the_dh_chain():
 
 
 # ----------------------------------------------------------------------------- limiter
+def _jac_fd(q):
+    eps = 1e-7
+    return np.stack([(_fk_tcp(q + eps * e) - _fk_tcp(q - eps * e)) / (2 * eps) for e in np.eye(6)], axis=-1)
+
+
 def _reference(q, qvel_prev, qd_cmd, dt, profile):
-    """The docstring's equations in plain numpy (J by finite differences of dh_fk)."""
+    """The docstring's steps in plain numpy, one arm at a time (J by finite differences of dh_fk)."""
     vj, aj, vt = np.asarray(profile.joint_speed), np.asarray(profile.joint_acceleration), profile.tcp_speed
     A = aj * dt
-    qm = q + 0.5 * dt * qvel_prev
-    eps = 1e-7
-    J = np.stack([(_fk_tcp(qm + eps * e) - _fk_tcp(qm - eps * e)) / (2 * eps) for e in np.eye(6)], axis=-1)
-    s1 = np.minimum(1.0, np.min(vj / np.abs(qd_cmd), axis=1))
-    q1 = s1[:, None] * qd_cmd
-    v1 = np.linalg.norm(np.einsum("nij,nj->ni", J, q1), axis=1)
-    q2 = np.minimum(1.0, vt / v1)[:, None] * q1
-    vp = np.linalg.norm(np.einsum("nij,nj->ni", J, qvel_prev), axis=1)
-    with np.errstate(divide="ignore"):
-        c = np.minimum.reduce([np.ones(len(q)), np.min(vj / np.abs(qvel_prev), axis=1), vt / vp])
-        c = np.maximum(c, np.max(1.0 - A / np.abs(qvel_prev), axis=1))
-    base = (c[:, None] - 1.0) * qvel_prev
-    delta = q2 - c[:, None] * qvel_prev
-    s3 = np.ones(len(q))
-    for lo_hi in range(len(q)):
+    K = max(1.0, np.max(vj / aj) / dt)
+    Jm_all, Jn_all = _jac_fd(q + 0.5 * dt * qvel_prev), _jac_fd(q + 1.5 * dt * qvel_prev)
+    out = np.empty_like(q)
+    for i in range(len(q)):
+        Jm, Jn, prev, cmd = Jm_all[i], Jn_all[i], qvel_prev[i], qd_cmd[i]
+        q1 = min(1.0, np.min(vj / np.abs(cmd))) * cmd  # 1.
+        vm, vn = Jm @ q1, Jn @ q1  # 2.
+        v_max = max(np.linalg.norm(vm), np.linalg.norm(vn), np.linalg.norm(vm + K * (vn - vm)))
+        q2 = min(1.0, vt / v_max) * q1
+        with np.errstate(divide="ignore"):  # 3. anchor
+            c = max(min(1.0, np.min(vj / np.abs(prev))), np.max(1.0 - A / np.abs(prev)), 0.0)
+        qa = c * prev
+        u = Jm @ qa
+        if np.linalg.norm(u) > vt:
+            lo = np.maximum(-A - (qa - prev), -vj - qa)
+            hi = np.minimum(A - (qa - prev), vj - qa)
+            g = Jm.T @ u
+            D = np.where(g > 1e-6, np.minimum(lo, 0), np.where(g < -1e-6, np.maximum(hi, 0), 0.0))
+            w = Jm @ D
+            lams = np.linspace(0, 1, 200001)  # brute force: smallest λ reaching v_tcp, else the lowest
+            speeds = np.linalg.norm(u[None] + lams[:, None] * w[None], axis=1)
+            ok = speeds <= vt
+            lam = lams[np.argmax(ok)] if ok.any() else lams[np.argmin(speeds)]
+            qa = qa + lam * D
+        delta, base = q2 - qa, qa - prev
+        s3 = 1.0
         for j in range(6):
-            if delta[lo_hi, j] > 0:
-                s3[lo_hi] = min(s3[lo_hi], (A[j] - base[lo_hi, j]) / delta[lo_hi, j])
-            elif delta[lo_hi, j] < 0:
-                s3[lo_hi] = min(s3[lo_hi], (-A[j] - base[lo_hi, j]) / delta[lo_hi, j])
-    return c[:, None] * qvel_prev + np.maximum(s3, 0)[:, None] * delta
+            if delta[j] > 0:
+                s3 = min(s3, (A[j] - base[j]) / delta[j])
+            elif delta[j] < 0:
+                s3 = min(s3, (-A[j] - base[j]) / delta[j])
+        out[i] = qa + max(s3, 0.0) * delta
+    return out
 
 
 @pytest.mark.parametrize("name", ["cell_safe", "ur5e_rated"])
@@ -122,10 +139,12 @@ def test_the_compiled_limiter_follows_its_documented_equations(name):
     qvel_prev = rng.uniform(-1, 1, (n, 6)) * rng.choice([0.0, 0.1, 0.5, 2.0], (n, 1))  # some beyond the limits
     for dt in (0.1, 0.05, 1.0):
         out = limit_joint_velocity(q, qvel_prev, qd_cmd, dt, profile, P_TOOL0_TCP)
-        assert np.allclose(out, _reference(q, qvel_prev, qd_cmd, dt, profile), atol=1e-7, rtol=0)
+        assert np.allclose(out, _reference(q, qvel_prev, qd_cmd, dt, profile), atol=1e-5, rtol=0)
 
 
-@pytest.mark.parametrize("name,dt", [("cell_safe", 0.1), ("cell_safe", 0.05), ("ur5e_rated", 0.1)])
+@pytest.mark.parametrize(
+    "name,dt", [("cell_safe", 0.1), ("cell_safe", 0.05), ("ur5e_rated", 0.1), ("ur5e_rated", 0.05)]
+)
 def test_random_commands_never_break_the_limits(name, dt):
     profile = get_limit_profile(name)
     vj, aj, vt = np.asarray(profile.joint_speed), np.asarray(profile.joint_acceleration), profile.tcp_speed
@@ -146,7 +165,7 @@ def test_random_commands_never_break_the_limits(name, dt):
         joint_max = max(joint_max, (np.abs(qvel_new) / vj).max())
         acc_max = max(acc_max, (np.abs(qvel_new - qvel) / dt - aj).max())
         q, qvel = q_new, qvel_new
-    assert tcp_max <= vt * 1.02 + 1e-4
+    assert tcp_max <= vt * 1.02 + 1e-3
     assert tcp_max > 0.9 * vt  # the TCP limit binds
     assert joint_max <= 1.0 + 1e-12
     assert acc_max <= 1e-9

@@ -192,6 +192,11 @@ def test_unknown_object_falls_back_to_default(synthetic):
     np.testing.assert_array_equal(a[1], b[1])
     assert not np.array_equal(a[1], c[1])
     assert synthetic.table("banana") is synthetic.object[DEFAULT_TABLE]
+    # one object for all envs: a name, an index, or a broadcast view
+    for one in ("mug", 1, np.broadcast_to(synthetic.object_index("mug"), (N,))):
+        d = synthetic.sample(one, seeded, pos, rot, u)
+        np.testing.assert_array_equal(d[0], c[0])
+        np.testing.assert_array_equal(d[1], c[1])
 
 
 def test_sampler_rejects_bad_input(synthetic):

@@ -1,11 +1,17 @@
-"""``karl bench sim``: batched env throughput, PPO throughput ratio, memory.
+"""``karl bench sim``: batched env throughput, PPO throughput ratio, memory, machine conditions.
 
-* **Raw throughput**: random actions on ``KarlVecEnv`` (kinematic mode, all per-step work
-  included: motion, FK, visibility, oracle perception + EKF, grasp selection, MuJoCo
-  collisions, reward, auto-reset), in env-steps per second; with the collision worker
-  process (the default for training) and without it.
-* **PPO ratio**: SB3 PPO's ``learn`` throughput on this env, run as ``karl train`` runs it
-  (collision worker, one torch thread during rollouts), divided by PPO's throughput on a
+* **Raw throughput**: random actions on ``KarlVecEnv`` (``config/env.toml``, kinematic judge,
+  all per-step work included: arm limits, motion, FK, oracle perception + re-acquisition + EKF,
+  grasp selection, MuJoCo collisions, grasp event, reward, auto-reset), in env-steps per second
+  (one batch step = ``num_envs`` env-steps); with the collision worker process (the default for
+  training) and without it.  ``repeats`` timed windows, alternating between the two set-ups;
+  the median is the headline, min and max the spread.  Every step is timed (per-step
+  percentiles), numba compiles inside a window are counted, and each window records the cores
+  other processes kept busy meanwhile (:class:`MachineProbe`): on a shared 2-core machine that,
+  not the simulator, decides most of the spread.
+* **PPO ratio**: SB3 PPO's ``learn`` throughput on this env at the final curriculum stage's
+  training set-up (``karl train``: its env, reward weights and PPO settings, kinematic judge,
+  collision worker, one torch thread during rollouts), divided by PPO's throughput on a
   zero-cost VecEnv with the same spaces and the same hyper-parameters at its best (SB3's
   default threading or karl's, whichever is faster), measured in the same run, so the ratio
   says how much the simulator costs on top of PPO itself.  The zero-cost env replays a
@@ -14,19 +20,24 @@
   the degenerate data, is reported too.
 * **Memory**: resident set size increase for building the 1024-env batch, plus the
   collision worker's whole resident set.
+* **Machine**: cores, CPU model, the clock /proc shows, and :func:`reference_ms`, a fixed
+  single-thread workload timed before and after, to tell a slower machine from a slower sim.
 """
 
 from __future__ import annotations
 
 import gc
+import os
+import sys
 import time
 from typing import Any
 
 import numpy as np
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
-from karl.task.config import load_env_config
-from karl.task.vec_env import ACTION_SPACE, OBSERVATION_SPACE, KarlVecEnv
+from karl.task.config import EnvConfig, load_env_config
+from karl.task.observation import OBS_LAYOUT
+from karl.task.vec_env import ACTION_SPACE, KarlVecEnv, observation_space
 
 
 def rss_mib(pid: int | str = "self") -> float:
@@ -54,10 +65,12 @@ class ZeroCostVecEnv(VecEnv):
     ones, so the replay isolates the simulator's cost; both baselines are reported.)
     """
 
-    def __init__(self, num_envs: int, episode_len: int = 350, recording: dict | None = None) -> None:
+    def __init__(self, num_envs: int, episode_len: int = 350, recording: dict | None = None,
+                 obs_layout: int = OBS_LAYOUT) -> None:
         self.render_mode = None
-        super().__init__(num_envs, OBSERVATION_SPACE, ACTION_SPACE)
-        self._obs = np.zeros((num_envs, OBSERVATION_SPACE.shape[0]), np.float32)
+        space = observation_space(recording["layout"] if recording is not None else obs_layout)
+        super().__init__(num_envs, space, ACTION_SPACE)
+        self._obs = np.zeros((num_envs, space.shape[0]), np.float32)
         self._t = np.zeros(num_envs, int)
         self._len = episode_len
         self._rec = recording
@@ -102,39 +115,234 @@ class ZeroCostVecEnv(VecEnv):
         return [False] * self.num_envs
 
 
-def bench_raw(num_envs: int = 1024, steps: int = 100, seed: int = 0, worker: bool = True) -> dict[str, float]:
-    gc.collect()
-    rss0 = rss_mib()
-    env = KarlVecEnv(num_envs, load_env_config().replace(collision_worker=worker), seed=seed)
-    rss1 = rss_mib()
-    rng = np.random.default_rng(seed)
-    env.reset()
-    actions = rng.uniform(-1, 1, (steps + 5, num_envs, 7)).astype(np.float32)
-    for k in range(5):
-        env.step(actions[k])
-    t = time.perf_counter()
-    for k in range(steps):
-        env.step(actions[5 + k])
-    dt = time.perf_counter() - t
-    proc = env.sim._worker
-    rss_worker = rss_mib(proc.pid) if proc is not None else 0.0
-    out = {
-        "num_envs": num_envs,
-        "steps": steps,
-        "env_steps_per_s": num_envs * steps / dt,
-        "ms_per_batch_step": 1e3 * dt / steps,
-        "rss_mib_for_envs": rss1 - rss0 + rss_worker,
-        "rss_mib_worker": rss_worker,
-        "rss_mib_total": rss_mib(),
-        "collision_worker": worker,
-    }
-    env.close()
-    return out
+# ---------------------------------------------------------------- machine conditions
+def _cpu_jiffies() -> tuple[int, int, int]:
+    """(busy, total, steal) jiffies over all cores since boot, from /proc/stat."""
+    try:
+        with open("/proc/stat") as f:
+            v = [int(x) for x in f.readline().split()[1:]]
+    except OSError:
+        return 0, 0, 0
+    total = sum(v[:8])
+    return total - v[3] - v[4], total, v[7]
 
 
-def _ppo_rate(venv: VecEnv, n_steps: int, batch_size: int, iterations: int, seed: int, phase_threads: bool) -> float:
-    """SB3 PPO ``learn`` steps/s after one warm-up iteration; ``phase_threads``: with
-    :class:`~karl.control.train.PhaseThreads` (one torch thread during rollouts), as ``karl train``."""
+def _proc_jiffies(pid: int | str = "self") -> int:
+    """utime + stime (jiffies) of one process, from /proc/<pid>/stat (0 if unreadable)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return int(fields[11]) + int(fields[12])
+    except (OSError, IndexError, ValueError):
+        return 0
+
+
+class MachineProbe:
+    """What else the machine did during a timed window: the cores other processes kept busy
+    (all busy time on the machine minus this process's and ``pids``' own), the hypervisor's
+    steal, and the 1-minute load average at the start.  Jiffy resolution (10 ms) limits it to
+    windows of a second or more."""
+
+    def __init__(self, pids: tuple[int, ...] = ()) -> None:
+        self.pids = pids
+
+    def __enter__(self) -> "MachineProbe":
+        self.load1 = os.getloadavg()[0]
+        self._own0 = _proc_jiffies() + sum(_proc_jiffies(p) for p in self.pids)
+        self._busy0, self._total0, self._steal0 = _cpu_jiffies()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        busy, total, steal = _cpu_jiffies()
+        own = _proc_jiffies() + sum(_proc_jiffies(p) for p in self.pids)
+        cores = os.cpu_count() or 1
+        span = max(total - self._total0, 1) / cores  # jiffies of wall time per core
+        self.other_cores = max(0.0, (busy - self._busy0) - (own - self._own0)) / span
+        self.steal_cores = (steal - self._steal0) / span
+
+    def as_dict(self) -> dict[str, float]:
+        return {"load1_at_start": round(self.load1, 2), "other_processes_cores": round(self.other_cores, 2),
+                "steal_cores": round(self.steal_cores, 3)}
+
+
+def reference_ms(reps: int = 3) -> float:
+    """A fixed single-thread CPU workload (pure Python arithmetic + small numpy products, the
+    mix of a control step), best of ``reps``, in ms: a yardstick for the machine's speed at
+    the moment, to tell a slower machine from a slower simulator."""
+    a = np.random.default_rng(0).normal(size=(64, 64))
+    best = np.inf
+    for _ in range(reps):
+        t = time.perf_counter()
+        x = 0.0
+        for i in range(100_000):
+            x += i * 1e-9
+        for _ in range(300):
+            a = np.tanh(a @ a.T * 1e-3)
+        best = min(best, time.perf_counter() - t)
+    return 1e3 * best
+
+
+def machine_info() -> dict[str, Any]:
+    """Cores, CPU model and nominal clock (a VM shows the host's, not its current turbo state)."""
+    model, mhz = "", []
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name") and not model:
+                    model = line.split(":", 1)[1].strip()
+                elif line.startswith("cpu MHz"):
+                    mhz.append(float(line.split(":", 1)[1]))
+    except OSError:
+        pass
+    freq = None
+    try:
+        with open("/sys/devices/system/cpu/cpu0/cpufreq/scaling_cur_freq") as f:
+            freq = int(f.read()) / 1e3
+    except OSError:
+        pass
+    return {"cores": os.cpu_count(), "cpu_model": model, "cpuinfo_mhz": mhz,
+            "cpufreq_mhz": freq, "reference_ms": reference_ms()}
+
+
+def _numba_signatures() -> int:
+    """Compiled signatures of every numba dispatcher in karl's loaded modules: if the count
+    grows during a timed window, a kernel was compiled (or loaded from cache) inside it."""
+    from numba.core.dispatcher import Dispatcher
+
+    n = 0
+    for name, mod in list(sys.modules.items()):
+        if not name.startswith("karl") or mod is None:
+            continue
+        for v in list(vars(mod).values()):
+            if isinstance(v, Dispatcher):
+                n += len(v.signatures)
+    return n
+
+
+def spread(values: list[float]) -> dict[str, float]:
+    """Median, min and max of repeated measurements."""
+    v = np.asarray(values, float)
+    return {"median": float(np.median(v)), "min": float(v.min()), "max": float(v.max())}
+
+
+# ---------------------------------------------------------------- raw throughput
+class RawRun:
+    """One batched env under random actions, timed in windows of ``steps`` batch steps.
+
+    The first :data:`WARMUP` steps (numba kernels loading from the on-disk cache or compiling,
+    first-touch allocations, the collision worker's first pass) are timed apart.  Every
+    step is timed, so a stray slow step (a compile, a page fault, another process) shows in
+    the per-step percentiles instead of hiding in the mean.  ``steps`` counts batch steps;
+    one batch step is ``num_envs`` env-steps (auto-resets included, nothing counted twice).
+    """
+
+    WARMUP = 5
+
+    def __init__(self, num_envs: int, steps: int, seed: int, worker: bool, cfg: EnvConfig | None = None) -> None:
+        gc.collect()
+        rss0 = rss_mib()
+        t = time.perf_counter()
+        self.env = KarlVecEnv(num_envs, (cfg or load_env_config()).replace(collision_worker=worker), seed=seed)
+        self.build_s = time.perf_counter() - t
+        self.rss_envs = rss_mib() - rss0
+        self.num_envs, self.steps, self.worker = num_envs, steps, worker
+        self._rng = np.random.default_rng(seed)
+        self.env.reset()
+        proc = self.env.sim._worker if worker else None
+        self.worker_pid = proc.pid if proc is not None else None
+        sig0 = _numba_signatures()
+        t = time.perf_counter()
+        for _ in range(self.WARMUP):
+            self.env.step(self._actions())
+        self.warmup_s = time.perf_counter() - t
+        self.compiled_in_warmup = _numba_signatures() - sig0
+        self.windows: list[dict[str, Any]] = []
+        self.step_ms: list[float] = []
+
+    def _actions(self) -> np.ndarray:
+        return self._rng.uniform(-1, 1, (self.num_envs, 7)).astype(np.float32)
+
+    def window(self) -> dict[str, Any]:
+        actions = [self._actions() for _ in range(self.steps)]
+        sig0 = _numba_signatures()
+        per = np.zeros(self.steps)
+        clock = time.perf_counter
+        with MachineProbe((self.worker_pid,) if self.worker_pid else ()) as probe:
+            t0 = clock()
+            for k in range(self.steps):
+                t = clock()
+                self.env.step(actions[k])
+                per[k] = clock() - t
+            dt = clock() - t0
+        self.step_ms += (1e3 * per).tolist()
+        w = {"env_steps_per_s": self.num_envs * self.steps / dt, "ms_per_batch_step": 1e3 * dt / self.steps,
+             "compiled_kernels": _numba_signatures() - sig0, **probe.as_dict()}
+        self.windows.append(w)
+        return w
+
+    def summary(self) -> dict[str, Any]:
+        rss_worker = rss_mib(self.worker_pid) if self.worker_pid else 0.0
+        rates = [w["env_steps_per_s"] for w in self.windows]
+        p = np.percentile(self.step_ms, (50, 90, 99, 100)) if self.step_ms else [np.nan] * 4
+        return {
+            "num_envs": self.num_envs, "steps": self.steps, "repeats": len(self.windows),
+            "env_steps_per_s": float(np.median(rates)),
+            "env_steps_per_s_spread": spread(rates),
+            "ms_per_batch_step": float(np.median([w["ms_per_batch_step"] for w in self.windows])),
+            "step_ms_percentiles": dict(zip(("p50", "p90", "p99", "max"), map(float, p))),
+            "warmup_s": self.warmup_s, "compiled_kernels_in_warmup": self.compiled_in_warmup,
+            "build_s": self.build_s,
+            "rss_mib_for_envs": self.rss_envs + rss_worker, "rss_mib_worker": rss_worker, "rss_mib_total": rss_mib(),
+            "collision_worker": self.worker, "windows": self.windows,
+        }
+
+    def close(self) -> None:
+        self.env.close()
+
+
+def bench_raw(num_envs: int = 1024, steps: int = 100, seed: int = 0, worker: bool = True,
+              repeats: int = 1) -> dict[str, Any]:
+    """Random-action throughput of one env set-up: median, min, max over ``repeats`` windows."""
+    run = RawRun(num_envs, steps, seed, worker)
+    try:
+        for _ in range(repeats):
+            run.window()
+        return run.summary()
+    finally:
+        run.close()
+
+
+def bench_raw_pair(num_envs: int = 1024, steps: int = 100, seed: int = 0, repeats: int = 3) -> dict[str, Any]:
+    """With and without the collision worker, windows alternating so that a busy spell on the
+    machine hits both set-ups alike (the memory figures come from building each in turn)."""
+    runs = [RawRun(num_envs, steps, seed, worker=True)]
+    try:
+        runs.append(RawRun(num_envs, steps, seed, worker=False))
+        for _ in range(repeats):
+            for r in runs:
+                r.window()
+        return {"raw": runs[0].summary(), "raw_single_process": runs[1].summary()}
+    finally:
+        for r in runs:
+            r.close()
+
+
+# ---------------------------------------------------------------- PPO ratio
+def training_setup(curriculum: str = "karl", stage: int | None = None):
+    """``(env config, reward weights, PPO config)`` of a curriculum stage as ``karl train`` builds
+    it (default: the final stage), with the kinematic judge and the collision worker."""
+    from karl.control.curriculum import load_curriculum
+
+    cur = load_curriculum(curriculum)
+    st = cur.stages[-1] if stage is None else cur.stage(stage)
+    cfg = st.env_config().replace(judge="kinematic", collision_worker=True)
+    return cfg, st.reward, cur.ppo, st.index
+
+
+def _ppo_rate(venv: VecEnv, ppo_cfg, n_steps: int, iterations: int, seed: int, phase_threads: bool) -> float:
+    """SB3 PPO ``learn`` steps/s after one warm-up iteration, with the curriculum's PPO settings;
+    ``phase_threads``: with :class:`~karl.control.train.PhaseThreads` (one torch thread during
+    rollouts), as ``karl train``."""
     import torch
     from stable_baselines3 import PPO
     from torch import nn
@@ -142,9 +350,13 @@ def _ppo_rate(venv: VecEnv, n_steps: int, batch_size: int, iterations: int, seed
     from karl.control.train import PhaseThreads
 
     threads = torch.get_num_threads()
+    arch = list(ppo_cfg.net_arch)
     model = PPO(
-        "MlpPolicy", venv, n_steps=n_steps, batch_size=batch_size, n_epochs=5, learning_rate=3e-4,
-        policy_kwargs=dict(net_arch=dict(pi=[256, 128, 64], vf=[256, 128, 64]), activation_fn=nn.ELU),
+        "MlpPolicy", venv, n_steps=n_steps, batch_size=min(ppo_cfg.batch_size, n_steps * venv.num_envs),
+        n_epochs=ppo_cfg.n_epochs, learning_rate=ppo_cfg.learning_rate, gamma=ppo_cfg.gamma,
+        gae_lambda=ppo_cfg.gae_lambda, clip_range=ppo_cfg.clip_range, ent_coef=ppo_cfg.ent_coef,
+        vf_coef=ppo_cfg.vf_coef, max_grad_norm=ppo_cfg.max_grad_norm,
+        policy_kwargs=dict(net_arch=dict(pi=arch, vf=arch), activation_fn=nn.ELU, log_std_init=ppo_cfg.log_std_init),
         device="cpu", seed=seed, verbose=0,
     )
     cb = (lambda: [PhaseThreads(train=threads)]) if phase_threads else (lambda: None)
@@ -158,15 +370,20 @@ def _ppo_rate(venv: VecEnv, n_steps: int, batch_size: int, iterations: int, seed
         torch.set_num_threads(threads)
 
 
-def record_stream(num_envs: int, steps: int, seed: int) -> dict:
+def record_stream(num_envs: int, steps: int, seed: int, cfg: EnvConfig | None = None, reward_weights=None,
+                  log_std: float = 0.0) -> dict:
     """What karl's env returns over ``steps`` steps under a freshly initialised PPO policy's
-    action statistics (Gaussian, std 1, clipped): observations, rewards, dones, infos."""
-    env = KarlVecEnv(num_envs, load_env_config().replace(collision_worker=True), seed=seed)
+    action statistics (Gaussian, std ``exp(log_std)``, clipped): observations, rewards, dones, infos."""
+    cfg = (cfg or load_env_config()).replace(collision_worker=True)
+    env = KarlVecEnv(num_envs, cfg, reward_weights, seed=seed)
     rng = np.random.default_rng(seed)
+    std = float(np.exp(log_std))
     try:
-        rec: dict = {"reset_obs": env.reset(), "obs": [], "rewards": [], "dones": [], "infos": []}
+        rec: dict = {"layout": cfg.obs_layout, "reset_obs": env.reset(), "obs": [], "rewards": [], "dones": [],
+                     "infos": []}
         for _ in range(steps):
-            obs, rew, done, infos = env.step(np.clip(rng.normal(0, 1, (num_envs, 7)), -1, 1).astype(np.float32))
+            a = np.clip(rng.normal(0, std, (num_envs, 7)), -1, 1).astype(np.float32)
+            obs, rew, done, infos = env.step(a)
             for key, v in zip(("obs", "rewards", "dones", "infos"), (obs, rew, done, infos)):
                 rec[key].append(v)
     finally:
@@ -176,54 +393,68 @@ def record_stream(num_envs: int, steps: int, seed: int) -> dict:
     return rec
 
 
-def bench_ppo(num_envs: int = 256, n_steps: int = 64, batch_size: int = 4096, iterations: int = 3, seed: int = 0,
-              repeats: int = 3):
-    """PPO steps/s on karl's env (as ``karl train`` runs it) over PPO on zero-cost envs.
+def bench_ppo(num_envs: int | None = None, iterations: int = 3, seed: int = 0, repeats: int = 3,
+              curriculum: str = "karl", stage: int | None = None) -> dict[str, Any]:
+    """PPO steps/s on karl's env (as ``karl train`` runs the curriculum's final stage, kinematic
+    judge) over PPO on zero-cost envs with the same spaces and PPO settings.
 
     Baselines, each at SB3's best here (timed with SB3's default threading and with karl's
     per-phase threads, the faster counts): ``replay`` — karl's own recorded stream replayed at
     zero cost (:class:`ZeroCostVecEnv` with a recording), the ratio the target is judged on;
-    ``zeros`` — all-zero observations and fixed-length episodes, reported alongside.  Each
-    figure is the best of ``repeats`` runs; runs alternate, so a slow spell on the machine hits
-    every side.
+    ``zeros`` — all-zero observations and fixed-length episodes, reported alongside.  The headline
+    figure is the best of ``repeats`` runs (median, min, max in ``spread``); runs alternate, so a
+    slow spell on the machine hits every side.
     """
     import torch
 
-    rec = record_stream(num_envs, n_steps * (iterations + 1), seed)
+    cfg, reward, ppo_cfg, stage_index = training_setup(curriculum, stage)
+    num_envs = int(num_envs or ppo_cfg.n_envs)
+    n_steps = ppo_cfg.n_steps
+    rec = record_stream(num_envs, n_steps * (iterations + 1), seed, cfg, reward, ppo_cfg.log_std_init)
     runs: dict[str, list[float]] = {k: [] for k in ("zeros_sb3", "zeros_phase", "replay_sb3", "replay_phase", "karl")}
     for _ in range(repeats):
         for key, phase in (("zeros_sb3", False), ("zeros_phase", True)):
-            runs[key].append(_ppo_rate(ZeroCostVecEnv(num_envs), n_steps, batch_size, iterations, seed, phase))
+            venv = ZeroCostVecEnv(num_envs, obs_layout=cfg.obs_layout)
+            runs[key].append(_ppo_rate(venv, ppo_cfg, n_steps, iterations, seed, phase))
         for key, phase in (("replay_sb3", False), ("replay_phase", True)):
             venv = ZeroCostVecEnv(num_envs, recording=rec)
-            runs[key].append(_ppo_rate(venv, n_steps, batch_size, iterations, seed, phase))
-        env = KarlVecEnv(num_envs, load_env_config().replace(collision_worker=True), seed=seed)
+            runs[key].append(_ppo_rate(venv, ppo_cfg, n_steps, iterations, seed, phase))
+        env = KarlVecEnv(num_envs, cfg, reward, seed=seed)
         try:
-            runs["karl"].append(_ppo_rate(env, n_steps, batch_size, iterations, seed, True))
+            runs["karl"].append(_ppo_rate(env, ppo_cfg, n_steps, iterations, seed, True))
         finally:
             env.close()
     best = {k: max(v) for k, v in runs.items()}
     replay = max(best["replay_sb3"], best["replay_phase"])
     zeros = max(best["zeros_sb3"], best["zeros_phase"])
+    # per repeat: karl over that repeat's best replay baseline
+    ratios = [k / max(a, b) for k, a, b in zip(runs["karl"], runs["replay_sb3"], runs["replay_phase"])]
     return {
-        "num_envs": num_envs, "n_steps": n_steps, "batch_size": batch_size, "n_epochs": 5,
-        "torch_threads": torch.get_num_threads(), "repeats": repeats,
+        "setup": {"curriculum": curriculum, "stage": stage_index, "judge": cfg.judge, "object": cfg.object,
+                  "limit_profile": cfg.limit_profile, "control_hz": cfg.control_hz, "workspace": cfg.workspace,
+                  "collision_worker": cfg.collision_worker},
+        "num_envs": num_envs, "n_steps": n_steps, "batch_size": min(ppo_cfg.batch_size, n_steps * num_envs),
+        "n_epochs": ppo_cfg.n_epochs, "torch_threads": torch.get_num_threads(), "repeats": repeats,
         "karl_steps_per_s": best["karl"],
         "replay_steps_per_s": replay, "zeros_steps_per_s": zeros,
         "ratio": best["karl"] / replay, "ratio_vs_zero_observations": best["karl"] / zeros,
+        "spread": {"karl_steps_per_s": spread(runs["karl"]), "ratio_per_repeat": spread(ratios)},
         "dones_per_step": float(rec["dones"].sum(1).mean()),
         "all_runs": runs,
     }
 
 
-def bench_sim(num_envs: int = 1024, steps: int = 100, ppo: bool = True, seed: int = 0) -> dict[str, Any]:
-    """All sim figures of the foundation issue in one run (JSON-able dict)."""
-    out: dict[str, Any] = {
-        "raw": bench_raw(num_envs, steps, seed, worker=True),
-        "raw_single_process": bench_raw(num_envs, steps, seed, worker=False),
-    }
+def bench_sim(num_envs: int = 1024, steps: int = 100, ppo: bool = True, seed: int = 0, repeats: int = 3,
+              ppo_1024: bool = True) -> dict[str, Any]:
+    """All sim figures in one run (JSON-able dict): raw throughput with and without the collision
+    worker (``repeats`` alternating windows: median, min, max), the machine's conditions, and
+    the PPO ratio at the final stage's training set-up (and at 1024 envs)."""
+    out: dict[str, Any] = {"machine": machine_info()}
+    out.update(bench_raw_pair(num_envs, steps, seed, repeats))
     out["targets"] = {"env_steps_per_s": 100_000, "ppo_ratio": 0.7, "rss_mib_for_1024_envs": 2048}
     if ppo:
-        out["ppo"] = bench_ppo(seed=seed)  # the training set-up: 256 envs x 64 steps
-        out["ppo_1024_envs"] = bench_ppo(num_envs=1024, iterations=2, seed=seed, repeats=2)
+        out["ppo"] = bench_ppo(seed=seed, repeats=repeats)  # the training set-up: 256 envs x 64 steps
+        if ppo_1024:
+            out["ppo_1024_envs"] = bench_ppo(num_envs=1024, iterations=2, seed=seed, repeats=max(1, repeats - 1))
+    out["machine"]["reference_ms_after"] = reference_ms()
     return out

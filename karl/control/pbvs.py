@@ -1,7 +1,10 @@
 """A classical position-based visual servoing (PBVS) controller, as a baseline and demo.
 
-Per env: twist ``[v; ω] = [k_p (p_grasp − p_tcp); k_r log(R_grasp R_tcpᵀ)]`` (world frame,
-m/s and rad/s, norm-limited), joint speeds ``q̇ = Jᵀ (J Jᵀ + λ I)⁻¹ twist`` from the DH
+Per env: twist ``[v; ω] = [k_p (p_pre − p_tcp) + v̂_obj; k_r log(R_grasp R_tcpᵀ)]`` (world frame,
+m/s and rad/s, norm-limited), where ``p_pre`` lies on the grasp's approach axis, ``min(d − 2 cm,
+8 cm)`` behind the grasp at distance ``d`` (so the gripper comes in along the approach and ends on
+the grasp), and ``v̂_obj`` is the EKF's object velocity (feed-forward: without it a P-controller
+trails a moving object by ``v / k_p``, 3 cm at 5 cm/s); joint speeds ``q̇ = Jᵀ (J Jᵀ + λ I)⁻¹ twist`` from the DH
 Jacobian of the TCP, and a close command once the TCP is within ``close_dist`` m and
 ``close_angle`` rad of the target grasp.  It reads the same simulator state the policy's
 observation is built from (the estimated object pose and the selected grasp).
@@ -27,7 +30,9 @@ class PBVSController:
         close_dist: float = 0.012,
         close_angle: float = 0.15,
         standoff: float = 0.0,
+        feed_forward: bool = True,
     ) -> None:
+        self.feed_forward = feed_forward
         self.k_p, self.k_r, self.v_max, self.w_max = k_p, k_r, v_max, w_max
         self.damping = damping
         self.close_dist, self.close_angle = close_dist, close_angle
@@ -41,11 +46,12 @@ class PBVSController:
         # approach from behind the grasp along its z axis when far (avoid sweeping through the object)
         e_p = T_goal[:, :3, 3] - T_tcp[:, :3, 3]
         dist = np.linalg.norm(e_p, axis=1)
-        pre = T_goal[:, :3, 3] - T_goal[:, :3, 2] * np.clip(dist, 0.0, 0.08)[:, None]
+        pre = T_goal[:, :3, 3] - T_goal[:, :3, 2] * np.clip(dist - 0.02, 0.0, 0.08)[:, None]
         e_p = pre - T_tcp[:, :3, 3]
         R_err = T_goal[:, :3, :3] @ np.swapaxes(T_tcp[:, :3, :3], 1, 2)
         e_r = quat_to_rotvec(mat_to_quat(R_err))
-        v = self.k_p * e_p
+        v_obj = np.nan_to_num(np.asarray(sim.ekf.v, float)) if self.feed_forward else 0.0
+        v = self.k_p * e_p + v_obj
         w = self.k_r * e_r
         v *= np.minimum(1.0, self.v_max / (np.linalg.norm(v, axis=1, keepdims=True) + 1e-9))
         w *= np.minimum(1.0, self.w_max / (np.linalg.norm(w, axis=1, keepdims=True) + 1e-9))

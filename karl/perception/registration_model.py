@@ -246,7 +246,7 @@ class RegistrationModel:
 
         Args:
             obj: (N,) integer table indices (:meth:`object_index`, compute them once per episode)
-                or object names (unknown names use ``default``).
+                or object names (unknown names use ``default``); one index or name for all envs.
             seeded: (N,) bool or a scalar — True: seeded re-registration, False: cold registration.
             pos_err_m: (N,) or scalar, |t_seed − t_true| of the seed (camera or world frame alike), m.
                 Ignored where cold.  NaN counts as the worst bin.
@@ -260,11 +260,17 @@ class RegistrationModel:
         """
         a = self._arrays
         u = np.asarray(u, np.float64)
+        if u.ndim != 1:
+            raise ValueError(f"u must be (N,), got {u.shape}")
         n = u.shape[0]
+        if isinstance(obj, str):
+            obj = [obj]
         obj = np.asarray(obj)
         if obj.dtype.kind not in "iu":
-            obj = self.object_index(list(obj))
+            obj = self.object_index(obj.ravel().tolist()).reshape(obj.shape)
         obj = obj.astype(np.int32, copy=False)
+        if obj.ndim == 0 or obj.shape == (1,) != (n,):
+            obj = np.full(n, int(obj.ravel()[0]), np.int32)
         seeded = np.asarray(seeded, np.bool_)
         pos = np.asarray(pos_err_m, np.float64)
         rot = np.asarray(rot_err_rad, np.float64)
@@ -279,6 +285,9 @@ class RegistrationModel:
                 f"obj, seeded, pos_err_m, rot_err_rad and u must be (N,) alike; got {obj.shape}, "
                 f"{seeded.shape}, {pos.shape}, {rot.shape}, {u.shape}"
             )
+        # contiguous inputs: one compiled signature of the kernel (a broadcast view would add another)
+        obj, seeded, pos, rot, u = (x if x.flags.c_contiguous else np.ascontiguousarray(x)
+                                    for x in (obj, seeded, pos, rot, u))
         success = np.empty(n, np.bool_)
         latency = np.empty(n, np.float64)
         _sample_kernel(

@@ -57,24 +57,36 @@ def limit_joint_velocity(
 
     1. **Joint speed**, the whole vector scaled, direction kept:
        ``q̇₁ = s₁ q̇_cmd``, ``s₁ = min(1, min_j v_j / |q̇_cmd,j|)``.
-    2. **TCP speed**: ``q̇₂ = s₂ q̇₁``, ``s₂ = min(1, v_tcp / |J_p(q_m) q̇₁|)``.  ``J_p`` is evaluated at
-       the predicted midpoint of the step ``q_m = q + ½ Δt q̇_prev`` so that the TCP's displacement
-       over the step, ``|p(q + Δt q̇) − p(q)| / Δt = |J_p(q_m) q̇| + O(Δt²)``, meets the limit
-       (``q̇`` differs from ``q̇_prev`` by at most ``A``, so the midpoint error is ``≤ ½ Δt A``).
+    2. **TCP speed**, the whole vector scaled again: ``q̇₂ = s₂ q̇₁``,
+       ``s₂ = min(1, v_tcp / max(|J_m q̇₁|, |J_n q̇₁|, |J_m q̇₁ + K (J_n − J_m) q̇₁|))`` with
+       ``J_m = J_p(q_m)`` at this step's predicted midpoint ``q_m = q + ½ Δt q̇_prev`` and
+       ``J_n = J_p(q_n)`` at the next one's, ``q_n = q + 3/2 Δt q̇_prev``.  The midpoint makes the TCP's
+       displacement over the step meet the limit, ``|p(q + Δt q̇) − p(q)| / Δt = |J_p(q + ½ Δt q̇) q̇| + O(Δt²)``
+       (``q̇`` differs from ``q̇_prev`` by at most ``A``, so ``q_m`` is off by ``≤ ½ Δt A``).  The
+       look-ahead extrapolates the TCP velocity linearly along the held-speed path for
+       ``K = max(1, T_stop / Δt)`` steps, ``T_stop = max_j v_j / a_j`` (the time to stop the joints):
+       the TCP speed of fixed joint speeds changes as the arm moves — by tens of percent per step
+       when fast joint motions cancel at the TCP — and the acceleration limit only lets the arm
+       react so fast, so a speed that is about to break the limit is scaled down in time.
     3. **Acceleration**: ``q̇ = q̇_a + s₃ (q̇₂ − q̇_a)`` with the largest ``s₃`` such that
-       ``|q̇_j − q̇_prev,j| ≤ A_j`` for every j.  The anchor ``q̇_a = c q̇_prev`` is the previous
-       speed itself (``c = 1``) unless that speed already breaks the joint or TCP limit at
-       ``q_m`` (the Jacobian changed since the last step, or the profile did): then it is scaled
-       into the limits, ``c = min(1, min_j v_j / |q̇_prev,j|, v_tcp / |J_p(q_m) q̇_prev|)``, but never
-       by more than the acceleration allows, ``c ≥ 1 − min_j A_j / |q̇_prev,j|``.  With ``c = 1``
-       this is the whole change vector scaled, ``s₃ = min(1, min_j A_j / |q̇₂,j − q̇_prev,j|)``.
+       ``|q̇_j − q̇_prev,j| ≤ A_j`` for every j.  The anchor ``q̇_a`` is the previous speed,
+       ``q̇_a = q̇_prev``, so that normally this scales the whole change vector,
+       ``s₃ = min(1, min_j A_j / |q̇₂,j − q̇_prev,j|)``.  When ``q̇_prev`` breaks a limit at ``q_m``:
+       joint speed (after a switch to a slower profile) → ``q̇_a = c q̇_prev``,
+       ``c = min(1, min_j v_j / |q̇_prev,j|)`` but ``c ≥ 1 − min_j A_j / |q̇_prev,j|`` (one step of
+       acceleration); TCP speed (``|J_m q̇_a| > v_tcp``) → ``q̇_a ← q̇_a + λ D``, ``D`` the corner of the
+       box left by the acceleration and joint-speed limits that lowers ``|J_m q̇|`` fastest to first
+       order (``D_j`` at its lower bound where ``(J_mᵀ J_m q̇_a)_j > 0``, else at its upper), and
+       ``λ ∈ [0, 1]`` the smallest that brings ``|J_m (q̇_a + λ D)|`` to ``v_tcp`` (a quadratic's root),
+       or the one that brings it lowest.
 
     Guarantees: ``|q̇ − q̇_prev| ≤ A`` always (the acceleration limit is never broken); ``q̇`` is a
     convex combination of ``q̇_a`` and ``q̇₂``, both inside the (convex) joint- and TCP-speed sets
-    at ``q_m``, so ``q̇`` is too — unless ``q̇_prev`` was so far outside that one step of
-    acceleration cannot bring it back (e.g. right after switching to a slower profile), in which
-    case the arm decelerates at the limit.  A command inside every limit passes unchanged; from
-    rest (``q̇_prev = 0``) the result is parallel to ``q̇_cmd``.
+    at ``q_m``, so ``q̇`` is too, unless one step of acceleration cannot bring ``q̇_prev`` back
+    inside (then the arm brakes at the limit).  Measured over 500 steps of random commands
+    (``tests/test_limits.py``), the TCP speed along the integrated trajectory stays within 1 %
+    (``cell_safe``) and 2 % (``ur5e_rated``, 10 Hz) of the limit.  A command inside every limit
+    passes unchanged; from rest (``q̇_prev = 0``) the result is parallel to ``q̇_cmd``.
     """
     vj, aj, vt = _profile_arrays(profile)
     return _call(q, qvel_prev, qd_cmd, dt, vj, aj, vt, np.asarray(p_tool0_tcp, float), out)
@@ -294,8 +306,8 @@ def _tcp_speed_kernel(q, qvel, p_tool0_tcp, d, a, ca, sa):
 @njit_helper
 def _joint(R, t, wu, qk, xc, xp, h, cak, sak, ak, dk):
     """One DH joint for one arm: accumulate ``w += x z``, ``u += x (z × o)`` for ``x = (x_c, x_p)``
-    with the joint's axis ``z = R[:, 2]`` and origin ``o = t``, then ``T ← T · A_k`` at the
-    midpoint angle ``q_k + ½ Δt x_p``.  ``R`` (9-tuple, row-major), ``t`` (3-tuple), ``wu``
+    with the joint's axis ``z = R[:, 2]`` and origin ``o = t``, then ``T ← T · A_k`` at the angle
+    ``q_k + h x_p``.  ``R`` (9-tuple, row-major), ``t`` (3-tuple), ``wu``
     (12-tuple: w_c, u_c, w_p, u_p); returns the new tuples."""
     r00, r01, r02, r10, r11, r12, r20, r21, r22 = R
     t0, t1, t2 = t
@@ -319,6 +331,11 @@ def _joint(R, t, wu, qk, xc, xp, h, cak, sak, ak, dk):
          n1, m1 * cak + r12 * sak, r12 * cak - m1 * sak,
          n2, m2 * cak + r22 * sak, r22 * cak - m2 * sak)
     return R, t, wu
+
+
+#: ``|(J_pᵀ J_p q̇)_j|`` (m²/s) below which joint j counts as not moving the TCP (e.g. wrist 3 when the
+#: TCP is on its axis), so :func:`_recover_tcp` leaves it alone.
+_G_EPS = 1e-9
 
 
 @njit_helper
@@ -348,7 +365,7 @@ def _recover_tcp(q, prev, cmd, s12, c, dt, vj, A, vt, p_tool0_tcp, d, a, ca, sa,
         lo = max(-A[j] - base, -vj[j] - x)
         hi = min(A[j] - base, vj[j] - x)
         g = J[0, j] * u0 + J[1, j] * u1 + J[2, j] * u2
-        D = min(lo, 0.0) if g > 0.0 else (max(hi, 0.0) if g < 0.0 else 0.0)
+        D = min(lo, 0.0) if g > _G_EPS else (max(hi, 0.0) if g < -_G_EPS else 0.0)  # joints that move the TCP
         out[j] = D  # D kept in out until λ is known
         w0 += J[0, j] * D
         w1 += J[1, j] * D
@@ -378,7 +395,14 @@ def _recover_tcp(q, prev, cmd, s12, c, dt, vj, A, vt, p_tool0_tcp, d, a, ca, sa,
         out[j] += s3 * (s12 * cmd[j] - out[j])
 
 
-_HORIZON_S = 0.2
+@njit_helper
+def _stop_time(vj, aj):
+    """``max_j v_j / a_j`` (s): the time the slowest-braking joint needs to stop from full speed."""
+    r = 0.0
+    for j in range(6):
+        r = max(r, vj[j] / aj[j])
+    return r
+
 
 #: Arms per block in :func:`_limit_kernel` (its scratch, 9 × 8 B × _BLOCK, stays in L1).
 _BLOCK = 256
@@ -388,12 +412,14 @@ _BLOCK = 256
 def _limit_kernel(q, qvel_prev, qd_cmd, dt, vj, aj, vt, p_tool0_tcp, d, a, ca, sa, out):
     """Steps 1–3 of :func:`limit_joint_velocity` per arm, into ``out`` (N, 6).
 
-    Laid out for SIMD (about 4× faster than a per-arm scalar loop): inputs are copied
-    joint-major (6, N) for unit-stride loads; the loop over arms is straight-line code (the six
-    joints spelled out, ``min``/``max``/selects, the branch-free :func:`_sincos`, ratios compared
-    by cross-multiplying instead of dividing).  The two products ``J_p(q_m) x`` needed
-    (``x = q̇_cmd``, ``q̇_prev``) are accumulated along the chain without forming ``J_p``:
-    ``J_p x = Σ_k x_k z_k × (p − o_k) = w × p − u`` with ``w = Σ_k x_k z_k``, ``u = Σ_k x_k z_k × o_k``.
+    Laid out for SIMD (about 4× faster than a per-arm scalar loop): blocks of arms with the
+    inputs copied joint-major (6, B) for unit-stride loads; the loop over arms is straight-line
+    code (the six joints spelled out, ``min``/``max``/selects, the branch-free :func:`_sincos`,
+    ratios compared by cross-multiplying instead of dividing).  The products ``J_p x`` needed
+    (``J_m q̇_cmd``, ``J_m q̇_prev``, ``J_n q̇_cmd``) are accumulated along the chain without forming
+    ``J_p``: ``J_p x = Σ_k x_k z_k × (p − o_k) = w × p − u`` with ``w = Σ_k x_k z_k``,
+    ``u = Σ_k x_k z_k × o_k``.  The rare arms whose previous speed breaks the TCP limit are
+    finished by :func:`_recover_tcp`.
     """
     n = q.shape[0]
     px, py, pz = p_tool0_tcp[0], p_tool0_tcp[1], p_tool0_tcp[2]
@@ -406,7 +432,7 @@ def _limit_kernel(q, qvel_prev, qd_cmd, dt, vj, aj, vt, p_tool0_tcp, d, a, ca, s
     inv_a = (1 / A[0], 1 / A[1], 1 / A[2], 1 / A[3], 1 / A[4], 1 / A[5])
     inv_vt = 1.0 / vt
     h_mid, h_next = 0.5 * dt, 1.5 * dt  # q_m = q + h_mid q̇_prev, q_n = q + h_next q̇_prev
-    k_h = max(1.0, _HORIZON_S / dt)  # look-ahead in steps
+    k_h = max(1.0, _stop_time(vj, aj) / dt)  # look-ahead: the time to stop the joints, in steps
     # blocks of _BLOCK arms, scratch in L1: inputs joint-major (6, B), per-arm c, s3, s1 s2
     qT, cT, pT = np.empty((6, _BLOCK)), np.empty((6, _BLOCK)), np.empty((6, _BLOCK))
     anchor, step, cmd_scale = np.empty(_BLOCK), np.empty(_BLOCK), np.empty(_BLOCK)

@@ -81,6 +81,8 @@ STREAM_START = 1
 STREAM_BLACKOUT = 2
 STREAM_REGISTRATION = 3
 STREAM_NEAR = 4
+STREAM_MOTION = 5
+STREAM_NOISE = 6
 
 
 def _resolve_object(name: str) -> ObjectSpec:
@@ -224,6 +226,7 @@ class BatchedEnv:
         self.seed(seed, row)
         self.oracle_noise = OracleNoise(n, np.random.default_rng(0))
         oc = self.oracle_noise.cfg
+        self._noise_sigma = np.concatenate([np.asarray(oc.pos_sigma_cam), oc.rot_sigma_rad])
         self._oracle_cfg = oc if self.cfg.oracle_noise else dataclasses.replace(oc, pos_bias_cam=(0.0, 0.0, 0.0))
         self.kin_judge = KinematicJudge(n, self.cfg.close_distance, self.cfg.close_max_rel_speed)
         #: With the physics judge: one ``(object, episode, kinematic verdict, physics verdict, reason)``
@@ -301,6 +304,8 @@ class BatchedEnv:
             raise KarlError(f"seed must be ≥ 0 (got {self._seed})")
         self._row = getattr(self, "_row", 0) if row is None else int(row)
         self._next_episode = 0
+        # events of the scripted motion during an episode (direction changes, spikes)
+        self._event_rng = np.random.default_rng([self._seed, self._row, 0x6D6F74])
 
     # ------------------------------------------------------------------ reset
     def reset(self, idx: np.ndarray) -> np.ndarray:
@@ -341,7 +346,7 @@ class BatchedEnv:
         self.episode_term_sums[:, idx] = 0.0
         mid = np.minimum(np.searchsorted(self._motion_cdf, u[:, 6], side="right"), len(self._motions) - 1)
         self.motion_id[idx] = mid
-        self.motion.reset_mixed(idx, self._motions, mid, keys)
+        self._reset_motion(idx, mid, keys)
         if cfg.object_start == "near":
             self._place_near(idx, keys)
         b = kr.uniform(keys, 0, STREAM_BLACKOUT, 3)
@@ -355,13 +360,18 @@ class BatchedEnv:
         self.p_tcp_prev[idx] = frames[1][:, :3, 3]
         T_world_obj = make_T_batch(self.motion.p_world_obj[idx], self.motion.q_world_obj[idx])
         self.T_world_obj_true[idx] = T_world_obj
-        self.oracle_noise.reset_keyed(idx, keys)
+        self.oracle_noise.e[idx] = kr.normal(keys, 0, STREAM_NOISE, 6) * self._noise_sigma
         T_meas, _ = self._observe(idx, T_world_obj, frames[2], None)
         self.reacq.reset(idx)
         self._register(idx, T_meas, frames)
         self.visible[idx] = True
         self.has_pose[idx] = True
         return self._obs
+
+    def _reset_motion(self, idx: np.ndarray, mid: np.ndarray, keys: np.ndarray) -> None:
+        """Start each env's scripted motion from its own episode stream."""
+        for i, m, key in zip(idx.tolist(), mid.tolist(), keys.tolist()):
+            self.motion.reset_mixed(np.array([i]), self._motions, np.array([m]), kr.generator(key, STREAM_MOTION))
 
     def set_estimate(self, idx: np.ndarray, T_world_obj: np.ndarray) -> None:
         """Initial registration of envs ``idx``: EKF, pose estimate, target grasp, keypoints."""
@@ -536,8 +546,13 @@ class BatchedEnv:
     # -- 3. object
     def _move_object(self, dt: float) -> None:
         lifted = (self.phase == PHASE_SETTLE) | (self.phase == PHASE_LIFT) | (self.phase == PHASE_HOLD)
-        self.motion.step(dt, self.keys, paused=lifted)
-        self.T_world_obj_true = make_T_batch(self.motion.p_world_obj, self.motion.q_world_obj)
+        m = self.motion
+        if lifted.any():  # the mover waits while the gripper lifts the object
+            keep = [a[lifted].copy() for a in (m.p_world_obj, m.q_world_obj, m.v_world, m.v_base)]
+        m.step(dt, self._event_rng)
+        if lifted.any():
+            m.p_world_obj[lifted], m.q_world_obj[lifted], m.v_world[lifted], m.v_base[lifted] = keep
+        self.T_world_obj_true = make_T_batch(m.p_world_obj, m.q_world_obj)
 
     # -- 4. kinematics
     def _kinematics(self, dt: float) -> tuple:
@@ -568,7 +583,9 @@ class BatchedEnv:
     def _perceive(self, perceive: Perceive | None, frames: tuple, occluded, t: float):
         T_world_cam = frames[2]
         in_blackout = (t >= self.blackout[:, 0]) & (t < self.blackout[:, 1])
-        self.oracle_noise.sample_keyed(self.keys, self.steps)
+        rho = self._oracle_cfg.rho
+        eps = kr.normal(self.keys, self.steps, STREAM_NOISE, 6)
+        self.oracle_noise.e = rho * self.oracle_noise.e + np.sqrt(1.0 - rho * rho) * eps * self._noise_sigma
         if perceive is None:
             T_meas, mask = self._observe(slice(None), self.T_world_obj_true, T_world_cam, occluded)
             mask = mask & ~in_blackout
@@ -638,7 +655,7 @@ class BatchedEnv:
             if self.phys_judge is None:
                 ok = self.kin_judge.ok[e]
                 held[e[ok]] = True
-                self.time_to_grasp[e[ok]] = t + self.lift_time
+                self.time_to_grasp[e[ok]] = t[e[ok]] + self.lift_time
             else:
                 ok = np.array([self.phys_judge.closure_holds(i) for i in e.tolist()], bool)
                 self.phase[e[ok]] = PHASE_SETTLE
@@ -665,7 +682,7 @@ class BatchedEnv:
                 self._log_closures(e[ok], True)
                 self._log_closures(e[~ok], False)
                 held[e[ok]] = True
-                self.time_to_grasp[e[ok]] = t
+                self.time_to_grasp[e[ok]] = t[e[ok]]
                 failed[e[~ok]] = True
         if failed.any():
             e = np.flatnonzero(failed)

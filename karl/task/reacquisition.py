@@ -72,10 +72,9 @@ class Reacquisition:
         EKF mean) against the true pose; ``u`` (N,) uniform draws for the attempts started now.
         """
         tracking = self.has_pose & mask
-        lost = ~mask & ~self.pending
-        self.gap = np.where(tracking, 0.0, np.where(lost | ~self.has_pose, self.gap + dt, self.gap))
+        self.gap = np.where(tracking, 0.0, np.where(mask, self.gap, self.gap + dt))  # time without a mask
         back = mask & ~self.has_pose
-        bridged = back & (self.gap <= self.bridge_s) & ~self.pending
+        bridged = back & (self.gap <= self.bridge_s + 1e-9) & ~self.pending
         recovered = bridged
         if self.mode == "reregister":
             start = back & ~bridged & ~self.pending
