@@ -8,7 +8,7 @@ import typer
 
 from karl_cli.common import console, handle_errors, print_json
 
-app = typer.Typer(help="Benchmarks: sim throughput, EKF and perception latency (use --json for scripts).",
+app = typer.Typer(help="Benchmarks: sim throughput, judge agreement, EKF and perception latency (use --json for scripts).",
                   no_args_is_help=True)
 
 JSON = Annotated[bool, typer.Option("--json", help="Print the figures as JSON.")]
@@ -35,17 +35,49 @@ def sim_command(
     envs: Annotated[int, typer.Option(help="Batch size for the raw throughput test.")] = 1024,
     steps: Annotated[int, typer.Option(help="Batch steps timed.")] = 100,
     ppo: Annotated[bool, typer.Option(help="Also measure PPO throughput vs a zero-cost env.")] = True,
+    repeats: Annotated[int, typer.Option(help="Timed repeats of each figure (median, min, max).")] = 3,
     seed: Annotated[int, typer.Option(help="Random seed.")] = 0,
     json_out: JSON = False,
 ) -> None:
-    """Raw env-steps/s (random actions), PPO steps/s ratio vs a zero-cost env, memory."""
+    """Raw env-steps/s (random actions), PPO steps/s ratio vs a zero-cost env, memory, with the
+    spread over repeats and the machine's load during each timed window."""
     from karl.bench.sim import bench_sim
     from karl.errors import KarlError
 
-    if envs < 1 or steps < 1:
-        raise KarlError(f"--envs and --steps must be positive (got {envs}, {steps})")
+    if envs < 1 or steps < 1 or repeats < 1:
+        raise KarlError(f"--envs, --steps and --repeats must be positive (got {envs}, {steps}, {repeats})")
     with console.status("timing the batched env" + (" and PPO (about 5 minutes)" if ppo else ""), spinner="dots"):
-        res = bench_sim(envs, steps, ppo, seed)
+        res = bench_sim(envs, steps, ppo, seed, repeats=repeats)
+    _show(res, json_out)
+
+
+@app.command("judge")
+@handle_errors
+def judge_command(
+    episodes: Annotated[int, typer.Option(help="Episodes per object.")] = 200,
+    name: Annotated[str, typer.Option("--object", help="Object name or set (builtin, train, ...).")] = "cylinder",
+    controller: Annotated[str, typer.Option(help="Driver: pbvs (baseline) or policy (the shipped KARL policy).")]
+    = "pbvs",
+    envs: Annotated[int, typer.Option(help="Envs stepped together.")] = 32,
+    seed: Annotated[int, typer.Option(help="Random seed (episodes 0..N-1 of it).")] = 0,
+    json_out: JSON = False,
+) -> None:
+    """Kinematic vs physics judge on the same closures: disagreement % (95 % Wilson), confusion,
+    physics failure reasons, and what judging in physics costs per env-step."""
+    from karl.bench.judge import CONTROLLERS, bench_judge
+    from karl.errors import KarlError
+
+    if episodes < 1 or envs < 1:
+        raise KarlError(f"--episodes and --envs must be positive (got {episodes}, {envs})")
+    if controller not in CONTROLLERS:
+        raise KarlError(f"--controller must be one of {', '.join(CONTROLLERS)} (got {controller!r})")
+    with console.status(f"judging closures ({controller}, {name})", spinner="dots") as status:
+        res = bench_judge(episodes, name, controller, n_envs=envs, seed=seed,
+                          on_progress=lambda obj: status.update(f"judging closures ({controller}, {obj})"))
+    if not json_out:
+        for obj in res.get("per_object", {}).values():
+            obj.pop("runs", None)
+        res.pop("runs", None)
     _show(res, json_out)
 
 

@@ -1,14 +1,18 @@
 """`karl bench sim`'s machinery (not its timings: those are figures, not tests)."""
 
 import numpy as np
+import pytest
 
-from karl.bench.sim import ZeroCostVecEnv, bench_raw, record_stream
+from karl.bench.sim import MachineProbe, ZeroCostVecEnv, bench_raw, record_stream, spread, training_setup
+from karl.task.config import load_env_config
+from karl.task.observation import obs_dim
 
 
 def test_replay_baseline_returns_karls_recorded_stream_step_for_step():
-    rec = record_stream(16, 12, seed=3)
-    assert rec["obs"].shape == (12, 16, 49) and rec["dones"].any()  # episodes end inside the recording
+    rec = record_stream(16, 12, seed=3, cfg=load_env_config().replace(episode_time=0.8))  # 8-step episodes
+    assert rec["obs"].shape == (12, 16, obs_dim(rec["layout"])) and rec["dones"].any()  # episodes end inside the recording
     env = ZeroCostVecEnv(16, recording=rec)
+    assert env.observation_space.shape == (obs_dim(rec["layout"]),)
     assert np.array_equal(env.reset(), rec["reset_obs"])
     for k in range(14):  # wraps around after the recording
         obs, rew, done, infos = env.step(np.zeros((16, 7), np.float32))
@@ -26,6 +30,32 @@ def test_zero_observation_baseline_truncates_fixed_length_episodes():
     assert not dones[0].any() and not dones[1].any() and dones[2].all()
 
 
-def test_raw_throughput_run_reports_its_figures():
-    r = bench_raw(num_envs=40, steps=3, worker=True)
+def test_raw_throughput_run_reports_its_figures_and_their_spread():
+    r = bench_raw(num_envs=40, steps=3, worker=True, repeats=2)
     assert r["collision_worker"] and r["env_steps_per_s"] > 0 and r["rss_mib_worker"] > 0
+    s = r["env_steps_per_s_spread"]
+    assert r["repeats"] == len(r["windows"]) == 2
+    assert s["min"] <= s["median"] == r["env_steps_per_s"] <= s["max"]
+    assert r["step_ms_percentiles"]["p50"] <= r["step_ms_percentiles"]["max"]
+    for w in r["windows"]:
+        assert w["compiled_kernels"] >= 0 and w["other_processes_cores"] >= 0
+
+
+def test_spread_and_machine_probe():
+    assert spread([3.0, 1.0, 2.0]) == {"median": 2.0, "min": 1.0, "max": 3.0}
+    with MachineProbe() as p:
+        sum(i * i for i in range(200_000))
+    d = p.as_dict()
+    assert set(d) == {"load1_at_start", "other_processes_cores", "steal_cores"} and d["other_processes_cores"] >= 0
+
+
+def test_ppo_ratio_runs_at_the_final_stages_training_setup():
+    from karl.control.curriculum import load_curriculum
+
+    cfg, reward, ppo, stage = training_setup()
+    final = load_curriculum("karl").stages[-1]
+    assert stage == final.index and reward == final.reward and ppo.n_envs == 256
+    assert cfg.judge == "kinematic" and cfg.collision_worker
+    assert cfg.control_hz == final.env_config().control_hz and cfg.workspace == final.env_config().workspace
+    with pytest.raises(Exception):
+        training_setup(stage=99)

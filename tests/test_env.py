@@ -8,7 +8,7 @@ from gymnasium.utils.env_checker import check_env
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 from karl.config import from_dict
-from karl.task.observation import OBS_DIM, OBS_TERMS
+from karl.task.observation import OBS_DIM, OBS_TERMS, obs_dim
 from karl.errors import ConfigError, KarlError, UnknownNameError
 from karl.task.config import EnvConfig, load_env_config
 from karl.task.gym_env import KarlEnv
@@ -16,7 +16,8 @@ from karl.task.vec_env import KarlVecEnv
 
 
 def test_observation_layout_width():
-    assert OBS_DIM == 49 == sum(n for _, n in OBS_TERMS)
+    assert OBS_DIM == 49 == sum(n for _, n in OBS_TERMS) == obs_dim(1)
+    assert obs_dim(2) == 51 and KarlVecEnv(1).observation_space.shape == (51,)
 
 
 def test_gymnasium_and_sb3_checkers_pass():
@@ -72,7 +73,7 @@ def test_time_limit_truncation_sets_terminal_observation_and_timelimit_flag():
     for i, info in enumerate(infos):
         assert info["TimeLimit.truncated"] is True
         assert info["outcome"] == "timeout"
-        assert info["terminal_observation"].shape == (OBS_DIM,)
+        assert info["terminal_observation"].shape == env.observation_space.shape
         # auto-reset: the returned observation is the new episode's first one
         assert not np.array_equal(info["terminal_observation"], obs[i])
     assert (env.sim.steps == 0).all()
@@ -94,7 +95,8 @@ def test_collision_terminates_without_timelimit_flag():
 
 
 def test_grasp_at_the_selected_grasp_pose_succeeds_kinematically():
-    """Place the TCP exactly on the target grasp of a static object and close: success."""
+    """Place the TCP exactly on the target grasp of a static object and close: the closure takes the
+    2F-85's closing time, then succeeds (kinematic judge), with lift and hold counted as time."""
     from karl.geometry import invert
     from karl.sim.kinematics import solve_ik
 
@@ -109,9 +111,17 @@ def test_grasp_at_the_selected_grasp_pose_succeeds_kinematically():
     assert err < 1e-5
     sim.q[0] = q
     a = np.zeros((1, 7), np.float32)
+    env.step(a)  # one still step at the grasp pose: the TCP's measured speed is zero again
     a[0, 6] = 1.0
-    _, r, done, infos = env.step(a)
-    assert done[0] and infos[0]["outcome"] == "success" and infos[0]["is_success"]
+    steps = 0
+    while True:
+        _, r, done, infos = env.step(a)
+        steps += 1
+        if done[0]:
+            break
+    assert infos[0]["outcome"] == "success" and infos[0]["is_success"]
+    assert steps == int(np.ceil(sim.closing_time / cfg.dt - 1e-9)) + 1  # the closing step + the closing time
+    assert infos[0]["time_to_grasp"] == pytest.approx((steps + 1) * cfg.dt + sim.lift_time)  # + the still step
     assert r[0] > 10  # the grasp bonus dominates
 
 

@@ -113,10 +113,19 @@ def _reference(q, qvel_prev, qd_cmd, dt, profile):
             g = Jm.T @ u
             D = np.where(g > 1e-6, np.minimum(lo, 0), np.where(g < -1e-6, np.maximum(hi, 0), 0.0))
             w = Jm @ D
-            lams = np.linspace(0, 1, 200001)  # brute force: smallest λ reaching v_tcp, else the lowest
-            speeds = np.linalg.norm(u[None] + lams[:, None] * w[None], axis=1)
-            ok = speeds <= vt
-            lam = lams[np.argmax(ok)] if ok.any() else lams[np.argmin(speeds)]
+            # smallest λ ∈ [0, 1] with |u + λ w| ≤ v_tcp, else the λ of the lowest speed: |u + λ w| is
+            # convex in λ, so it falls on [0, λ_min]; bisect there
+            def speed(lam, u=u, w=w):
+                return np.linalg.norm(u + lam * w)
+
+            lam_min = float(np.clip(-(u @ w) / (w @ w), 0.0, 1.0)) if w @ w > 0 else 0.0
+            if speed(lam_min) > vt:
+                lam = lam_min
+            else:
+                a, b = 0.0, lam_min
+                for _ in range(60):
+                    a, b = (a, 0.5 * (a + b)) if speed(0.5 * (a + b)) <= vt else (0.5 * (a + b), b)
+                lam = b
             qa = qa + lam * D
         delta, base = q2 - qa, qa - prev
         s3 = 1.0

@@ -95,3 +95,22 @@ def test_unknown_names_list_the_allowed_ones():
         get_motion("linaer")
     with pytest.raises(UnknownNameError, match="W_EARL"):
         get_workspace("W_C")
+
+
+def test_paused_envs_keep_pose_velocity_and_timers():
+    ws = get_workspace("W_EARL")
+    m = ObjectMotion(200, ws, rest_height=0.05)
+    rng = np.random.default_rng(3)
+    m.reset_mixed(np.arange(200), [get_motion("random"), get_motion("disruptive")], np.arange(200) % 2, rng)
+    paused = np.arange(200) < 100
+    for _ in range(5):
+        m.step(DT, rng)
+    state = [a[paused].copy() for a in (m.p_world_obj, m.q_world_obj, m.v_world, m.v_base, m.w_world, m.t_dir,
+                                        m.t_rot, m.spike_t, m.spike_on)]
+    moving_before = m.p_world_obj[~paused].copy()
+    for _ in range(40):  # 4 s: direction changes, rotation segments and spikes fall due for the others
+        m.step(DT, rng, paused=paused)
+    after = [a[paused] for a in (m.p_world_obj, m.q_world_obj, m.v_world, m.v_base, m.w_world, m.t_dir,
+                                 m.t_rot, m.spike_t, m.spike_on)]
+    assert all(np.array_equal(a, b) for a, b in zip(state, after))
+    assert np.abs(m.p_world_obj[~paused] - moving_before).max() > 0.01

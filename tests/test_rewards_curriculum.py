@@ -73,10 +73,13 @@ def test_curricula_have_six_and_three_stages_with_karl_rules():
     for i, e in enumerate(envs):
         planar = all(m.endswith("_se2") for m in e.motions)
         assert planar == (i < 3)
-    assert envs[0].view_loss_reset_after < 0 and all(e.view_loss_reset_after >= 0 for e in envs[1:])
+    assert envs[0].tracking_failure_after < 0 and all(e.tracking_failure_after >= 0 for e in envs[1:])
     assert envs[0].object_start == "near"
     assert [e.control_hz for e in envs] == [10, 10, 10, 10, 20, 20]
-    assert all(e.lost_pose_source == "last" for e in (s.env_config() for s in earl.stages))
+    earl_envs = [s.env_config() for s in earl.stages]
+    # EARL: last seen pose, no re-registration, no premature-grasp guard (KARL §III-B)
+    assert all(e.lost_pose_source == "last" and e.reacquire == "none" and not e.grasp_guard for e in earl_envs)
+    assert all(e.reacquire == "reregister" and e.grasp_guard for e in envs)
     with pytest.raises(UnknownNameError):
         load_curriculum("gap-rl")
 
@@ -93,11 +96,14 @@ def test_ablation_variants_change_only_the_lost_pose_source_and_budgets(tmp_path
     karl, no_ekf = load_curriculum("karl"), load_curriculum("karl_no_ekf")
     earl, earl_ekf = load_curriculum("earl"), load_curriculum("earl_ekf")
     assert no_ekf.ppo == karl.ppo and len(no_ekf.stages) == 6 and len(earl_ekf.stages) == 3
-    for a, b, source in ((karl, no_ekf, "last"), (earl, earl_ekf, "ekf")):
+    # No EKF: last seen pose, cold re-registration only, no guard; Old Cur.: EKF, seeded re-registration, guard
+    changed = {"karl_no_ekf": dict(lost_pose_source="last", max_seeded_attempts=0, grasp_guard=False),
+               "earl_ekf": dict(lost_pose_source="ekf", reacquire="reregister", grasp_guard=True)}
+    for a, b in ((karl, no_ekf), (earl, earl_ekf)):
         for sa, sb in zip(a.stages, b.stages):
             ea, eb = sa.env_config(), sb.env_config()
-            assert eb.lost_pose_source == source
-            assert eb.replace(lost_pose_source=ea.lost_pose_source) == ea  # nothing else differs
+            assert all(getattr(eb, k) == v for k, v in changed[b.name].items())
+            assert eb.replace(**{k: getattr(ea, k) for k in changed[b.name]}) == ea  # nothing else differs
             assert sb.reward == sa.reward and sb.promote_success == sa.promote_success
     assert [s.steps for s in no_ekf.stages][-1] == 15_000_000 and earl_ekf.stages[-1].steps == 18_250_000
     bad = tmp_path / "v.toml"

@@ -16,7 +16,7 @@ def test_shipped_policy_files_load(curriculum):
 
 
 def test_karl_policy_succeeds_on_the_final_stage_with_physics_checks():
-    res = evaluate_stage(5, curriculum="karl", episodes=64, n_envs=64, seed=123, physics_check=True)
+    res = evaluate_stage(5, curriculum="karl", episodes=64, n_envs=64, seed=123, judge="physics")
     assert res["success_pct"] >= 85.0, res  # 1000-episode figure in assets/policies/README.md
     assert res["collision_pct"] <= 5.0
 

@@ -30,7 +30,8 @@ def test_smoke_training_writes_policy_summary_and_checkpoint(tiny_run):
         assert (out / "stage0" / f).is_file()
     assert json.loads((out / "stage0" / "summary.json").read_text())["stage"] == 0
     pol = KarlPolicy.load(out / "stage0" / "policy.pt")
-    a = pol.act(np.zeros((5, 49), np.float32))
+    assert pol.obs_layout == 2  # new policies read the layout with the EKF's uncertainty
+    a = pol.act(np.zeros((5, 51), np.float32))
     assert a.shape == (5, 7) and np.all(np.abs(a) <= 1)
 
 

@@ -17,8 +17,9 @@ against the same episodes run with the kinematic judge, and the physics time per
 The driver is the PBVS baseline (:class:`karl.control.pbvs.PBVSController`) or the shipped KARL
 policy (with its observation layout and method settings, as ``karl eval stage`` runs it).
 Episodes 0 … N−1 of ``(seed, row)`` are run exactly as :func:`karl.eval.episodes.run_episodes`
-does (every slot takes the next episode number; finished slots hold still with the gripper
-open until the batch is done, and nothing they do is counted).
+does (every slot takes the next episode number; once all N have started, a finished slot
+restarts an uncounted episode in which it holds still with the gripper open, so no physics
+session lingers in it, and nothing it does is counted).
 """
 
 from __future__ import annotations
@@ -151,7 +152,7 @@ def run_judged(controller: Controller, cfg: EnvConfig, episodes: int, *, n_envs:
             active_steps += int(active.sum())
             new = env.closure_log[seen:]
             seen = len(env.closure_log)
-            log += [c for c in new if c[1] not in finished]
+            log += [c for c in new if c[1] < episodes and c[1] not in finished]
             fin = np.flatnonzero((r.terminated | r.truncated) & active)
             if fin.size:
                 ep = env.episode_index[fin]
@@ -160,8 +161,9 @@ def run_judged(controller: Controller, cfg: EnvConfig, episodes: int, *, n_envs:
                 finished.update(ep.tolist())
                 more = fin[: max(0, episodes - env._next_episode)]
                 active[np.setdiff1d(fin, more)] = False
-                if more.size:
-                    env.reset(more)
+                # every finished slot restarts: a counted episode, or (slots no longer needed) an
+                # uncounted one that holds still, so no physics session lingers in a finished slot
+                env.reset(fin)
             obs = env._obs.copy()
     finally:
         env.close()

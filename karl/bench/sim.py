@@ -250,6 +250,16 @@ class RawRun:
         self.env.reset()
         proc = self.env.sim._worker if worker else None
         self.worker_pid = proc.pid if proc is not None else None
+        self._helped: list[int] = []
+        if proc is not None:  # count the envs the main process computes itself (work sharing)
+            help_ = proc.help
+
+            def counted_help(*args):
+                k = help_(*args)
+                self._helped.append(k)
+                return k
+
+            proc.help = counted_help
         sig0 = _numba_signatures()
         t = time.perf_counter()
         for _ in range(self.WARMUP):
@@ -265,6 +275,7 @@ class RawRun:
     def window(self) -> dict[str, Any]:
         actions = [self._actions() for _ in range(self.steps)]
         sig0 = _numba_signatures()
+        self._helped.clear()
         per = np.zeros(self.steps)
         clock = time.perf_counter
         with MachineProbe((self.worker_pid,) if self.worker_pid else ()) as probe:
@@ -277,6 +288,8 @@ class RawRun:
         self.step_ms += (1e3 * per).tolist()
         w = {"env_steps_per_s": self.num_envs * self.steps / dt, "ms_per_batch_step": 1e3 * dt / self.steps,
              "compiled_kernels": _numba_signatures() - sig0, **probe.as_dict()}
+        if self._helped:  # share of the MuJoCo pass the main process did (the worker the rest)
+            w["main_process_collision_share"] = float(np.mean(self._helped)) / self.num_envs
         self.windows.append(w)
         return w
 

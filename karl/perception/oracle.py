@@ -26,6 +26,7 @@ import numpy as np
 from karl.geometry import quat_to_mat, rotvec_to_quat
 from karl.geometry.jit import njit, quat_to_mat_into, rotvec_to_quat_into
 from karl.perception.config import OracleConfig, load_perception_config
+from karl.sim import keyed_random as kr
 from karl.sim.config import CameraConfig, load_camera_config
 
 #: Geom groups the occlusion rays test: 0 = table/obstacles, 1 = object collision, 3 = robot collision.
@@ -117,25 +118,70 @@ def sample_noise(rng: np.random.Generator, n: int, cfg: OracleConfig) -> np.ndar
 
 
 class OracleNoise:
-    """AR(1) camera-frame noise for N envs: ``e_t = ρ e_{t−1} + √(1−ρ²) σ ε`` (stationary σ).
+    """AR(1) camera-frame noise for N envs: ``e_t = ρ e_{t−1} + √(1−ρ²) σ ε_t`` (stationary σ).
 
-    Call :meth:`reset` for envs that start a new episode (or reacquire after a loss).
+    Two sources for ``e_0`` and ``ε_t``:
+
+    * a shared ``rng`` (:meth:`reset`): draws in batch order;
+    * episode keys (:meth:`reset_keyed`, :mod:`karl.sim.keyed_random`): ``e_0 = σ ε`` with ``ε`` normals
+      0–5 of ``(key, NOISE, 0)`` and ``ε_t`` those of ``(key, NOISE, t)``, t = 1, 2, … counting this
+      env's :meth:`sample` calls since its reset — the noise of an episode depends on nothing else.
+
+    Call :meth:`reset` / :meth:`reset_keyed` for envs that start a new episode (or reacquire after a loss).
     """
 
     def __init__(self, n_envs: int, rng: np.random.Generator, cfg: OracleConfig | None = None) -> None:
         self.cfg = cfg or load_perception_config().oracle
         self.rng = rng
         self.e = sample_noise(rng, n_envs, self.cfg)
+        #: (6,) stationary σ of ``(δp, δθ)``: m, rad.
+        self.sigma = np.concatenate([np.asarray(self.cfg.pos_sigma_cam), self.cfg.rot_sigma_rad])
+        self.keyed = np.zeros(n_envs, bool)
+        self.key = np.zeros(n_envs, np.uint64)
+        #: Keyed envs: number of the last innovation drawn (0 right after :meth:`reset_keyed`).
+        self.step_count = np.zeros(n_envs, np.int64)
 
     def reset(self, idx: np.ndarray | slice | None = None) -> None:
         idx = slice(None) if idx is None else idx
         n = len(self.e[idx])
         self.e[idx] = sample_noise(self.rng, n, self.cfg)
+        self.keyed[idx] = False
 
-    def sample(self) -> np.ndarray:
-        """Advance the AR(1) noise one step; returns the new (N, 6) noise (a view: do not modify)."""
+    def reset_keyed(self, idx: np.ndarray, keys: np.ndarray) -> None:
+        """Restart envs ``idx`` from their episode keys ``keys`` (k,) uint64: ``e_0 = σ ε(key, NOISE, 0)``."""
+        idx = np.asarray(idx, dtype=int).reshape(-1)
+        keys = np.ascontiguousarray(keys, np.uint64).reshape(-1)
+        if keys.shape != idx.shape:
+            raise ValueError(f"need one key per env: {idx.size} envs, {keys.size} keys")
+        self.e[idx] = kr.normal(keys, 0, kr.Stream.NOISE, 6) * self.sigma
+        self.keyed[idx] = True
+        self.key[idx] = keys
+        self.step_count[idx] = 0
+
+    def sample(self, steps: np.ndarray | None = None) -> np.ndarray:
+        """Advance the AR(1) noise one step; returns the new (N, 6) noise (a view: do not modify).
+
+        Keyed envs draw ``ε_t`` with ``t = step_count + 1`` (or ``steps`` (N,), e.g. the env's step
+        counter, when given); the others from ``rng``.
+        """
         rho = self.cfg.rho
-        self.e = rho * self.e + np.sqrt(1 - rho * rho) * sample_noise(self.rng, len(self.e), self.cfg)
+        c = np.sqrt(1 - rho * rho)
+        if not self.keyed.any():
+            self.e = rho * self.e + c * sample_noise(self.rng, len(self.e), self.cfg)
+            return self.e
+        self.step_count[self.keyed] += 1
+        t = self.step_count if steps is None else np.asarray(steps, np.int64).reshape(len(self.e))
+        if self.keyed.all():
+            eps = kr.normal(self.key, t, kr.Stream.NOISE, 6)
+        else:
+            eps = np.empty_like(self.e)
+            k = np.flatnonzero(self.keyed)
+            eps[k] = kr.normal(self.key[k], t[k], kr.Stream.NOISE, 6)
+            legacy = np.flatnonzero(~self.keyed)
+            eps[legacy] = self.rng.standard_normal((legacy.size, 6))
+        eps *= c * self.sigma
+        eps += rho * self.e
+        self.e = eps
         return self.e
 
 

@@ -412,7 +412,7 @@ _BLOCK = 256
 def _limit_kernel(q, qvel_prev, qd_cmd, dt, vj, aj, vt, p_tool0_tcp, d, a, ca, sa, out):
     """Steps 1–3 of :func:`limit_joint_velocity` per arm, into ``out`` (N, 6).
 
-    Laid out for SIMD (about 4× faster than a per-arm scalar loop): blocks of arms with the
+    Laid out for SIMD (about 3× faster than a per-arm scalar loop): blocks of arms with the
     inputs copied joint-major (6, B) for unit-stride loads; the loop over arms is straight-line
     code (the six joints spelled out, ``min``/``max``/selects, the branch-free :func:`_sincos`,
     ratios compared by cross-multiplying instead of dividing).  The products ``J_p x`` needed
@@ -461,6 +461,9 @@ def _limit_kernel(q, qvel_prev, qd_cmd, dt, vj, aj, vt, p_tool0_tcp, d, a, ca, s
             vc0 = wu[1] * p2 - wu[2] * p1 - wu[3]
             vc1 = wu[2] * p0 - wu[0] * p2 - wu[4]
             vc2 = wu[0] * p1 - wu[1] * p0 - wu[5]
+            vp0 = wu[7] * p2 - wu[8] * p1 - wu[9]
+            vp1 = wu[8] * p0 - wu[6] * p2 - wu[10]
+            vp2 = wu[6] * p1 - wu[7] * p0 - wu[11]
             # the same at the next step's midpoint q_n = q + 3/2 Δt q̇_prev (look-ahead), J(q_n) q̇_cmd only
             R = (-1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 1.0)
             t = (0.0, 0.0, 0.0)
@@ -477,15 +480,12 @@ def _limit_kernel(q, qvel_prev, qd_cmd, dt, vj, aj, vt, p_tool0_tcp, d, a, ca, s
             vn0 = wu[1] * p2 - wu[2] * p1 - wu[3]
             vn1 = wu[2] * p0 - wu[0] * p2 - wu[4]
             vn2 = wu[0] * p1 - wu[1] * p0 - wu[5]
-            vp0 = wu[7] * p2 - wu[8] * p1 - wu[9]
-            vp1 = wu[8] * p0 - wu[6] * p2 - wu[10]
-            vp2 = wu[6] * p1 - wu[7] * p0 - wu[11]
             # 1. joint speed: s1 = min(1, min_j v_j / |q̇_cmd,j|) = 1 / max(1, max_j |q̇_cmd,j| / v_j)
             m = 1.0
             for j in range(6):
                 m = max(m, abs(cT[j, e]) * inv_v[j])
             s1 = 1.0 / m
-            # 2. TCP speed: s2 = min(1, v_tcp / |J(q_m) q̇₁|, v_tcp / |J(q_n) q̇₁|); q̇₂ = s12 q̇_cmd, s12 = s1 s2
+            # 2. TCP speed: s2 = min(1, v_tcp / max(|J_m q̇₁|, |J_n q̇₁|, |J_m q̇₁ + K (J_n − J_m) q̇₁|)), q̇₂ = s12 q̇_cmd
             vk0 = vc0 + k_h * (vn0 - vc0)
             vk1 = vc1 + k_h * (vn1 - vc1)
             vk2 = vc2 + k_h * (vn2 - vc2)

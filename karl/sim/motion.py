@@ -18,14 +18,41 @@ Rules (documented choices where the paper is silent):
   uniform in [0, rotation_deg] with a random sign (planar: about z only).
 * ``disruptive``: every U(spike_interval) s the velocity becomes a horizontal spike of
   U(spike_speed) m/s for ``spike_duration`` s, then the regular velocity returns.
+
+Two sources of randomness:
+
+* **keyed** (:meth:`ObjectMotion.reset_keyed`): every draw of an episode comes from its key
+  (:mod:`karl.sim.keyed_random`) and the event's number — the start from
+  ``(key, MOTION_RESET, 0)``, direction change k (at ``k · direction_change_period``) from
+  ``(key, MOTION_DIRECTION, k)``, rotation segment k (from ``k · rotation_period``) from
+  ``(key, MOTION_ROTATION, k)``, spike k's velocity and the gap before it from
+  ``(key, MOTION_SPIKE, k)`` — on a schedule in the episode's own motion time.  An event takes effect
+  at the first step that starts at or after its time, so an episode moves the same at 10 Hz and
+  20 Hz up to that quantisation (exactly the same where event times fall on both grids), in any
+  env slot, whatever else runs.
+* **legacy** (:meth:`ObjectMotion.reset` / :meth:`ObjectMotion.reset_mixed` with a shared
+  ``np.random.Generator``): count-down timers, draws in batch order.
+
+:meth:`ObjectMotion.step` takes a ``paused`` mask: paused envs keep pose, velocities, timers and
+motion time as they are (the env pauses the mover while the gripper lifts the object).
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from karl.geometry.jit import njit, quat_mul_into, quat_normalize_inplace, rotvec_to_quat_into
+from karl.sim import keyed_random as kr
 from karl.sim.config import MotionConfig, Workspace
+
+#: Slack (s) when comparing the motion time with an event's time, so that a sum of steps that
+#: should land on a boundary (10 × 0.1 s = 1 s) counts as having reached it.
+EVENT_TIME_EPS = 1e-9
+_S_DIRECTION = np.uint64(int(kr.Stream.MOTION_DIRECTION))
+_S_ROTATION = np.uint64(int(kr.Stream.MOTION_ROTATION))
+_S_SPIKE = np.uint64(int(kr.Stream.MOTION_SPIKE))
 
 
 class ObjectMotion:
@@ -55,6 +82,14 @@ class ObjectMotion:
         self.spike_t = np.zeros(n)  # time until next spike change
         self.spike_cfg = np.zeros((n, 5))  # speed_lo, speed_hi, duration, int_lo, int_hi
         self._tables: dict[tuple[MotionConfig, ...], np.ndarray] = {}  # per-pattern numbers, see reset_mixed
+        # keyed path (reset_keyed): the episode key, its motion time and the next event numbers
+        self.keyed = np.zeros(n, bool)
+        self.key = np.zeros(n, np.uint64)
+        self.t = np.zeros(n)  # motion time of the episode (s): not advanced while paused
+        self.next_dir = np.ones(n, np.int64)  # number of the next direction change (at next_dir · period)
+        self.next_rot = np.ones(n, np.int64)  # number of the next rotation segment (from next_rot · period)
+        self.spike_k = np.zeros(n, np.int64)  # number of the current (on) or next (off) spike
+        self.spike_at = np.full(n, np.inf)  # motion time of the next spike switch (start if off, stop if on)
 
     def reset(self, idx: np.ndarray, cfg: MotionConfig, rng: np.random.Generator) -> None:
         """Start envs ``idx`` on a boundary face with motion pattern ``cfg``."""
@@ -73,6 +108,8 @@ class ObjectMotion:
         k = idx.size
         if k == 0:
             return
+        self.keyed[idx] = False
+        self.t[idx] = 0.0
         which = np.asarray(which, dtype=int)
         table = self._pattern_table(cfgs)[which]  # (k, 11)
         planar = table[:, 0] > 0
@@ -110,6 +147,69 @@ class ObjectMotion:
         interval = table[:, 9] + rng.random(k) * (table[:, 10] - table[:, 9])
         self.spike_t[idx] = np.where(table[:, 8] > 0, interval, np.inf)
 
+    def reset_keyed(self, idx: np.ndarray, cfgs: list[MotionConfig], which: np.ndarray, keys: np.ndarray) -> None:
+        """Start envs ``idx`` like :meth:`reset_mixed`, every draw from the episode keys ``keys`` (k,)
+        uint64 (:func:`karl.sim.keyed_random.episode_keys`): the episode's motion then depends on
+        nothing but its key, pattern and workspace.
+
+        Start draws, ``(key, MOTION_RESET, 0)``: uniforms 0–2 position in the box, 3 face axis,
+        4 face side, 5 speed, 6 yaw; normals 0–2 direction.  Rotation segment 0 and the gap
+        before spike 0 are drawn here too (their own streams, see the module docstring).
+        """
+        idx = np.asarray(idx, dtype=int).reshape(-1)
+        k = idx.size
+        if k == 0:
+            return
+        keys = np.ascontiguousarray(keys, np.uint64).reshape(-1)
+        if keys.shape != (k,):
+            raise ValueError(f"need one key per env: {k} envs, {keys.shape[0]} keys")
+        which = np.asarray(which, dtype=int).reshape(-1)
+        table = self._pattern_table(cfgs)[which]  # (k, 11)
+        U = kr.uniform(keys, 0, kr.Stream.MOTION_RESET, 7)
+        Z = kr.normal(keys, 0, kr.Stream.MOTION_RESET, 3)
+        planar = table[:, 0] > 0
+        lo, hi = self.lower, self.upper
+        p = lo + U[:, 0:3] * (hi - lo)
+        p[planar, 2] = lo[2]
+        axis = np.minimum((U[:, 3] * np.where(planar, 2, 3)).astype(int), 2)  # planar: x or y face
+        side = (U[:, 4] < 0.5).astype(int)  # 0: lower face, 1: upper face
+        rows = np.arange(k)
+        p[rows, axis] = np.where(side == 0, lo[axis], hi[axis])
+        d = Z.copy()
+        d[planar, 2] = 0.0
+        d[rows, axis] = np.abs(d[rows, axis]) * np.where(side == 0, 1.0, -1.0)
+        d /= np.linalg.norm(d, axis=1, keepdims=True) + 1e-12
+        speed = table[:, 1] + U[:, 5] * (table[:, 2] - table[:, 1])
+        yaw = -np.pi + 2.0 * np.pi * U[:, 6]
+        self.p_world_obj[idx] = p
+        self.q_world_obj[idx] = np.stack([np.cos(yaw / 2), np.zeros(k), np.zeros(k), np.sin(yaw / 2)], 1)
+        self.speed[idx] = speed
+        self.v_base[idx] = d * speed[:, None]
+        self.v_world[idx] = self.v_base[idx]
+        self.planar[idx] = planar
+        self.rot_max[idx] = table[:, 3]
+        self.rot_period[idx] = table[:, 4]
+        self.dir_period[idx] = table[:, 5]
+        self.spike_cfg[idx] = table[:, 6:11]
+        self.spike_on[idx] = False
+        self.keyed[idx] = True
+        self.key[idx] = keys
+        self.t[idx] = 0.0
+        self.next_dir[idx] = 1
+        self.next_rot[idx] = 0
+        self.spike_k[idx] = 0
+        self.spike_at[idx] = np.inf
+        self.w_world[idx] = 0.0
+        # legacy timers unused on this path: never fire
+        self.t_dir[idx] = np.inf
+        self.t_rot[idx] = np.inf
+        self.spike_t[idx] = np.inf
+        # rotation segment 0 and the first spike's start, as the events of motion time 0
+        _keyed_events(idx.astype(np.int64), self.key, self.t, self.planar, self.speed, self.dir_period,
+                      self.next_dir, self.rot_max, self.rot_period, self.next_rot, self.w_world, self.spike_cfg,
+                      self.spike_on, self.spike_at, self.spike_k, self.v_base, self.v_world, self.p_world_obj,
+                      self.lower, self.upper, True)
+
     def _pattern_table(self, cfgs: list[MotionConfig]) -> np.ndarray:
         """(M, 11) per-pattern numbers: planar, speed lo/hi, rotation (rad), rotation period,
         direction period, spike speed lo/hi, spike duration, spike interval lo/hi (cached)."""
@@ -135,10 +235,36 @@ class ObjectMotion:
         self.w_world[idx] = ang / self.rot_period[idx, None]
         self.t_rot[idx] = self.rot_period[idx]
 
-    def step(self, dt: float, rng: np.random.Generator) -> None:
-        """Advance every env by ``dt`` seconds."""
+    def step(self, dt: float, rng: np.random.Generator | None = None, paused: np.ndarray | None = None) -> None:
+        """Advance every env by ``dt`` seconds; envs with ``paused`` (N,) bool True stay as they are.
+
+        Envs started by :meth:`reset_keyed` take their events from their keys (``rng`` unused);
+        the others draw from ``rng`` (required while any such env moves).
+        """
+        moving = np.ones(self.n, bool) if paused is None else ~np.asarray(paused, bool).reshape(self.n)
+        legacy = moving & ~self.keyed
+        if legacy.any():
+            if rng is None:
+                raise ValueError("envs reset without keys need rng to step")
+            self._legacy_events(dt, rng, legacy)
+        keyed = np.flatnonzero(moving & self.keyed)
+        if keyed.size:
+            _keyed_events(keyed.astype(np.int64), self.key, self.t, self.planar, self.speed, self.dir_period,
+                          self.next_dir, self.rot_max, self.rot_period, self.next_rot, self.w_world, self.spike_cfg,
+                          self.spike_on, self.spike_at, self.spike_k, self.v_base, self.v_world, self.p_world_obj,
+                          self.lower, self.upper, False)
+        # translate with reflection at the workspace box, rotate q ← exp(w dt) ⊗ q (w world frame)
+        self.p_world_obj, self.v_world, self.v_base, self.q_world_obj = _integrate(
+            self.p_world_obj, self.v_world, self.v_base, self.spike_on, self.w_world, self.q_world_obj,
+            self.lower, self.upper, float(dt), moving,
+        )
+        self.t[moving] += dt
+
+    def _legacy_events(self, dt: float, rng: np.random.Generator, live: np.ndarray) -> None:
+        """Count-down events of the envs ``live`` (N,) bool reset from a shared generator."""
+        all_live = bool(live.all())
         # direction changes (random pattern)
-        active = self.dir_period > 0
+        active = (self.dir_period > 0) & live
         self.t_dir[active] -= dt
         chg = np.where(active & (self.t_dir <= 0))[0]
         if chg.size:
@@ -153,11 +279,19 @@ class ObjectMotion:
             self.v_base[chg] = d * self.speed[chg, None]
             self.t_dir[chg] = self.dir_period[chg]
         # rotation segments
-        self.t_rot -= dt
-        self._new_rotation(np.where(self.t_rot <= 0)[0], rng)
+        if all_live:
+            self.t_rot -= dt
+            self._new_rotation(np.where(self.t_rot <= 0)[0], rng)
+        else:
+            self.t_rot[live] -= dt
+            self._new_rotation(np.where(live & (self.t_rot <= 0))[0], rng)
         # spikes (disruptive pattern)
-        self.spike_t -= dt
-        flip = np.where(self.spike_t <= 0)[0]
+        if all_live:
+            self.spike_t -= dt
+            flip = np.where(self.spike_t <= 0)[0]
+        else:
+            self.spike_t[live] -= dt
+            flip = np.where(live & (self.spike_t <= 0))[0]
         if flip.size:
             on = ~self.spike_on[flip]
             start, stop = flip[on], flip[~on]
@@ -170,22 +304,96 @@ class ObjectMotion:
             if stop.size:
                 self.spike_t[stop] = rng.uniform(self.spike_cfg[stop, 3], self.spike_cfg[stop, 4])
                 self.spike_on[stop] = False
-        # translate with reflection at the workspace box, rotate q ← exp(w dt) ⊗ q (w world frame)
-        self.p_world_obj, self.v_world, self.v_base, self.q_world_obj = _integrate(
-            self.p_world_obj, self.v_world, self.v_base, self.spike_on, self.w_world, self.q_world_obj,
-            self.lower, self.upper, float(dt),
-        )
 
 
 @njit
-def _integrate(p, v_world, v_base, spike_on, w, q, lower, upper, dt):
+def _keyed_events(rows, key, t, planar, speed, dir_period, next_dir, rot_max, rot_period, next_rot, w, spike_cfg,
+                  spike_on, spike_at, spike_k, v_base, v_world, p, lower, upper, at_reset):
+    """Events due at the motion time ``t[e]`` of each env ``e`` in ``rows`` (arrays updated in place).
+
+    * direction change k (``k · dir_period ≤ t``): ``d = n / |n| + ½ c / |c|``, normalised, with
+      ``n`` normals 0–2 of ``(key, MOTION_DIRECTION, k)`` (z = 0 if planar) and ``c`` the way to the
+      workspace centre; ``v_base = speed · d``;
+    * rotation segment k (``k · rot_period ≤ t``): angle about each axis ``±u · rot_max`` (uniforms
+      0–2 of ``(key, MOTION_ROTATION, k)`` for u, 3–5 for the signs; x, y zero if planar);
+      ``w = angle / rot_period``;
+    * spike k: starts at ``spike_at`` (off → on; velocity horizontal at angle ``2π u₁ − π``, speed
+      ``U(spike_speed)`` from uniforms 1–2 of ``(key, MOTION_SPIKE, k)``), stops ``spike_duration``
+      later (on → off; the gap to spike k+1 is ``U(spike_interval)`` from uniform 0 of
+      ``(key, MOTION_SPIKE, k + 1)``).  One switch per step, so a spike lasts at least one step.
+
+    ``at_reset``: time 0 of a fresh episode: rotation segment 0 and the gap before spike 0 only.
+    """
+    u = np.empty(6)
+    z = np.empty(3)
+    cx, cy, cz = 0.5 * (lower[0] + upper[0]), 0.5 * (lower[1] + upper[1]), 0.5 * (lower[2] + upper[2])
+    s_dir, s_rot, s_spike = _S_DIRECTION, _S_ROTATION, _S_SPIKE
+    for r in range(rows.shape[0]):
+        e = rows[r]
+        te = t[e] + EVENT_TIME_EPS
+        k0 = key[e]
+        # direction changes (random pattern): the last one due wins (several only if dt > period)
+        if dir_period[e] > 0.0 and not at_reset and next_dir[e] * dir_period[e] <= te:
+            k = next_dir[e]
+            while (k + 1) * dir_period[e] <= te:
+                k += 1
+            next_dir[e] = k + 1
+            kr.normal_into(k0, s_dir, np.uint64(k), z)
+            if planar[e]:
+                z[2] = 0.0
+            nz = math.sqrt(z[0] * z[0] + z[1] * z[1] + z[2] * z[2]) + 1e-12
+            c0, c1, c2 = cx - p[e, 0], cy - p[e, 1], (0.0 if planar[e] else cz - p[e, 2])
+            nc = math.sqrt(c0 * c0 + c1 * c1 + c2 * c2) + 1e-12
+            d0, d1, d2 = z[0] / nz + 0.5 * c0 / nc, z[1] / nz + 0.5 * c1 / nc, z[2] / nz + 0.5 * c2 / nc
+            nd = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2) + 1e-12
+            v_base[e, 0], v_base[e, 1], v_base[e, 2] = speed[e] * d0 / nd, speed[e] * d1 / nd, speed[e] * d2 / nd
+        # rotation segments
+        if rot_max[e] > 0.0 and next_rot[e] * rot_period[e] <= te:
+            k = next_rot[e]
+            while (k + 1) * rot_period[e] <= te:
+                k += 1
+            next_rot[e] = k + 1
+            kr.uniform_into(k0, s_rot, np.uint64(k), u)
+            for i in range(3):
+                a = u[i] * rot_max[e] * (-1.0 if u[3 + i] < 0.5 else 1.0)
+                w[e, i] = 0.0 if (planar[e] and i < 2) else a / rot_period[e]
+        # spikes (disruptive pattern)
+        dur = spike_cfg[e, 2]
+        if dur <= 0.0:
+            continue
+        if at_reset:
+            spike_k[e] = 0
+            gap = kr.uniform1(k0, s_spike, np.uint64(0), 0)
+            spike_at[e] = spike_cfg[e, 3] + gap * (spike_cfg[e, 4] - spike_cfg[e, 3])
+            spike_on[e] = False
+        elif spike_on[e]:
+            if spike_at[e] <= te:  # stop spike k, schedule k + 1
+                spike_on[e] = False
+                k = spike_k[e] + 1
+                spike_k[e] = k
+                gap = kr.uniform1(k0, s_spike, np.uint64(k), 0)
+                spike_at[e] += spike_cfg[e, 3] + gap * (spike_cfg[e, 4] - spike_cfg[e, 3])
+        elif spike_at[e] <= te:  # start spike k
+            kr.uniform_into(k0, s_spike, np.uint64(spike_k[e]), u)
+            ang = 2.0 * math.pi * u[1] - math.pi
+            sp = spike_cfg[e, 0] + u[2] * (spike_cfg[e, 1] - spike_cfg[e, 0])
+            v_world[e, 0], v_world[e, 1], v_world[e, 2] = sp * math.cos(ang), sp * math.sin(ang), 0.0
+            spike_on[e] = True
+            spike_at[e] += dur
+
+
+@njit
+def _integrate(p, v_world, v_base, spike_on, w, q, lower, upper, dt, moving):
     """One motion step per env (new arrays): ``v`` = spike velocity if ``spike_on`` else the regular
     one; ``p ← p + v dt`` reflected at the box ``[lower, upper]`` (the normal velocity component
-    flips, for the regular velocity too unless spiking); ``q ← normalize(exp(w dt) ⊗ q)``."""
+    flips, for the regular velocity too unless spiking); ``q ← normalize(exp(w dt) ⊗ q)``.  Envs
+    with ``moving[e]`` False are copied unchanged."""
     n = p.shape[0]
-    p2, vw2, vb2, q2 = np.empty_like(p), np.empty_like(v_world), v_base.copy(), q.copy()
+    p2, vw2, vb2, q2 = p.copy(), v_world.copy(), v_base.copy(), q.copy()
     dq = np.empty(4)
     for e in range(n):
+        if not moving[e]:
+            continue
         for i in range(3):
             v = v_world[e, i] if spike_on[e] else v_base[e, i]
             x = p[e, i] + v * dt

@@ -76,13 +76,11 @@ ENV_GRASP_SELECTION = GraspSelectionConfig(
     max_approach_up_deg=17.5, min_tcp_height=-1.0, min_palm_height=-1.0, reach_radius=10.0
 )
 
-#: Random streams of an episode (:mod:`karl.sim.keyed_random`); one number per purpose.
-STREAM_START = 1
-STREAM_BLACKOUT = 2
-STREAM_REGISTRATION = 3
-STREAM_NEAR = 4
-STREAM_MOTION = 5
-STREAM_NOISE = 6
+#: Random streams of an episode (:class:`karl.sim.keyed_random.Stream`); one number per purpose.
+STREAM_START = kr.Stream.START
+STREAM_BLACKOUT = kr.Stream.BLACKOUT
+STREAM_REGISTRATION = kr.Stream.REGISTRATION
+STREAM_NEAR = kr.Stream.NEAR
 
 
 def _resolve_object(name: str) -> ObjectSpec:
@@ -226,7 +224,6 @@ class BatchedEnv:
         self.seed(seed, row)
         self.oracle_noise = OracleNoise(n, np.random.default_rng(0))
         oc = self.oracle_noise.cfg
-        self._noise_sigma = np.concatenate([np.asarray(oc.pos_sigma_cam), oc.rot_sigma_rad])
         self._oracle_cfg = oc if self.cfg.oracle_noise else dataclasses.replace(oc, pos_bias_cam=(0.0, 0.0, 0.0))
         self.kin_judge = KinematicJudge(n, self.cfg.close_distance, self.cfg.close_max_rel_speed)
         #: With the physics judge: one ``(object, episode, kinematic verdict, physics verdict, reason)``
@@ -304,8 +301,6 @@ class BatchedEnv:
             raise KarlError(f"seed must be ≥ 0 (got {self._seed})")
         self._row = getattr(self, "_row", 0) if row is None else int(row)
         self._next_episode = 0
-        # events of the scripted motion during an episode (direction changes, spikes)
-        self._event_rng = np.random.default_rng([self._seed, self._row, 0x6D6F74])
 
     # ------------------------------------------------------------------ reset
     def reset(self, idx: np.ndarray) -> np.ndarray:
@@ -325,7 +320,7 @@ class BatchedEnv:
         u = kr.uniform(keys, 0, STREAM_START, 8)  # (k, 8): 6 joints, motion pick, spare
         q = np.tile(self.home, (k, 1))
         if cfg.start == "center":
-            q += 0.03 * kr.normal(keys, 0, STREAM_START + 100, 6)
+            q += 0.03 * kr.normal(keys, 0, kr.Stream.START_NORMAL, 6)
         elif cfg.start == "random":
             q += cfg.start_noise * (2.0 * u[:, :6] - 1.0)
         self.q[idx] = q
@@ -360,7 +355,7 @@ class BatchedEnv:
         self.p_tcp_prev[idx] = frames[1][:, :3, 3]
         T_world_obj = make_T_batch(self.motion.p_world_obj[idx], self.motion.q_world_obj[idx])
         self.T_world_obj_true[idx] = T_world_obj
-        self.oracle_noise.e[idx] = kr.normal(keys, 0, STREAM_NOISE, 6) * self._noise_sigma
+        self.oracle_noise.reset_keyed(idx, keys)
         T_meas, _ = self._observe(idx, T_world_obj, frames[2], None)
         self.reacq.reset(idx)
         self._register(idx, T_meas, frames)
@@ -370,8 +365,7 @@ class BatchedEnv:
 
     def _reset_motion(self, idx: np.ndarray, mid: np.ndarray, keys: np.ndarray) -> None:
         """Start each env's scripted motion from its own episode stream."""
-        for i, m, key in zip(idx.tolist(), mid.tolist(), keys.tolist()):
-            self.motion.reset_mixed(np.array([i]), self._motions, np.array([m]), kr.generator(key, STREAM_MOTION))
+        self.motion.reset_keyed(idx, self._motions, mid, keys)
 
     def set_estimate(self, idx: np.ndarray, T_world_obj: np.ndarray) -> None:
         """Initial registration of envs ``idx``: EKF, pose estimate, target grasp, keypoints."""
@@ -546,13 +540,8 @@ class BatchedEnv:
     # -- 3. object
     def _move_object(self, dt: float) -> None:
         lifted = (self.phase == PHASE_SETTLE) | (self.phase == PHASE_LIFT) | (self.phase == PHASE_HOLD)
-        m = self.motion
-        if lifted.any():  # the mover waits while the gripper lifts the object
-            keep = [a[lifted].copy() for a in (m.p_world_obj, m.q_world_obj, m.v_world, m.v_base)]
-        m.step(dt, self._event_rng)
-        if lifted.any():
-            m.p_world_obj[lifted], m.q_world_obj[lifted], m.v_world[lifted], m.v_base[lifted] = keep
-        self.T_world_obj_true = make_T_batch(m.p_world_obj, m.q_world_obj)
+        self.motion.step(dt, paused=lifted if lifted.any() else None)  # the mover waits during the lift
+        self.T_world_obj_true = make_T_batch(self.motion.p_world_obj, self.motion.q_world_obj)
 
     # -- 4. kinematics
     def _kinematics(self, dt: float) -> tuple:
@@ -583,9 +572,7 @@ class BatchedEnv:
     def _perceive(self, perceive: Perceive | None, frames: tuple, occluded, t: float):
         T_world_cam = frames[2]
         in_blackout = (t >= self.blackout[:, 0]) & (t < self.blackout[:, 1])
-        rho = self._oracle_cfg.rho
-        eps = kr.normal(self.keys, self.steps, STREAM_NOISE, 6)
-        self.oracle_noise.e = rho * self.oracle_noise.e + np.sqrt(1.0 - rho * rho) * eps * self._noise_sigma
+        self.oracle_noise.sample(steps=self.steps)
         if perceive is None:
             T_meas, mask = self._observe(slice(None), self.T_world_obj_true, T_world_cam, occluded)
             mask = mask & ~in_blackout
