@@ -43,22 +43,34 @@ def stage_command(
     seed: Annotated[int, typer.Option(help="Random seed.")] = 0,
     envs: Annotated[int, typer.Option(help="Parallel envs.")] = 128,
     judge: Annotated[str, typer.Option(help=JUDGE_HELP)] = "physics",
+    object_: Annotated[str | None, typer.Option(
+        "--object", help="Object name, or a set: builtin, procedural, train, heldout, all (episodes split evenly, "
+                         "reported per object and overall; default: the stage's object).")] = None,
     json_out: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
 ) -> None:
     """Success, timeout, collision, tracking-failure rates (95 % intervals), time to grasp and peak TCP
     speed on stage N."""
     _check_counts(episodes, envs, seed, judge)
+    if object_ is not None:
+        from karl.objects.sets import resolve_objects
+
+        resolve_objects(object_)  # an unknown name fails now, in one line
     with Progress(console=console, transient=True) as prog:
         task = prog.add_task("episodes", total=episodes)
         res = evaluate_stage(
             stage, policy=policy, curriculum=curriculum, episodes=episodes, seed=seed, n_envs=envs,
-            judge=judge, on_progress=lambda done, total: prog.update(task, completed=done),
+            judge=judge, objects=object_, on_progress=lambda done, total: prog.update(task, completed=done),
         )
     if json_out:
         print_json(res)
     else:
         for k, v in res.items():
-            console.print(f"{k:>26}: {v:.2f}" if isinstance(v, float) else f"{k:>26}: {v}")
+            if k == "per_object":
+                for name, o in v.items():
+                    console.print(f"{name:>26}: success {o['success_pct']:.1f} %, collision {o['collision_pct']:.1f} %, "
+                                  f"timeout {o['timeout_pct']:.1f} %, tracking {o['tracking_failure_pct']:.1f} %")
+            else:
+                console.print(f"{k:>26}: {v:.2f}" if isinstance(v, float) else f"{k:>26}: {v}")
 
 
 def _pct(c: dict, key: str) -> str:

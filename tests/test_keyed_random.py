@@ -142,18 +142,18 @@ def test_paused_envs_keep_pose_and_velocity_and_resume_on_schedule():
     assert np.allclose(P[25:, :4], P0[10:, :4], atol=1e-12)
 
 
-def test_legacy_generator_path_still_works_beside_keyed_envs():
+def test_generator_reset_draws_keys_and_runs_the_keyed_path():
     ws = get_workspace("W_EARL")
     m = ObjectMotion(6, ws, rest_height=0.05)
-    rng = np.random.default_rng(0)
-    m.reset(np.arange(3), get_motion("random"), rng)
+    m.reset(np.arange(3), get_motion("random"), np.random.default_rng(0))
     m.reset_keyed(np.arange(3, 6), [get_motion("random")], np.zeros(3, int), kr.episode_keys(1, 0, np.arange(3)))
+    assert m.keyed.all()
     for _ in range(30):
-        m.step(0.1, rng)
-    assert np.all(m.p_world_obj >= m.lower - 1e-9) and np.all(m.p_world_obj <= m.upper + 1e-9)
-    with pytest.raises(ValueError, match="rng"):
         m.step(0.1)
-    m.step(0.1, paused=np.arange(6) < 3)  # only keyed envs move: no generator needed
+    assert np.all(m.p_world_obj >= m.lower - 1e-9) and np.all(m.p_world_obj <= m.upper + 1e-9)
+    again = ObjectMotion(6, ws, rest_height=0.05)
+    again.reset(np.arange(3), get_motion("random"), np.random.default_rng(0))  # same generator → same keys
+    assert np.array_equal(again.key[:3], m.key[:3])
 
 
 # ----------------------------------------------------------------------------- OracleNoise

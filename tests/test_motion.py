@@ -105,12 +105,12 @@ def test_paused_envs_keep_pose_velocity_and_timers():
     paused = np.arange(200) < 100
     for _ in range(5):
         m.step(DT, rng)
-    state = [a[paused].copy() for a in (m.p_world_obj, m.q_world_obj, m.v_world, m.v_base, m.w_world, m.t_dir,
-                                        m.t_rot, m.spike_t, m.spike_on)]
+    state = [a[paused].copy() for a in (m.p_world_obj, m.q_world_obj, m.v_world, m.v_base, m.w_world, m.t,
+                                        m.next_dir, m.next_rot, m.spike_on)]
     moving_before = m.p_world_obj[~paused].copy()
     for _ in range(40):  # 4 s: direction changes, rotation segments and spikes fall due for the others
         m.step(DT, rng, paused=paused)
-    after = [a[paused] for a in (m.p_world_obj, m.q_world_obj, m.v_world, m.v_base, m.w_world, m.t_dir,
-                                 m.t_rot, m.spike_t, m.spike_on)]
+    after = [a[paused] for a in (m.p_world_obj, m.q_world_obj, m.v_world, m.v_base, m.w_world, m.t,
+                                 m.next_dir, m.next_rot, m.spike_on)]
     assert all(np.array_equal(a, b) for a, b in zip(state, after))
     assert np.abs(m.p_world_obj[~paused] - moving_before).max() > 0.01

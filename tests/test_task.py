@@ -128,28 +128,27 @@ def _long_blackout(cfg):
                        episode_time=8.0)
 
 
-def test_earl_never_recovers_a_long_loss_and_fails_tracking():
-    cfg = _long_blackout(load_env_config()).replace(reacquire="none", lost_pose_source="last", grasp_guard=False)
-    sim = BatchedEnv(8, cfg, seed=0)
-    a = np.zeros((8, 7))
+def _hold_still(cfg, n: int = 8):
+    """Run ``n`` envs with the arm still and the gripper open; the env and each env's first outcome."""
+    sim = BatchedEnv(n, cfg, seed=0)
+    a = np.zeros((n, 7))
     a[:, 6] = -1
-    outcomes = np.zeros(8, int)
+    outcomes = np.zeros(n, int)
     for _ in range(cfg.max_steps):
         r = sim.step(a)
         outcomes = np.where((outcomes == 0) & (r.terminated | r.truncated), sim.outcome, outcomes)
+    return sim, outcomes
+
+
+def test_earl_never_recovers_a_long_loss_and_fails_tracking():
+    cfg = _long_blackout(load_env_config()).replace(reacquire="none", lost_pose_source="last", grasp_guard=False)
+    sim, outcomes = _hold_still(cfg)
     # the mask returns after 2 s (the camera still looks at the static object) but the pose never does
     assert np.all(outcomes == OUTCOME_TRACKING)
 
 
 def test_karl_re_registers_after_a_long_loss():
-    cfg = _long_blackout(load_env_config())
-    sim = BatchedEnv(8, cfg, seed=0)
-    a = np.zeros((8, 7))
-    a[:, 6] = -1
-    outcomes = np.zeros(8, int)
-    for _ in range(cfg.max_steps):
-        r = sim.step(a)
-        outcomes = np.where((outcomes == 0) & (r.terminated | r.truncated), sim.outcome, outcomes)
+    sim, outcomes = _hold_still(_long_blackout(load_env_config()))
     assert np.all(sim.reacq.attempts >= 1)
     # a static object and an EKF mean on it: the seeded registration recovers it in time in most episodes
     assert np.mean(outcomes == OUTCOME_TIMEOUT) >= 0.75
@@ -157,13 +156,8 @@ def test_karl_re_registers_after_a_long_loss():
 
 
 def test_short_gaps_are_bridged_by_the_tracker_without_registration():
-    cfg = _long_blackout(load_env_config()).replace(blackout_time=[0.2, 0.2], reacquire="none")
-    sim = BatchedEnv(4, cfg, seed=0)
-    a = np.zeros((4, 7))
-    a[:, 6] = -1
-    for _ in range(cfg.max_steps):
-        r = sim.step(a)
-    assert np.all(sim.outcome == OUTCOME_TIMEOUT) and np.all(r.truncated)
+    sim, outcomes = _hold_still(_long_blackout(load_env_config()).replace(blackout_time=[0.2, 0.2], reacquire="none"), 4)
+    assert np.all(outcomes == OUTCOME_TIMEOUT) and np.all(sim.reacq.attempts == 0)
 
 
 @pytest.mark.slow

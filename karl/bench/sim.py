@@ -425,16 +425,22 @@ def bench_ppo(num_envs: int | None = None, iterations: int = 3, seed: int = 0, r
     n_steps = ppo_cfg.n_steps
     rec = record_stream(num_envs, n_steps * (iterations + 1), seed, cfg, reward, ppo_cfg.log_std_init)
     runs: dict[str, list[float]] = {k: [] for k in ("zeros_sb3", "zeros_phase", "replay_sb3", "replay_phase", "karl")}
+    other: dict[str, list[float]] = {k: [] for k in runs}  # cores other processes kept busy meanwhile
+
+    def timed(key: str, venv: VecEnv, phase: bool, pids: tuple[int, ...] = ()) -> None:
+        with MachineProbe(pids) as probe:
+            runs[key].append(_ppo_rate(venv, ppo_cfg, n_steps, iterations, seed, phase))
+        other[key].append(round(probe.other_cores, 2))
+
     for _ in range(repeats):
         for key, phase in (("zeros_sb3", False), ("zeros_phase", True)):
-            venv = ZeroCostVecEnv(num_envs, obs_layout=cfg.obs_layout)
-            runs[key].append(_ppo_rate(venv, ppo_cfg, n_steps, iterations, seed, phase))
+            timed(key, ZeroCostVecEnv(num_envs, obs_layout=cfg.obs_layout), phase)
         for key, phase in (("replay_sb3", False), ("replay_phase", True)):
-            venv = ZeroCostVecEnv(num_envs, recording=rec)
-            runs[key].append(_ppo_rate(venv, ppo_cfg, n_steps, iterations, seed, phase))
+            timed(key, ZeroCostVecEnv(num_envs, recording=rec), phase)
         env = KarlVecEnv(num_envs, cfg, reward, seed=seed)
         try:
-            runs["karl"].append(_ppo_rate(env, ppo_cfg, n_steps, iterations, seed, True))
+            worker = getattr(env.sim, "_worker", None)
+            timed("karl", env, True, (worker.pid,) if worker is not None else ())
         finally:
             env.close()
     best = {k: max(v) for k, v in runs.items()}
@@ -453,7 +459,7 @@ def bench_ppo(num_envs: int | None = None, iterations: int = 3, seed: int = 0, r
         "ratio": best["karl"] / replay, "ratio_vs_zero_observations": best["karl"] / zeros,
         "spread": {"karl_steps_per_s": spread(runs["karl"]), "ratio_per_repeat": spread(ratios)},
         "dones_per_step": float(rec["dones"].sum(1).mean()),
-        "all_runs": runs,
+        "all_runs": runs, "other_processes_cores": other,
     }
 
 

@@ -7,7 +7,10 @@ from typing import Any
 
 from karl.control.curriculum import load_curriculum
 from karl.control.policy import KarlPolicy
-from karl.eval.episodes import policy_controller, run_episodes
+import numpy as np
+
+from karl.eval.episodes import EvalResult, policy_controller, run_episodes, summarise
+from karl.objects.sets import resolve_objects
 
 
 def default_policy_path(curriculum: str) -> Path:
@@ -43,6 +46,7 @@ def evaluate_stage(
     seed: int = 0,
     n_envs: int = 128,
     judge: str = "physics",
+    objects: str | None = None,
     on_progress=None,
 ) -> dict[str, Any]:
     """Evaluate a policy (default: the curriculum's shipped one) on ``episodes`` episodes of ``stage``'s
@@ -52,9 +56,23 @@ def evaluate_stage(
     path = Path(policy) if policy else default_policy_path(curriculum)
     pol = KarlPolicy.load(path)
     cfg = method_settings(st.env_config(), pol.meta, pol.obs_layout).replace(judge=judge)
-    res = run_episodes(
-        policy_controller(pol), cfg, episodes, n_envs=n_envs, seed=seed, reward_weights=st.reward,
-        on_progress=on_progress,
-    )
-    return {"curriculum": curriculum, "stage": stage, "policy": str(path), "seed": seed,
-            "judge": judge, "conditions": res.conditions, **res.as_dict()}
+    names = resolve_objects(objects) if objects else [cfg.object]
+    split = np.full(len(names), episodes // len(names))
+    split[: episodes % len(names)] += 1
+    parts, done = [], 0
+    for j, (name, n) in enumerate(zip(names, split.tolist())):
+        if n == 0:
+            continue
+        parts.append(run_episodes(
+            policy_controller(pol), cfg.replace(object=name), n, n_envs=n_envs, seed=seed, row=j,
+            reward_weights=st.reward,
+            on_progress=(lambda d, t, b=done: on_progress(b + d, episodes)) if on_progress else None,
+        ))
+        done += n
+    res = EvalResult.concat(parts)
+    out = {"curriculum": curriculum, "stage": stage, "policy": str(path), "seed": seed, "judge": judge,
+           "conditions": {**res.conditions, "objects": names}, **res.as_dict()}
+    out["conditions"].pop("object", None)
+    if len(names) > 1:
+        out["per_object"] = {nm: summarise(p) for nm, p in zip(names, parts)}
+    return out

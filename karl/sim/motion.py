@@ -30,8 +30,8 @@ Two sources of randomness:
   at the first step that starts at or after its time, so an episode moves the same at 10 Hz and
   20 Hz up to that quantisation (exactly the same where event times fall on both grids), in any
   env slot, whatever else runs.
-* **legacy** (:meth:`ObjectMotion.reset` / :meth:`ObjectMotion.reset_mixed` with a shared
-  ``np.random.Generator``): count-down timers, draws in batch order.
+* :meth:`ObjectMotion.reset` / :meth:`ObjectMotion.reset_mixed` take a shared ``np.random.Generator``
+  only to draw one key per env, then run the keyed path.
 
 :meth:`ObjectMotion.step` takes a ``paused`` mask: paused envs keep pose, velocities, timers and
 motion time as they are (the env pauses the mover while the gripper lifts the object).
@@ -76,10 +76,7 @@ class ObjectMotion:
         self.rot_max = np.zeros(n)  # rad per segment and axis
         self.rot_period = np.ones(n)
         self.dir_period = np.zeros(n)
-        self.t_rot = np.zeros(n)
-        self.t_dir = np.zeros(n)
         self.spike_on = np.zeros(n, bool)
-        self.spike_t = np.zeros(n)  # time until next spike change
         self.spike_cfg = np.zeros((n, 5))  # speed_lo, speed_hi, duration, int_lo, int_hi
         self._tables: dict[tuple[MotionConfig, ...], np.ndarray] = {}  # per-pattern numbers, see reset_mixed
         # keyed path (reset_keyed): the episode key, its motion time and the next event numbers
@@ -104,48 +101,9 @@ class ObjectMotion:
         One vectorised pass whatever the mix of patterns (the per-pattern numbers are gathered
         into per-env arrays first).
         """
-        idx = np.asarray(idx, dtype=int)
-        k = idx.size
-        if k == 0:
-            return
-        self.keyed[idx] = False
-        self.t[idx] = 0.0
-        which = np.asarray(which, dtype=int)
-        table = self._pattern_table(cfgs)[which]  # (k, 11)
-        planar = table[:, 0] > 0
-        lo, hi = self.lower, self.upper
-        p = lo + rng.random((k, 3)) * (hi - lo)
-        p[planar, 2] = lo[2]
-        axis = np.minimum((rng.random(k) * np.where(planar, 2, 3)).astype(int), 2)  # planar: x or y face
-        side = (rng.random(k) < 0.5).astype(int)  # 0: lower face, 1: upper face
-        rows = np.arange(k)
-        p[rows, axis] = np.where(side == 0, lo[axis], hi[axis])
-        inward = np.where(side == 0, 1.0, -1.0)
-        d = rng.normal(size=(k, 3))
-        d[planar, 2] = 0.0
-        d[rows, axis] = np.abs(d[rows, axis]) * inward
-        d /= np.linalg.norm(d, axis=1, keepdims=True) + 1e-12
-        speed = table[:, 1] + rng.random(k) * (table[:, 2] - table[:, 1])
-        self.p_world_obj[idx] = p
-        yaw = rng.uniform(-np.pi, np.pi, k)
-        q = np.zeros((k, 4))
-        q[:, 0], q[:, 3] = np.cos(yaw / 2), np.sin(yaw / 2)  # rotation by yaw about z
-        self.q_world_obj[idx] = q
-        self.speed[idx] = speed
-        self.v_base[idx] = d * speed[:, None]
-        self.v_world[idx] = self.v_base[idx]
-        self.planar[idx] = planar
-        self.rot_max[idx] = table[:, 3]
-        self.rot_period[idx] = table[:, 4]
-        self.dir_period[idx] = table[:, 5]
-        self.t_rot[idx] = 0.0
-        self.t_dir[idx] = table[:, 5]
-        self.w_world[idx] = 0.0
-        self._new_rotation(idx, rng)
-        self.spike_on[idx] = False
-        self.spike_cfg[idx] = table[:, 6:11]
-        interval = table[:, 9] + rng.random(k) * (table[:, 10] - table[:, 9])
-        self.spike_t[idx] = np.where(table[:, 8] > 0, interval, np.inf)
+        idx = np.asarray(idx, dtype=int).reshape(-1)
+        keys = rng.integers(0, np.iinfo(np.int64).max, idx.size, dtype=np.int64).astype(np.uint64)
+        self.reset_keyed(idx, cfgs, which, keys)
 
     def reset_keyed(self, idx: np.ndarray, cfgs: list[MotionConfig], which: np.ndarray, keys: np.ndarray) -> None:
         """Start envs ``idx`` like :meth:`reset_mixed`, every draw from the episode keys ``keys`` (k,)
@@ -200,10 +158,6 @@ class ObjectMotion:
         self.spike_k[idx] = 0
         self.spike_at[idx] = np.inf
         self.w_world[idx] = 0.0
-        # legacy timers unused on this path: never fire
-        self.t_dir[idx] = np.inf
-        self.t_rot[idx] = np.inf
-        self.spike_t[idx] = np.inf
         # rotation segment 0 and the first spike's start, as the events of motion time 0
         _keyed_events(idx.astype(np.int64), self.key, self.t, self.planar, self.speed, self.dir_period,
                       self.next_dir, self.rot_max, self.rot_period, self.next_rot, self.w_world, self.spike_cfg,
@@ -223,30 +177,12 @@ class ObjectMotion:
             ], float)
         return self._tables[key]
 
-    def _new_rotation(self, idx: np.ndarray, rng: np.random.Generator) -> None:
-        idx = idx[self.rot_max[idx] > 0]
-        if idx.size == 0:
-            return
-        k = idx.size
-        u = rng.random((k, 3))
-        sign = np.where(rng.random((k, 3)) < 0.5, -1.0, 1.0)
-        ang = u * self.rot_max[idx, None] * sign
-        ang[self.planar[idx], :2] = 0.0
-        self.w_world[idx] = ang / self.rot_period[idx, None]
-        self.t_rot[idx] = self.rot_period[idx]
-
     def step(self, dt: float, rng: np.random.Generator | None = None, paused: np.ndarray | None = None) -> None:
         """Advance every env by ``dt`` seconds; envs with ``paused`` (N,) bool True stay as they are.
 
-        Envs started by :meth:`reset_keyed` take their events from their keys (``rng`` unused);
-        the others draw from ``rng`` (required while any such env moves).
+        Every env takes its events from its key (``rng`` is accepted for older callers and unused).
         """
         moving = np.ones(self.n, bool) if paused is None else ~np.asarray(paused, bool).reshape(self.n)
-        legacy = moving & ~self.keyed
-        if legacy.any():
-            if rng is None:
-                raise ValueError("envs reset without keys need rng to step")
-            self._legacy_events(dt, rng, legacy)
         keyed = np.flatnonzero(moving & self.keyed)
         if keyed.size:
             _keyed_events(keyed.astype(np.int64), self.key, self.t, self.planar, self.speed, self.dir_period,
@@ -259,51 +195,6 @@ class ObjectMotion:
             self.lower, self.upper, float(dt), moving,
         )
         self.t[moving] += dt
-
-    def _legacy_events(self, dt: float, rng: np.random.Generator, live: np.ndarray) -> None:
-        """Count-down events of the envs ``live`` (N,) bool reset from a shared generator."""
-        all_live = bool(live.all())
-        # direction changes (random pattern)
-        active = (self.dir_period > 0) & live
-        self.t_dir[active] -= dt
-        chg = np.where(active & (self.t_dir <= 0))[0]
-        if chg.size:
-            d = rng.normal(size=(chg.size, 3))
-            d[self.planar[chg], 2] = 0.0
-            # bias towards the workspace centre so the object does not hug a wall
-            c = 0.5 * (self.lower + self.upper) - self.p_world_obj[chg]
-            c[self.planar[chg], 2] = 0.0
-            d = d / (np.linalg.norm(d, axis=1, keepdims=True) + 1e-12)
-            d += 0.5 * c / (np.linalg.norm(c, axis=1, keepdims=True) + 1e-12)
-            d /= np.linalg.norm(d, axis=1, keepdims=True) + 1e-12
-            self.v_base[chg] = d * self.speed[chg, None]
-            self.t_dir[chg] = self.dir_period[chg]
-        # rotation segments
-        if all_live:
-            self.t_rot -= dt
-            self._new_rotation(np.where(self.t_rot <= 0)[0], rng)
-        else:
-            self.t_rot[live] -= dt
-            self._new_rotation(np.where(live & (self.t_rot <= 0))[0], rng)
-        # spikes (disruptive pattern)
-        if all_live:
-            self.spike_t -= dt
-            flip = np.where(self.spike_t <= 0)[0]
-        else:
-            self.spike_t[live] -= dt
-            flip = np.where(live & (self.spike_t <= 0))[0]
-        if flip.size:
-            on = ~self.spike_on[flip]
-            start, stop = flip[on], flip[~on]
-            if start.size:
-                ang = rng.uniform(-np.pi, np.pi, start.size)
-                s = rng.uniform(self.spike_cfg[start, 0], self.spike_cfg[start, 1])
-                self.v_world[start] = np.stack([np.cos(ang), np.sin(ang), np.zeros_like(ang)], 1) * s[:, None]
-                self.spike_t[start] = self.spike_cfg[start, 2]
-                self.spike_on[start] = True
-            if stop.size:
-                self.spike_t[stop] = rng.uniform(self.spike_cfg[stop, 3], self.spike_cfg[stop, 4])
-                self.spike_on[stop] = False
 
 
 @njit
