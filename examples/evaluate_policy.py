@@ -12,6 +12,9 @@ if __name__ == "__main__":
     ap = argparse.ArgumentParser()
     ap.add_argument("--episodes", type=int, default=200)
     ap.add_argument("--stage", type=int, default=5)
-    ap.add_argument("--physics", action="store_true", help="confirm every closure in MuJoCo physics")
+    ap.add_argument("--judge", default="physics", choices=("physics", "kinematic"),
+                    help="grasp judge: physics (close, lift, hold in MuJoCo) or the training judge")
+    ap.add_argument("--object", default=None, help="object name or set (builtin, heldout, all, ...)")
     args = ap.parse_args()
-    print(json.dumps(evaluate_stage(args.stage, episodes=args.episodes, physics_check=args.physics), indent=2))
+    res = evaluate_stage(args.stage, episodes=args.episodes, judge=args.judge, objects=args.object)
+    print(json.dumps(res, indent=2))

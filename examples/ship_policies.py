@@ -25,9 +25,9 @@ if __name__ == "__main__":
         final = stage_dir(run, len(stage_summaries(run)) - 1) / POLICY_FILE
         ev = {
             "KARL stage 5 (W_KARL, 70 % linear / 30 % random, 30 % blackouts, 35 s)": evaluate_stage(
-                5, curriculum="karl", policy=final, episodes=args.episodes, seed=args.seed, physics_check=True),
+                5, curriculum="karl", policy=final, episodes=args.episodes, seed=args.seed, judge="physics"),
             "EARL stage 2 (W_EARL, 70 % linear / 30 % random, 30 % blackouts, 35 s)": evaluate_stage(
-                2, curriculum="earl", policy=final, episodes=args.episodes, seed=args.seed, physics_check=True),
+                2, curriculum="earl", policy=final, episodes=args.episodes, seed=args.seed, judge="physics"),
         }
         ship_policy(run, name, dest, evaluation=ev)
         records[name] = json.loads((dest / f"{name}.json").read_text())

@@ -26,6 +26,8 @@ def run_command(
     limit_profile: Annotated[str, typer.Option(help="Arm motion limits: cell_safe (TCP ≤ 0.25 m/s, the default) or "
                                                     "ur5e_rated.")] = "cell_safe",
     judge: Annotated[str, typer.Option(help="Grasp judge: physics (default) or kinematic.")] = "physics",
+    recovery_view: Annotated[bool, typer.Option(help="While the object is lost, steer towards KARL's recovery view "
+                                                     "(the grasp backed off by the EKF's uncertainty).")] = False,
     out: Annotated[Path, typer.Option(help="Output folder for rollout.mp4 and summary.json.")] = Path("out/run"),
     video: Annotated[bool, typer.Option(help="Render and write a video.")] = True,
     json_out: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
@@ -40,6 +42,7 @@ def run_command(
         summary = run_episode(
             object_name, robot=robot, perception=perception, controller=controller, policy_path=policy, motion=motion, scene=scene,
             workspace=workspace, seed=seed, out=out, video=video, limit_profile=limit_profile, judge=judge,
+            recovery_view=recovery_view,
             on_step=lambda k, n: prog.update(task, completed=k, total=n),
         )
     if json_out:

@@ -168,3 +168,18 @@ def test_physics_judge_accepts_pbvs_grasps_inside_the_episode():
     ok = res.outcome_codes == OUTCOME_SUCCESS
     assert ok.mean() >= 0.5
     assert np.all(res.times_to_grasp[ok] >= 0.085 / 0.15 + 0.2 + 0.4 + 1.0 - 0.1)
+
+
+def test_recovery_view_backs_the_target_off_while_lost():
+    cfg = _long_blackout(load_env_config()).replace(episode_time=1.5)
+    grasp, view = BatchedEnv(4, cfg, seed=0), BatchedEnv(4, cfg.replace(lost_target="view"), seed=0)
+    a = np.zeros((4, 7))
+    a[:, 6] = -1
+    for _ in range(cfg.max_steps - 1):
+        grasp.step(a)
+        view.step(a)
+    assert not view.has_pose.any() and np.all(view.lost_time > cfg.tracker_bridge_s)
+    # same state, but the observed target lies ≥ 8 cm further back along the approach axis
+    assert np.allclose(grasp.q, view.q)
+    back = np.linalg.norm((view.P_o - grasp.P_o).reshape(4, -1, 3), axis=2).mean(axis=1)
+    assert np.all(back >= 0.08 - 1e-6) and np.all(back <= 0.25 + 1e-6)

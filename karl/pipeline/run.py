@@ -50,6 +50,7 @@ def run_episode(
     max_time: float = 35.0,
     judge: str = "physics",
     limit_profile: str = "cell_safe",
+    recovery_view: bool = False,
     on_step: Callable[[int, int], None] | None = None,
 ) -> dict[str, Any]:
     """Run one episode; writes ``out/summary.json`` (and ``out/rollout.mp4``)."""
@@ -69,6 +70,8 @@ def run_episode(
         object=object_name, motions={motion: 1.0}, scene=scene, workspace=workspace, episode_time=max_time,
         judge=judge, start="home", object_start="near", limit_profile=limit_profile,
     ))
+    if recovery_view:
+        cfg = cfg.replace(lost_target="view")
     sim = BatchedEnv(1, cfg, seed=seed)
     perceive = None
     if perception == "rendered":

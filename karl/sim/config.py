@@ -61,7 +61,7 @@ class GripperConfig:
 class GraspJudgeConfig:
     """``robot.toml [grasp_judge]``: the in-episode grasp test (reference facts §8 "success test").
 
-    Used by :func:`karl.sim.grasp_physics.judge_hold` and :class:`karl.sim.physics.PhysicsGraspCheck`.
+    Used by :func:`karl.sim.grasp_physics.judge_hold` (the env's physics judge) and :class:`karl.sim.physics.PhysicsGraspCheck`.
 
     Attributes:
         lift_height: m the TCP is lifted (scripted) once the fingers have closed.

@@ -1,6 +1,7 @@
 """Physics-mode confirmation of a closure: the gripper really closes, lifts and holds the object.
 
-Used by the batched env when ``physics_check = true`` (evaluation) and by ``karl run``.  It is a
+A standalone, scripted check of one grasp from a given arm state (the env itself judges closures
+inside the episode with :class:`karl.task.grasp_event.PhysicsJudge`, on the same sessions).  It is a
 scripted run of one :class:`~karl.sim.grasp_physics.GraspSession` (the same physics path the
 env's in-episode grasp uses) judged by :func:`~karl.sim.grasp_physics.judge_hold`:
 

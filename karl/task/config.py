@@ -17,6 +17,7 @@ OBJECT_STARTS = ("boundary", "near")
 LOST_SOURCES = ("ekf", "last")
 JUDGES = ("kinematic", "physics")
 REACQUIRE = ("reregister", "none")
+LOST_TARGETS = ("grasp", "view")
 OBS_LAYOUTS = (1, 2)
 
 
@@ -55,6 +56,7 @@ class EnvConfig:
     blackout_start: tuple[float, float] = (1.0, 4.0)
     oracle_noise: bool = True
     lost_pose_source: str = "ekf"
+    lost_target: str = "grasp"
     reacquire: str = "reregister"
     tracker_bridge_s: float = 0.3
     max_seeded_attempts: int = 3
@@ -89,6 +91,8 @@ class EnvConfig:
             raise ConfigError("max_grasp_attempts must be ≥ 0 (0: unlimited inside the time limit)")
         if self.judge not in JUDGES:
             raise UnknownNameError("grasp judge", self.judge, JUDGES)
+        if self.lost_target not in LOST_TARGETS:
+            raise UnknownNameError("lost target", self.lost_target, LOST_TARGETS)
         if self.reacquire not in REACQUIRE:
             raise UnknownNameError("re-acquisition mode", self.reacquire, REACQUIRE)
         if self.obs_layout not in OBS_LAYOUTS:

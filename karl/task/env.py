@@ -604,7 +604,24 @@ class BatchedEnv:
         self.P_o, self.dist, self.rot_err = grasp_errors(
             self.T_world_obj_est, self.T_obj_target, self.kp_tcp, P_g, T_world_tcp
         )
+        if self.cfg.lost_target == "view":
+            self._recovery_view(P_g, T_world_tcp)
         return dist_prev, rot_prev
+
+    def _recovery_view(self, P_g: np.ndarray, T_world_tcp: np.ndarray) -> None:
+        """While the pose is lost beyond the tracker's bridge, aim the observation at a view pose: the
+        selected grasp backed off along its approach axis (TCP z) by ``b = 8 cm + 2 · 3σ``, ≤ 25 cm, so the
+        wrist camera (looking along the approach) takes in the EKF's uncertain region (KARL §IV-B)."""
+        lost = ~self.has_pose & (self.lost_time > self.cfg.tracker_bridge_s)
+        if not lost.any():
+            return
+        e = np.flatnonzero(lost)
+        sigma = np.nan_to_num(self.ekf.pos_sigma3[e], nan=0.25, posinf=0.25)
+        T_back = np.tile(np.eye(4), (e.size, 1, 1))
+        T_back[:, 2, 3] = -np.clip(0.08 + 2.0 * sigma, 0.08, 0.25)
+        self.P_o[e], self.dist[e], self.rot_err[e] = grasp_errors(
+            self.T_world_obj_est[e], self.T_obj_target[e] @ T_back, self.kp_tcp, P_g[e], T_world_tcp[e]
+        )
 
     # -- 8. grasp event
     def _grasp_event(self, close_now: np.ndarray, frames: tuple, dt: float, t: float):
