@@ -35,6 +35,8 @@ def sim_command(
     envs: Annotated[int, typer.Option(help="Batch size for the raw throughput test.")] = 1024,
     steps: Annotated[int, typer.Option(help="Batch steps timed.")] = 100,
     ppo: Annotated[bool, typer.Option(help="Also measure PPO throughput vs a zero-cost env.")] = True,
+    ppo_1024: Annotated[bool, typer.Option("--ppo-1024/--no-ppo-1024",
+                                           help="Also the PPO ratio at 1024 envs (a few minutes more).")] = False,
     repeats: Annotated[int, typer.Option(help="Timed repeats of each figure (median, min, max).")] = 3,
     seed: Annotated[int, typer.Option(help="Random seed.")] = 0,
     json_out: JSON = False,
@@ -47,7 +49,7 @@ def sim_command(
     if envs < 1 or steps < 1 or repeats < 1:
         raise KarlError(f"--envs, --steps and --repeats must be positive (got {envs}, {steps}, {repeats})")
     with console.status("timing the batched env" + (" and PPO (about 5 minutes)" if ppo else ""), spinner="dots"):
-        res = bench_sim(envs, steps, ppo, seed, repeats=repeats)
+        res = bench_sim(envs, steps, ppo, seed, repeats=repeats, ppo_1024=ppo_1024)
     _show(res, json_out)
 
 

@@ -183,3 +183,22 @@ def test_recovery_view_backs_the_target_off_while_lost():
     assert np.allclose(grasp.q, view.q)
     back = np.linalg.norm((view.P_o - grasp.P_o).reshape(4, -1, 3), axis=2).mean(axis=1)
     assert np.all(back >= 0.08 - 1e-6) and np.all(back <= 0.25 + 1e-6)
+
+
+def test_a_batch_over_an_object_set_steps_every_object():
+    from karl.objects.sets import resolve_objects
+    from karl.task.vec_env import KarlVecEnv
+
+    env = KarlVecEnv(13, load_env_config().replace(object="builtin", episode_time=1.0), seed=0)
+    names = resolve_objects("builtin")
+    assert env.sim.names == names and len(env.sim.envs) == 6
+    assert sorted({e.obj.name for e in env.sim.envs}) == sorted(names)
+    obs = env.reset()
+    assert obs.shape == (13, 51)
+    a = np.zeros((13, 7), np.float32)
+    for _ in range(10):
+        obs, r, done, infos = env.step(a)
+    assert done.all() and all(i["outcome"] == "timeout" for i in infos)  # 1 s limit, gripper never closed
+    assert obs.shape == (13, 51) and np.isfinite(obs).all()
+    # each object keys its episodes with its own row: no two objects share an episode stream
+    assert len({int(e.keys[0]) for e in env.sim.envs}) == 6

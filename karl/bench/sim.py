@@ -464,7 +464,7 @@ def bench_ppo(num_envs: int | None = None, iterations: int = 3, seed: int = 0, r
 
 
 def bench_sim(num_envs: int = 1024, steps: int = 100, ppo: bool = True, seed: int = 0, repeats: int = 3,
-              ppo_1024: bool = True) -> dict[str, Any]:
+              ppo_1024: bool = False) -> dict[str, Any]:
     """All sim figures in one run (JSON-able dict): raw throughput with and without the collision
     worker (``repeats`` alternating windows: median, min, max), the machine's conditions, and
     the PPO ratio at the final stage's training set-up (and at 1024 envs)."""

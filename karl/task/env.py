@@ -698,7 +698,14 @@ class BatchedEnv:
         reopened = (self.phase == PHASE_REOPENING) & (self.phase_t >= self.closing_time - 1e-9)
         self.phase[reopened] = PHASE_OPEN
         self.phase_t[reopened] = 0.0
+        if held.any():  # the episode ends here; a caller that keeps stepping it starts from an open gripper
+            e = np.flatnonzero(held)
+            self.phase[e] = PHASE_OPEN
+            self.phase_t[e] = 0.0
+            if self.phys_judge is not None:
+                self.phys_judge.end_all(e)
         self.closed = (self.phase != PHASE_OPEN) & (self.phase != PHASE_REOPENING)
+        self.closed |= held
         self.success |= held
         return held, failed
 
