@@ -8,7 +8,8 @@ import typer
 
 from karl_cli.common import console, handle_errors, print_json
 
-app = typer.Typer(help="Benchmarks: sim throughput, judge agreement, EKF and perception latency (use --json for scripts).",
+app = typer.Typer(help="Benchmarks: sim throughput, judge agreement, EKF and perception latency "
+                       "(use --json for scripts).",
                   no_args_is_help=True)
 
 JSON = Annotated[bool, typer.Option("--json", help="Print the figures as JSON.")]

@@ -5,4 +5,4 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 export MUJOCO_GL=${MUJOCO_GL:-egl}
-.venv/bin/karl run --object "${KARL_OBJECT:-soda can}" --out out/run "$@"
+.venv/bin/karl run --object "${KARL_OBJECT:-cereal box}" --seed "${KARL_SEED:-1}" --out out/run "$@"

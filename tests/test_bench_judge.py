@@ -79,7 +79,8 @@ def test_agreement_table_of_a_known_log():
     assert a["physics_failure_reasons_when_kinematic_passed"] == {"closure:no_contact": 2, "not_lifted": 1}
     assert a["within_target"] is False
     empty = agreement([])
-    assert empty["closures"] == 0 and empty["disagreement_pct"] is None and empty["disagreement_ci95_pct"] == [None, None]
+    assert empty["closures"] == 0 and empty["disagreement_pct"] is None
+    assert empty["disagreement_ci95_pct"] == [None, None]
 
 
 def test_cli_rejects_an_unknown_controller_in_one_line():

@@ -10,7 +10,8 @@ from karl.task.observation import obs_dim
 
 def test_replay_baseline_returns_karls_recorded_stream_step_for_step():
     rec = record_stream(16, 12, seed=3, cfg=load_env_config().replace(episode_time=0.8))  # 8-step episodes
-    assert rec["obs"].shape == (12, 16, obs_dim(rec["layout"])) and rec["dones"].any()  # episodes end inside the recording
+    # episodes end inside the recording
+    assert rec["obs"].shape == (12, 16, obs_dim(rec["layout"])) and rec["dones"].any()
     env = ZeroCostVecEnv(16, recording=rec)
     assert env.observation_space.shape == (obs_dim(rec["layout"]),)
     assert np.array_equal(env.reset(), rec["reset_obs"])

@@ -259,7 +259,8 @@ def bench_judge(episodes: int = 200, objects: str = "cylinder", controller: str 
             on_progress(name)
         res = {}
         for judge in ("physics", "kinematic"):
-            res[judge] = run_judged(ctrl, base.replace(object=name, judge=judge), episodes, n_envs=n_envs, seed=seed)
+            cfg_j = base.replace(object=name, judge=judge)
+            res[judge] = run_judged(ctrl, cfg_j, episodes, n_envs=n_envs, seed=seed)
             runs[judge].append(res[judge])
         log = res["physics"].pop("closure_log")
         res["kinematic"].pop("closure_log")

@@ -230,7 +230,10 @@ class RawRun:
     """One batched env under random actions, timed in windows of ``steps`` batch steps.
 
     The first :data:`WARMUP` steps (numba kernels loading from the on-disk cache or compiling,
-    first-touch allocations, the collision worker's first pass) are timed apart.  Every
+    first-touch allocations, the collision worker's first pass) are timed apart, then one
+    untimed window of ``steps`` runs before the timed ones (a kernel first used on a rarer event
+    compiles there: ≈ 0.4 s per signature on a cold numba cache, enough to halve a 1 s window;
+    ``compiled_kernels`` per window says if one still slipped in).  Every
     step is timed, so a stray slow step (a compile, a page fault, another process) shows in
     the per-step percentiles instead of hiding in the mean.  ``steps`` counts batch steps;
     one batch step is ``num_envs`` env-steps (auto-resets included, nothing counted twice).
@@ -265,6 +268,10 @@ class RawRun:
         for _ in range(self.WARMUP):
             self.env.step(self._actions())
         self.warmup_s = time.perf_counter() - t
+        # then one untimed window: kernels first called on rarer events (the re-registration
+        # model's sampler after the first losses) load or compile here, not in a timed window
+        for _ in range(steps):
+            self.env.step(self._actions())
         self.compiled_in_warmup = _numba_signatures() - sig0
         self.windows: list[dict[str, Any]] = []
         self.step_ms: list[float] = []
@@ -305,7 +312,8 @@ class RawRun:
             "step_ms_percentiles": dict(zip(("p50", "p90", "p99", "max"), map(float, p))),
             "warmup_s": self.warmup_s, "compiled_kernels_in_warmup": self.compiled_in_warmup,
             "build_s": self.build_s,
-            "rss_mib_for_envs": self.rss_envs + rss_worker, "rss_mib_worker": rss_worker, "rss_mib_total": rss_mib(),
+            "rss_mib_for_envs": self.rss_envs + rss_worker, "rss_mib_worker": rss_worker,
+            "rss_mib_total": rss_mib(),
             "collision_worker": self.worker, "windows": self.windows,
         }
 
@@ -369,7 +377,8 @@ def _ppo_rate(venv: VecEnv, ppo_cfg, n_steps: int, iterations: int, seed: int, p
         n_epochs=ppo_cfg.n_epochs, learning_rate=ppo_cfg.learning_rate, gamma=ppo_cfg.gamma,
         gae_lambda=ppo_cfg.gae_lambda, clip_range=ppo_cfg.clip_range, ent_coef=ppo_cfg.ent_coef,
         vf_coef=ppo_cfg.vf_coef, max_grad_norm=ppo_cfg.max_grad_norm,
-        policy_kwargs=dict(net_arch=dict(pi=arch, vf=arch), activation_fn=nn.ELU, log_std_init=ppo_cfg.log_std_init),
+        policy_kwargs=dict(net_arch=dict(pi=arch, vf=arch), activation_fn=nn.ELU,
+                           log_std_init=ppo_cfg.log_std_init),
         device="cpu", seed=seed, verbose=0,
     )
     cb = (lambda: [PhaseThreads(train=threads)]) if phase_threads else (lambda: None)
@@ -424,7 +433,8 @@ def bench_ppo(num_envs: int | None = None, iterations: int = 3, seed: int = 0, r
     num_envs = int(num_envs or ppo_cfg.n_envs)
     n_steps = ppo_cfg.n_steps
     rec = record_stream(num_envs, n_steps * (iterations + 1), seed, cfg, reward, ppo_cfg.log_std_init)
-    runs: dict[str, list[float]] = {k: [] for k in ("zeros_sb3", "zeros_phase", "replay_sb3", "replay_phase", "karl")}
+    keys = ("zeros_sb3", "zeros_phase", "replay_sb3", "replay_phase", "karl")
+    runs: dict[str, list[float]] = {k: [] for k in keys}
     other: dict[str, list[float]] = {k: [] for k in runs}  # cores other processes kept busy meanwhile
 
     def timed(key: str, venv: VecEnv, phase: bool, pids: tuple[int, ...] = ()) -> None:

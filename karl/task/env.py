@@ -239,9 +239,11 @@ class BatchedEnv:
             from karl.perception.registration_model import load_registration_model
 
             reg = load_registration_model()
-            obj_index = reg.object_index([self.obj.name])
+            obj_index = int(reg.object_index([self.obj.name])[0])
             sampler = lambda name, seeded, pe, re, u: reg.sample(  # noqa: E731
-                np.broadcast_to(obj_index, u.shape), seeded, pe, re, u)
+                np.full(u.shape[0], obj_index, np.int32), np.ascontiguousarray(seeded, np.bool_),
+                np.ascontiguousarray(pe, np.float64), np.ascontiguousarray(re, np.float64),
+                np.ascontiguousarray(u, np.float64))
         self.reacq = Reacquisition(n, self.obj.name, mode=self.cfg.reacquire, bridge_s=self.cfg.tracker_bridge_s,
                                    max_seeded=self.cfg.max_seeded_attempts, sampler=sampler)
         # The step's small batched products are fastest on one BLAS thread, and the second core
