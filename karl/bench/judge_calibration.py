@@ -136,6 +136,7 @@ class ClosureSet:
     centre: list[float] = field(default_factory=list)
     dt: list[float] = field(default_factory=list)
     steps: list[np.ndarray] = field(default_factory=list)
+    shadow: list[int] = field(default_factory=list)  # verdict of a perturbed physics twin: 1, 0, −1 unknown/none
     unfinished: int = 0
 
     def __len__(self) -> int:
@@ -143,7 +144,7 @@ class ClosureSet:
 
     def extend(self, other: "ClosureSet") -> None:
         for k in ("controller", "object", "episode", "run", "kin_old", "phys_ok", "reason", "width", "centre",
-                  "dt", "steps"):
+                  "dt", "steps", "shadow"):
             getattr(self, k).extend(getattr(other, k))
         self.unfinished += other.unfinished
 
@@ -153,7 +154,7 @@ class ClosureSet:
             "episode": np.array(self.episode, int), "run": np.array(self.run, int),
             "kin_old": np.array(self.kin_old, bool), "phys_ok": np.array(self.phys_ok, bool),
             "reason": np.array(self.reason), "width": np.array(self.width), "centre": np.array(self.centre),
-            "dt": np.array(self.dt),
+            "dt": np.array(self.dt), "shadow": np.array(self.shadow, int),
             "steps": np.stack(self.steps) if self.steps else np.zeros((0, MAX_STEPS, len(STEP_FEATURES))),
         }
 
@@ -166,8 +167,9 @@ class ClosureSet:
         out = cls(unfinished=int(z["unfinished"]))
         for k in ("controller", "object", "reason"):
             getattr(out, k).extend(str(v) for v in z[k])
-        for k in ("episode", "run"):
-            getattr(out, k).extend(int(v) for v in z[k])
+        for k in ("episode", "run", "shadow"):
+            if k in z:
+                getattr(out, k).extend(int(v) for v in z[k])
         for k in ("kin_old", "phys_ok"):
             getattr(out, k).extend(bool(v) for v in z[k])
         for k in ("width", "centre", "dt"):
@@ -180,7 +182,8 @@ class _Recorder:
     """Hooks one env's judges: per-step features at every kinematic ``observe``, verdicts at the physics
     judge's ``closure_holds`` / ``hold_verdict``.  Wraps the instances' methods, nothing else."""
 
-    def __init__(self, env, widths: np.ndarray, centres: np.ndarray) -> None:
+    def __init__(self, env, widths: np.ndarray, centres: np.ndarray, shadow_sigma: float = 0.0,
+                 seed: int = 0) -> None:
         self.env = env
         self.widths, self.centres = widths, centres
         n = env.n
@@ -206,10 +209,13 @@ class _Recorder:
         def rec_holds(i):
             ok = holds(i)
             r = self._record(i)
+            if self.shadow_sigma > 0:
+                self._shadow_closure(i)
             if ok:
                 self.pending[i] = r
             else:
                 r["phys_ok"], r["reason"] = False, pj.reasons.get(i, "")
+                r["shadow"] = self._shadow_verdict(i, False)
                 self.done.append(r)
             return ok
 
@@ -218,10 +224,58 @@ class _Recorder:
             r = self.pending.pop(i, None)
             if r is not None:
                 r["phys_ok"], r["reason"] = bool(ok), pj.reasons.get(i, "")
+                r["shadow"] = self._shadow_verdict(i, True)
                 self.done.append(r)
             return ok
 
         kj.begin, kj.observe, pj.closure_holds, pj.hold_verdict = rec_begin, rec_observe, rec_holds, rec_verdict
+        self.shadow_sigma = shadow_sigma
+        self.shadow: dict[int, list] = {}  # i -> [session, object offset, z start, closure verdict]
+        if shadow_sigma > 0:
+            self._hook_shadow(pj, np.random.default_rng(seed))
+
+    def _hook_shadow(self, pj, rng) -> None:
+        """A second physics session per closure, its object shifted by ``N(0, shadow_sigma²)`` per axis:
+        how often sub-millimetre differences flip the physics verdict (the noise floor of any judge)."""
+        from karl.sim.grasp_physics import judge_hold
+
+        begin, advance, end = pj.begin, pj.advance, pj.end
+
+        def sh_begin(i, q, qvel, p_obj, q_obj, v_obj, w_obj):
+            begin(i, q, qvel, p_obj, q_obj, v_obj, w_obj)
+            d = rng.normal(size=3) * self.shadow_sigma
+            self.shadow[i] = [pj.world.begin(q, qvel, np.asarray(p_obj) + d, q_obj, v_obj, w_obj), d,
+                              float(p_obj[2] + d[2]), None]
+
+        def sh_advance(i, q_next, dt, close, p_obj, q_obj, v_obj, w_obj):
+            sh = self.shadow.get(i)
+            if sh is not None:
+                sh[0].advance(q_next, dt, close, np.asarray(p_obj) + sh[1], q_obj, v_obj, w_obj)
+            return advance(i, q_next, dt, close, p_obj, q_obj, v_obj, w_obj)
+
+        def sh_end(i):
+            self.shadow.pop(i, None)
+            return end(i)
+
+        pj.begin, pj.advance, pj.end = sh_begin, sh_advance, sh_end
+        self._judge_hold = judge_hold
+
+    def _shadow_closure(self, i: int) -> None:
+        sh = self.shadow.get(i)
+        if sh is not None:
+            st = sh[0].state()
+            sh[3] = bool(self._judge_hold(st, st.object_height - 1.0, None).held)
+
+    def _shadow_verdict(self, i: int, at_hold: bool) -> int:
+        """1 / 0: the shadow session's verdict; −1: unknown (the real closure failed, the shadow's did not)."""
+        sh = self.shadow.get(i)
+        if sh is None or sh[3] is None:
+            return -1
+        if not sh[3]:
+            return 0
+        if not at_hold:
+            return -1
+        return int(self._judge_hold(sh[0].state(), sh[2], None).held)
 
     def _observe(self, closing: np.ndarray, err_true: np.ndarray) -> None:
         env = self.env
@@ -380,7 +434,7 @@ def base_config(motions: dict[str, float] | None = None):
 
 
 def collect(controller: str, obj: str, episodes: int, *, seed: int = 0, n_envs: int = 32, cfg=None,
-            run: int = 0, row: int = 0) -> ClosureSet:
+            run: int = 0, row: int = 0, shadow_sigma: float = 0.0) -> ClosureSet:
     """Finished closures of episodes 0 … ``episodes``−1 of ``(seed, row)`` on ``obj`` under ``controller``."""
     from karl.task.env import BatchedEnv
 
@@ -389,7 +443,7 @@ def collect(controller: str, obj: str, episodes: int, *, seed: int = 0, n_envs: 
     act, cfg, on_reset = _controller(controller, cfg, n, seed)
     env = BatchedEnv(n, cfg, seed=seed, row=row)
     widths, centres = grasp_widths(env.obj, env.T_obj_grasp)
-    rec = _Recorder(env, widths, centres)
+    rec = _Recorder(env, widths, centres, shadow_sigma, seed)
     active = np.ones(n, bool)
     unfinished = 0
     obs = env._obs.copy()
@@ -426,11 +480,13 @@ def collect(controller: str, obj: str, episodes: int, *, seed: int = 0, n_envs: 
         out.centre.append(r["centre"])
         out.dt.append(cfg.dt)
         out.steps.append(r["steps"])
+        out.shadow.append(int(r.get("shadow", -1)))
     return out
 
 
 def build_dataset(controllers=CONTROLLERS, objects=DEFAULT_OBJECTS, episodes: int = 64, *, seed: int = 0,
-                  n_envs: int = 32, motions: dict[str, float] | None = None, on_progress=None) -> ClosureSet:
+                  n_envs: int = 32, motions: dict[str, float] | None = None, shadow_sigma: float = 0.0,
+                  on_progress=None) -> ClosureSet:
     """:func:`collect` for every controller × object: episodes 0 … ``episodes``−1 of ``(seed, row)``
     with row = the object's index in ``objects`` (every controller meets the same episodes)."""
     cfg = base_config(motions)
@@ -439,7 +495,7 @@ def build_dataset(controllers=CONTROLLERS, objects=DEFAULT_OBJECTS, episodes: in
         for oi, o in enumerate(objects):
             t = time.perf_counter()
             part = collect(c, o, episodes, seed=seed, n_envs=n_envs, cfg=cfg, run=100 * CONTROLLERS.index(c) + oi,
-                           row=oi)
+                           row=oi, shadow_sigma=shadow_sigma)
             out.extend(part)
             if on_progress:
                 on_progress(f"{c:18s} {o:16s} closures {len(part):4d} unfinished {part.unfinished:3d} "
