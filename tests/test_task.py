@@ -202,3 +202,55 @@ def test_a_batch_over_an_object_set_steps_every_object():
     assert obs.shape == (13, 51) and np.isfinite(obs).all()
     # each object keys its episodes with its own row: no two objects share an episode stream
     assert len({int(e.keys[0]) for e in env.sim.envs}) == 6
+
+
+def _judge_closure(drift, rule="contact", dt=0.05):
+    """One closure of the kinematic judge on the cylinder's side grasp: the TCP starts on the grasp and
+    moves by ``drift(t)`` (m, grasp frame) at ``t`` s into the closing; returns the verdict."""
+    from karl.objects.spec import primitive_object
+    from karl.task.grasp_event import KinematicJudge
+
+    obj = primitive_object("cylinder")
+    cfg = load_env_config().replace(close_rule=rule)
+    G = obj.T_obj_grasp[4]  # approach along −x of the object, at mid-height
+    judge = KinematicJudge(1, cfg.close_distance, cfg.close_max_rel_speed)
+    judge.begin(np.array([0]))
+    T_obj = np.eye(4)[None]
+    n = int(np.ceil(0.085 / 0.15 / dt - 1e-9)) + 1
+    p_prev = G[:3, 3].copy()
+    for k in range(n):
+        t = k * dt
+        T_tcp = G.copy()
+        T_tcp[:3, 3] = G[:3, 3] + G[:3, :3] @ np.asarray(drift(t), float)
+        err = np.array([np.linalg.norm(T_tcp[:3, 3] - G[:3, 3])])
+        speed = np.array([np.linalg.norm(T_tcp[:3, 3] - p_prev) / dt])
+        p_prev = T_tcp[:3, 3]
+        judge.observe(np.array([True]), err, speed, T_world_tcp=T_tcp[None], T_world_obj=T_obj,
+                      phase_t=np.array([t]), dt=dt, obj=obj, cfg=cfg)
+    return bool(judge.ok[0])
+
+
+def test_kinematic_judge_passes_a_still_aligned_closure_and_fails_one_drifting_6cm_off():
+    still = lambda t: (0.0, 0.0, 0.0)  # noqa: E731
+    # drifting 6 cm off the grasp along the closing axis within the first 0.2 s: only one pad meets the object
+    off = lambda t: (min(t / 0.2, 1.0) * 0.06, 0.0, 0.0)  # noqa: E731
+    for rule in ("contact", "keypoints"):
+        assert _judge_closure(still, rule), rule
+        assert not _judge_closure(off, rule), rule
+    # backed 6 cm out along the approach from the start: the pads close in front of the object
+    assert not _judge_closure(lambda t: (0.0, 0.0, -0.06))
+    # a policy that moves on once the pads have closed on the object (10 cm/s after 0.3 s): physics carries
+    # the object in the hand; the contact rule passes it, the keypoint rule did not
+    late = lambda t: (0.1 * max(t - 0.3, 0.0), 0.0, 0.0)  # noqa: E731
+    assert _judge_closure(late, "contact") and not _judge_closure(late, "keypoints")
+
+
+def test_close_rule_and_thresholds_are_validated():
+    from karl.errors import ConfigError, UnknownNameError
+
+    with pytest.raises(UnknownNameError):
+        load_env_config().replace(close_rule="nearby")
+    with pytest.raises(ConfigError):
+        load_env_config().replace(close_min_alignment=1.5)
+    with pytest.raises(ConfigError):
+        load_env_config().replace(close_max_penetration=-0.001)

@@ -2,33 +2,44 @@
 
 The physics judge (:class:`karl.task.grasp_event.PhysicsJudge`) decides every evaluation; training uses
 the cheap :class:`karl.task.grasp_event.KinematicJudge`.  This module measures how well the second stands
-in for the first, on the same closures, and fits the kinematic judge's thresholds:
+in for the first, on the same closures, and fits the thresholds of its ``contact`` rule:
 
 1. :func:`collect` runs episodes with ``judge = "physics"`` (the env then still evaluates the kinematic
-   judge) under a controller and records, per finished closure, the physics verdict and reason, the
-   configured kinematic judge's verdict, and per closing step the features a cheap judge can use
-   (:data:`STEP_FEATURES`: the largest keypoint error on the true pose, the TCP error in the target
-   grasp's frame — along the closing axis x, the pad-width axis y and the approach z —, the TCP–object
-   relative velocity, the physics-equivalent opening …) plus the object's width at the grasp.
-   Controllers (:data:`CONTROLLERS`): PBVS, PBVS with per-episode perturbations (goal offsets, early /
-   late closing, drift or standing still while closing, joint-command noise), and the shipped KARL policy
-   (deterministic, and sampling its Gaussian as PPO does in training).
-   ``BatchedEnv`` has no auto-reset: a slot whose episode ended is reset at once, so every closure
-   comes from a live episode; a closure cut short by its episode's end has no physics verdict and is
-   dropped (counted as ``unfinished``).
-2. :func:`split_by_episode` holds out whole episodes; :func:`fit` grid-searches the rule's thresholds on
-   the training part (least disagreements), :func:`evaluate` reports confusion matrices and Wilson 95 %
-   intervals on the held-out part, per controller and pooled, for the old and the new rule.
+   judge online) under a controller and records, per finished closure, the physics verdict and reason,
+   the env's own kinematic verdict, the object's width at the grasp and, per closing step
+   (:data:`STEP_FEATURES`), the largest keypoint error on the true pose, the TCP error and the TCP–object
+   relative velocity in the target grasp's frame (x closing axis, y across the pads, z approach), the TCP
+   pose in the true object frame (what the contact rule reads) and physics diagnostics (pads touching,
+   object released).  Controllers (:data:`CONTROLLERS`): PBVS, PBVS with perturbations (goal offsets,
+   early / late closing, drift or standing still while closing, joint-command noise, redrawn per episode and
+   after each failed closure), and the shipped KARL policy (deterministic, and sampling its Gaussian as PPO
+   does in training).  ``BatchedEnv`` has no auto-reset: a slot whose episode ended is reset at once, so
+   every closure comes from a live episode; a closure cut short by its episode's end has no physics verdict
+   and is dropped (counted as ``unfinished``).  ``--shadow-sigma`` also runs every closure a second time in
+   physics with the object shifted by a fraction of a millimetre: the physics judge's own repeatability.
+2. :func:`contact_features` replays the contact rule's measurements on the recorded poses with the judge's
+   own functions; :func:`split_by_episode` holds out the odd episodes; :func:`fit` grid-searches the
+   thresholds (:data:`FIT_GRID`) on the even ones (least disagreement, every controller weighing the same);
+   :func:`calibrate` reports confusion matrices with Wilson 95 % intervals, per controller and pooled, for
+   the ``keypoints`` rule (before), the shipped thresholds, the env's online verdicts and the refit.
 
-Everything is seeded; ``python -m karl.bench.judge_calibration --json out.json`` reproduces the
-numbers quoted in :class:`~karl.task.grasp_event.KinematicJudge` and ``docs/task.md``.
+Data sets are cached per controller (``--data-dir``; an existing ``<controller>.npz`` is reused), so the
+collection can run one controller per call (each is a few minutes on two cores)::
+
+    for c in pbvs pbvs_perturbed policy policy_stochastic; do
+        python -m karl.bench.judge_calibration --controllers $c --collect-only; done
+    python -m karl.bench.judge_calibration --json judge_calibration.json
+
+Everything is seeded: the default ``--seed 1`` reproduces the numbers quoted in
+:class:`~karl.task.grasp_event.KinematicJudge` and ``docs/task.md``, ``--seed 0`` the data set the shipped
+thresholds were fitted on.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
-import math
 import time
 from collections import Counter
 from dataclasses import dataclass, field
@@ -129,21 +140,21 @@ class ClosureSet:
     object: list[str] = field(default_factory=list)
     episode: list[int] = field(default_factory=list)
     run: list[int] = field(default_factory=list)  # distinct per (controller, object, seed) run
-    kin_old: list[bool] = field(default_factory=list)
+    kin_env: list[bool] = field(default_factory=list)
     phys_ok: list[bool] = field(default_factory=list)
     reason: list[str] = field(default_factory=list)
     width: list[float] = field(default_factory=list)
     centre: list[float] = field(default_factory=list)
     dt: list[float] = field(default_factory=list)
     steps: list[np.ndarray] = field(default_factory=list)
-    shadow: list[int] = field(default_factory=list)  # verdict of a perturbed physics twin: 1, 0, −1 unknown/none
+    shadow: list[int] = field(default_factory=list)  # a perturbed physics twin's verdict: 1, 0, −1 unknown
     unfinished: int = 0
 
     def __len__(self) -> int:
         return len(self.phys_ok)
 
     def extend(self, other: "ClosureSet") -> None:
-        for k in ("controller", "object", "episode", "run", "kin_old", "phys_ok", "reason", "width", "centre",
+        for k in ("controller", "object", "episode", "run", "kin_env", "phys_ok", "reason", "width", "centre",
                   "dt", "steps", "shadow"):
             getattr(self, k).extend(getattr(other, k))
         self.unfinished += other.unfinished
@@ -152,7 +163,7 @@ class ClosureSet:
         return {
             "controller": np.array(self.controller), "object": np.array(self.object),
             "episode": np.array(self.episode, int), "run": np.array(self.run, int),
-            "kin_old": np.array(self.kin_old, bool), "phys_ok": np.array(self.phys_ok, bool),
+            "kin_env": np.array(self.kin_env, bool), "phys_ok": np.array(self.phys_ok, bool),
             "reason": np.array(self.reason), "width": np.array(self.width), "centre": np.array(self.centre),
             "dt": np.array(self.dt), "shadow": np.array(self.shadow, int),
             "steps": np.stack(self.steps) if self.steps else np.zeros((0, MAX_STEPS, len(STEP_FEATURES))),
@@ -170,7 +181,7 @@ class ClosureSet:
         for k in ("episode", "run", "shadow"):
             if k in z:
                 getattr(out, k).extend(int(v) for v in z[k])
-        for k in ("kin_old", "phys_ok"):
+        for k in ("kin_env", "phys_ok"):
             getattr(out, k).extend(bool(v) for v in z[k])
         for k in ("width", "centre", "dt"):
             getattr(out, k).extend(float(v) for v in z[k])
@@ -228,7 +239,8 @@ class _Recorder:
                 self.done.append(r)
             return ok
 
-        kj.begin, kj.observe, pj.closure_holds, pj.hold_verdict = rec_begin, rec_observe, rec_holds, rec_verdict
+        kj.begin, kj.observe = rec_begin, rec_observe
+        pj.closure_holds, pj.hold_verdict = rec_holds, rec_verdict
         self.shadow_sigma = shadow_sigma
         self.shadow: dict[int, list] = {}  # i -> [session, object offset, z start, closure verdict]
         if shadow_sigma > 0:
@@ -267,7 +279,7 @@ class _Recorder:
             sh[3] = bool(self._judge_hold(st, st.object_height - 1.0, None).held)
 
     def _shadow_verdict(self, i: int, at_hold: bool) -> int:
-        """1 / 0: the shadow session's verdict; −1: unknown (the real closure failed, the shadow's did not)."""
+        """1 / 0: the shadow session's verdict; −1: unknown (the real closure failed, the shadow's not)."""
         sh = self.shadow.get(i)
         if sh is None or sh[3] is None:
             return -1
@@ -306,7 +318,7 @@ class _Recorder:
     def _record(self, i: int) -> dict:
         env = self.env
         g = int(env.grasp_idx[i])
-        return {"episode": int(env.episode_index[i]), "kin_old": bool(env.kin_judge.ok[i]),
+        return {"episode": int(env.episode_index[i]), "kin_env": bool(env.kin_judge.ok[i]),
                 "width": float(self.widths[g]), "centre": float(self.centres[g]), "steps": self.buf[i].copy()}
 
     def drop(self, idx: np.ndarray) -> int:
@@ -357,7 +369,8 @@ class _PerturbedPBVS:
         from karl.task.grasp_event import PHASE_CLOSING, PHASE_REOPENING
 
         closing = env.phase == PHASE_CLOSING
-        failed = (env.phase == PHASE_REOPENING) & (env.phase_t < 0.5 * env.cfg.dt)  # just failed: a new attempt
+        # just failed: a new attempt, new perturbations
+        failed = (env.phase == PHASE_REOPENING) & (env.phase_t < 0.5 * env.cfg.dt)
         if failed.any():
             self.redraw(np.flatnonzero(failed))
         off = self.offset.copy()
@@ -473,7 +486,7 @@ def collect(controller: str, obj: str, episodes: int, *, seed: int = 0, n_envs: 
         out.object.append(obj)
         out.episode.append(r["episode"])
         out.run.append(run)
-        out.kin_old.append(r["kin_old"])
+        out.kin_env.append(r["kin_env"])
         out.phys_ok.append(r["phys_ok"])
         out.reason.append(r["reason"])
         out.width.append(r["width"])
@@ -494,11 +507,260 @@ def build_dataset(controllers=CONTROLLERS, objects=DEFAULT_OBJECTS, episodes: in
     for ci, c in enumerate(controllers):
         for oi, o in enumerate(objects):
             t = time.perf_counter()
-            part = collect(c, o, episodes, seed=seed, n_envs=n_envs, cfg=cfg, run=100 * CONTROLLERS.index(c) + oi,
-                           row=oi, shadow_sigma=shadow_sigma)
+            part = collect(c, o, episodes, seed=seed, n_envs=n_envs, cfg=cfg,
+                           run=100 * CONTROLLERS.index(c) + oi, row=oi, shadow_sigma=shadow_sigma)
             out.extend(part)
             if on_progress:
                 on_progress(f"{c:18s} {o:16s} closures {len(part):4d} unfinished {part.unfinished:3d} "
                             f"physics pass {np.mean(part.phys_ok) if len(part) else float('nan'):.2f} "
                             f"({time.perf_counter() - t:.0f} s)")
     return out
+
+
+# ------------------------------------------------------------------------------- replaying the rules
+def _col(steps: np.ndarray, name: str) -> np.ndarray:
+    return steps[..., STEP_FEATURES.index(name)]
+
+
+def keypoint_verdicts(cs: ClosureSet, close_distance: float = 0.025,
+                      max_rel_speed: float = 0.08) -> np.ndarray:
+    """The ``keypoints`` rule (the first milestone's judge) on the recorded closing steps."""
+    S = cs.arrays()["steps"]
+    valid = ~np.isnan(_col(S, "t"))
+    good = (_col(S, "err_kp") < close_distance) & (_col(S, "speed") < max_rel_speed)
+    return np.all(good | ~valid, axis=1)
+
+
+def contact_features(cs: ClosureSet) -> dict[str, np.ndarray]:
+    """What the ``contact`` rule measures at every recorded closing step, threshold-free (so a grid search
+    only re-runs :func:`contact_verdicts`): finger penetration at the first step, pad opening, reach,
+    alignment and patch of both pads — by the judge's own functions (:mod:`karl.task.grasp_event`)."""
+    from karl.task.grasp_event import (
+        contact_model, finger_penetration, pad_contacts, pad_geometry, pad_opening,
+    )
+
+    a = cs.arrays()
+    S = a["steps"]
+    C, T = S.shape[:2]
+    valid = ~np.isnan(_col(S, "t"))
+    pads = pad_geometry()
+    pose = np.zeros((C, T, 4, 4))
+    rot = np.stack([_col(S, f"r{i}{j}") for i in range(3) for j in range(3)], -1)
+    pose[..., :3, :3] = rot.reshape(C, T, 3, 3)
+    pose[..., :3, 3] = np.stack([_col(S, n) for n in ("px", "py", "pz")], -1)
+    pose[..., 3, 3] = 1.0
+    opening = pad_opening(pads, np.nan_to_num(_col(S, "t")) + a["dt"][:, None])
+    out = {"valid": valid, "opening": opening, "pen": np.zeros(C), "reach": np.full((C, T, 2), -1.0),
+           "align": np.zeros((C, T, 2)), "patch": np.zeros((C, T, 2)),
+           "hold_min_opening": pads.hold_min_opening}
+    models = {}
+    for name in np.unique(a["object"]):
+        models[name] = contact_model(_object_spec(str(name)))
+    for name, model in models.items():
+        rows = np.flatnonzero(a["object"] == name)
+        out["pen"][rows] = finger_penetration(model, pose[rows, 0], pads)
+        m = valid[rows]
+        r, k = np.nonzero(m)
+        reach, align, patch = pad_contacts(model, pose[rows[r], k], opening[rows[r], k], pads)
+        out["reach"][rows[r], k], out["align"][rows[r], k], out["patch"][rows[r], k] = reach, align, patch
+    return out
+
+
+def _object_spec(name: str):
+    from karl.grasping import load_target
+
+    return load_target(name)
+
+
+def contact_verdicts(feat: dict[str, np.ndarray], th) -> np.ndarray:
+    """The ``contact`` rule with thresholds ``th`` (:class:`~karl.task.grasp_event.ContactThresholds`) on
+    :func:`contact_features` — step by step as :meth:`KinematicJudge.observe` decides."""
+    from karl.task.grasp_event import contact_step
+
+    valid, opening = feat["valid"], feat["opening"]
+    C, T = valid.shape
+    ok = np.zeros(C, bool)
+    decided = feat["pen"] > th.max_penetration
+    touched = np.zeros((C, 2), bool)
+    for k in range(T):
+        e = np.flatnonzero(valid[:, k] & ~decided)
+        if e.size == 0:
+            continue
+        t = touched[e]
+        d, g = contact_step(t, feat["reach"][e, k], feat["align"][e, k], feat["patch"][e, k], opening[e, k],
+                            th, feat["hold_min_opening"])
+        touched[e] = t
+        decided[e] |= d
+        ok[e] = g
+    return ok
+
+
+# ------------------------------------------------------------------------------- agreement and fit
+def split_by_episode(cs: ClosureSet) -> np.ndarray:
+    """True for the closures of the training half: even episode numbers (every closure of one episode,
+    retries included, falls on one side; every controller and object meets the same episodes)."""
+    return np.asarray(cs.episode, int) % 2 == 0
+
+
+def confusion(kin: np.ndarray, phys: np.ndarray) -> dict[str, Any]:
+    """Confusion matrix of two verdict arrays and the disagreement with its 95 % Wilson interval."""
+    kin, phys = np.asarray(kin, bool), np.asarray(phys, bool)
+    n = int(kin.size)
+    dis = int(np.sum(kin != phys))
+    lo, hi = wilson_interval(dis, n)
+    return {
+        "closures": n, "disagree": dis, "disagreement_pct": 100.0 * dis / n if n else None,
+        "disagreement_ci95_pct": [None if lo is None else 100.0 * lo, None if hi is None else 100.0 * hi],
+        "kin_pass_phys_pass": int(np.sum(kin & phys)), "kin_pass_phys_fail": int(np.sum(kin & ~phys)),
+        "kin_fail_phys_pass": int(np.sum(~kin & phys)), "kin_fail_phys_fail": int(np.sum(~kin & ~phys)),
+        "physics_pass_pct": 100.0 * float(phys.mean()) if n else None,
+    }
+
+
+def _balanced_disagreement(pred, phys, ctrl, mask) -> float:
+    """Mean over controllers of the disagreement on ``mask`` (each controller weighs the same)."""
+    rates = [np.mean(pred[mask & (ctrl == c)] != phys[mask & (ctrl == c)]) for c in np.unique(ctrl[mask])]
+    return float(np.mean(rates)) if rates else float("nan")
+
+
+#: Threshold grid of :func:`fit` (m, cosine, m, m).
+FIT_GRID = {
+    "max_penetration": (0.004, 0.006, 0.008, 0.01, 0.012),
+    "min_alignment": (0.3, 0.5, 0.6, 0.7, 0.8, 0.9),
+    "min_patch": (0.0, 0.002, 0.003, 0.004, 0.006),
+    "slack": (0.0, 0.001, 0.002, 0.003, 0.004),
+}
+
+
+def fit(cs: ClosureSet, feat: dict[str, np.ndarray] | None = None, train: np.ndarray | None = None,
+        grid: dict[str, tuple] | None = None):
+    """Thresholds of the contact rule with the least disagreement on the training half, every controller
+    weighing the same.  Returns ``(ContactThresholds, training disagreement)``; ties keep the first found."""
+    import itertools
+
+    from karl.task.grasp_event import ContactThresholds
+
+    feat = feat if feat is not None else contact_features(cs)
+    train = split_by_episode(cs) if train is None else train
+    grid = grid or FIT_GRID
+    phys, ctrl = np.asarray(cs.phys_ok, bool), np.asarray(cs.controller)
+    best = None
+    for vals in itertools.product(*grid.values()):
+        th = ContactThresholds(**dict(zip(grid, vals)))
+        s = _balanced_disagreement(contact_verdicts(feat, th), phys, ctrl, train)
+        if best is None or s < best[1] - 1e-12:
+            best = (th, s)
+    return best
+
+
+def evaluate(cs: ClosureSet, rules: dict[str, np.ndarray], mask: np.ndarray | None = None) -> dict[str, Any]:
+    """Per controller and pooled confusion of each rule's verdicts (``rules``: name → (C,) bool) with the
+    physics verdicts, on the closures ``mask`` (all when None)."""
+    phys, ctrl = np.asarray(cs.phys_ok, bool), np.asarray(cs.controller)
+    mask = np.ones(len(cs), bool) if mask is None else mask
+    out: dict[str, Any] = {}
+    for name, pred in rules.items():
+        per = {str(c): confusion(pred[mask & (ctrl == c)], phys[mask & (ctrl == c)])
+               for c in np.unique(ctrl[mask])}
+        out[name] = {"pooled": confusion(pred[mask], phys[mask]), "per_controller": per,
+                     "balanced_disagreement_pct": 100.0 * _balanced_disagreement(pred, phys, ctrl, mask)}
+    return out
+
+
+def calibrate(cs: ClosureSet, *, refit: bool = True) -> dict[str, Any]:
+    """Fit the contact rule on the training half (optional) and compare on the held-out half: the
+    ``keypoints`` rule (before), the contact rule with the shipped thresholds (``env.toml``), the env's
+    own online verdicts (the same rule, evaluated inside the episodes) and the refitted thresholds."""
+    from karl.task.config import load_env_config
+    from karl.task.grasp_event import ContactThresholds
+
+    cfg = load_env_config()
+    train = split_by_episode(cs)
+    feat = contact_features(cs)
+    shipped = ContactThresholds.of(cfg)
+    rules = {
+        "keypoints (before)": keypoint_verdicts(cs, cfg.close_distance, cfg.close_max_rel_speed),
+        "contact (env.toml)": contact_verdicts(feat, shipped),
+        "env online verdict": np.asarray(cs.kin_env, bool),
+    }
+    out: dict[str, Any] = {"shipped_thresholds": dataclasses.asdict(shipped)}
+    if refit:
+        th, s = fit(cs, feat, train)
+        rules["contact (refit)"] = contact_verdicts(feat, th)
+        out["refit_thresholds"] = dataclasses.asdict(th)
+        out["refit_train_balanced_disagreement_pct"] = 100.0 * s
+    out["held_out"] = evaluate(cs, rules, ~train)
+    out["all"] = evaluate(cs, rules)
+    a = cs.arrays()
+    out["data"] = {
+        "closures": len(cs), "unfinished_closures": cs.unfinished,
+        "closures_per_controller": dict(Counter(cs.controller)),
+        "closures_per_object": dict(Counter(cs.object)),
+        "physics_reasons": dict(Counter(cs.reason).most_common()),
+        "train_closures": int(train.sum()), "held_out_closures": int((~train).sum()),
+        "object_width_at_grasp_m_p10_p50_p90": np.nanpercentile(a["width"], [10, 50, 90]).round(4).tolist()
+        if len(cs) else None,
+    }
+    if any(v >= 0 for v in cs.shadow):
+        k = np.asarray(cs.shadow) >= 0
+        out["physics_repeatability"] = confusion(np.asarray(cs.shadow)[k] == 1, np.asarray(cs.phys_ok)[k])
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m karl.bench.judge_calibration",
+                                 description="Kinematic vs physics judge: collect closures, fit, report.")
+    ap.add_argument("--episodes", type=int, default=64, help="episodes per controller and object")
+    ap.add_argument("--controllers", default=",".join(CONTROLLERS))
+    ap.add_argument("--objects", default=",".join(DEFAULT_OBJECTS), help="';'-separated object names")
+    ap.add_argument("--seed", type=int, default=1,
+                    help="episode key (the shipped thresholds were fitted on seed 0)")
+    ap.add_argument("--n-envs", type=int, default=32)
+    ap.add_argument("--data-dir", default="judge_calibration_data",
+                    help="one <controller>.npz per controller; an existing file is reused, not re-collected")
+    ap.add_argument("--collect-only", action="store_true", help="collect the missing data sets and stop")
+    ap.add_argument("--no-refit", action="store_true", help="evaluate the shipped thresholds only")
+    ap.add_argument("--shadow-sigma", type=float, default=0.0,
+                    help="m: also run each closure's physics with the object shifted by N(0, σ²) per axis")
+    ap.add_argument("--json", default=None, help="write the report here (else stdout)")
+    args = ap.parse_args(argv)
+    from pathlib import Path
+
+    folder = Path(args.data_dir)
+    folder.mkdir(parents=True, exist_ok=True)
+    objects = [o.strip() for o in args.objects.replace(";", ",").split(",") if o.strip()]
+    cs = ClosureSet()
+    for c in [c.strip() for c in args.controllers.split(",") if c.strip()]:
+        path = folder / f"{c}.npz"
+        if not path.exists():
+            t = time.perf_counter()
+            part = build_dataset([c], objects, args.episodes, seed=args.seed, n_envs=args.n_envs,
+                                 shadow_sigma=args.shadow_sigma, on_progress=lambda s: print(s, flush=True))
+            part.save(path)
+            print(f"{c}: {len(part)} closures in {time.perf_counter() - t:.0f} s -> {path}", flush=True)
+        cs.extend(ClosureSet.load(path))
+    if args.collect_only:
+        return 0
+    rep = calibrate(cs, refit=not args.no_refit)
+    rep["conditions"] = {
+        "episodes_per_controller_and_object": args.episodes, "controllers": args.controllers,
+        "objects": objects, "seed": args.seed, "n_envs": args.n_envs,
+        "env": "curriculum karl stage 5 (W_KARL, 20 Hz, random start, "
+        "blackouts 0.3, tracking failure 3 s), physics judge", "motions": DEFAULT_MOTIONS,
+        "split": "held out = odd episode numbers",
+    }
+    text = json.dumps(rep, indent=1, default=float)
+    if args.json:
+        Path(args.json).write_text(text)
+        for part, label in (("all", "all closures"), ("held_out", "odd episodes")):
+            for name, r in rep[part].items():
+                print(f"{name:22s} {label:12s} disagreement {r['pooled']['disagreement_pct']:5.1f} % pooled, "
+                      f"{r['balanced_disagreement_pct']:5.1f} % per-controller mean | " + "  ".join(
+                          f"{c} {v['disagreement_pct']:.1f}" for c, v in r["per_controller"].items()))
+    else:
+        print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -16,6 +16,8 @@ START_MODES = ("home", "center", "random")
 OBJECT_STARTS = ("boundary", "near")
 LOST_SOURCES = ("ekf", "last")
 JUDGES = ("kinematic", "physics")
+#: Rules of the kinematic judge (:data:`karl.task.grasp_event.CLOSE_RULES`).
+CLOSE_RULES = ("contact", "keypoints")
 REACQUIRE = ("reregister", "none")
 LOST_TARGETS = ("grasp", "view")
 OBS_LAYOUTS = (1, 2)
@@ -45,6 +47,11 @@ class EnvConfig:
     close_threshold: float = 0.5
     close_distance: float = 0.025
     close_max_rel_speed: float = 0.08
+    close_rule: str = "contact"
+    close_max_penetration: float = 0.006
+    close_min_alignment: float = 0.3
+    close_min_patch: float = 0.003
+    close_contact_slack: float = 0.003
     judge: str = "kinematic"
     settle_time: float = 0.2
     lift_height: float = 0.10
@@ -91,6 +98,14 @@ class EnvConfig:
             raise ConfigError("max_grasp_attempts must be ≥ 0 (0: unlimited inside the time limit)")
         if self.judge not in JUDGES:
             raise UnknownNameError("grasp judge", self.judge, JUDGES)
+        if self.close_rule not in CLOSE_RULES:
+            raise UnknownNameError("kinematic judge rule", self.close_rule, CLOSE_RULES)
+        for name in ("close_max_penetration", "close_min_patch", "close_contact_slack"):
+            if not 0 <= getattr(self, name) < 0.05:
+                raise ConfigError(f"{name} must be in [0, 0.05) m (got {getattr(self, name)})")
+        if not -1.0 <= self.close_min_alignment <= 1.0:
+            raise ConfigError(
+                f"close_min_alignment is a cosine: it must be in [-1, 1] (got {self.close_min_alignment})")
         if self.lost_target not in LOST_TARGETS:
             raise UnknownNameError("lost target", self.lost_target, LOST_TARGETS)
         if self.reacquire not in REACQUIRE:

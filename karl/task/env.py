@@ -652,7 +652,9 @@ class BatchedEnv:
             err_true = closure_errors(self.T_world_obj_true, self.T_world_obj_est, self.T_obj_target, self.kp_tcp,
                                       P_g, self._symmetry)
             rel_speed = np.linalg.norm(self._v_tcp - self.motion.v_world, axis=1)
-            self.kin_judge.observe(closing, err_true, rel_speed)
+            self.kin_judge.observe(closing, err_true, rel_speed, T_world_tcp=T_world_tcp,
+                                   T_world_obj=self.T_world_obj_true, phase_t=self.phase_t, dt=dt,
+                                   obj=self.obj, cfg=self.cfg)
         if self.phys_judge is not None:
             self._advance_physics(dt)
         end_close = closing & (self.phase_t >= self.closing_time - 1e-9)

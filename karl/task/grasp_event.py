@@ -17,11 +17,14 @@ Phases of one env's gripper (``GraspEvent.phase``), each a number of control ste
 
 Judges (``EnvConfig.judge``):
 
-* ``kinematic`` (training): a closure passes when, at every step of CLOSING, all gripper keypoints
-  are within ``close_distance`` of the grasp keypoints on the *true* object pose (up to the
-  object's symmetry) and the TCP moves relative to the object slower than ``close_max_rel_speed``.
-  The lift and hold are then time the episode spends without steps: time to grasp = end of
-  closing + settle + lift + hold (see :func:`kinematic_lift_time`).
+* ``kinematic`` (training): :class:`KinematicJudge`, a cheap stand-in for the physics judge.  Its
+  default rule (``close_rule = "contact"``) replays the pads closing on the *true* object pose and
+  the object's own surface: the open fingers must not start inside the object, both pads must
+  reach it before CLOSING ends, and there both contact patches must face their pad and be wide
+  enough; the first milestone's rule (``"keypoints"``: every closing step within ``close_distance``
+  of the grasp keypoints and slower than ``close_max_rel_speed``) is kept as an option.  The lift
+  and hold are then time the episode spends without steps: time to grasp = end of closing +
+  settle + lift + hold (see :func:`kinematic_lift_time`).
 * ``physics`` (evaluation): :class:`PhysicsJudge` runs each closure in MuJoCo physics inside the
   episode (:mod:`karl.sim.grasp_physics`): the arm moves as commanded, the object is carried by its
   scripted motion until both pads touch it, then it is under contact forces and gravity; SETTLE,
@@ -30,7 +33,11 @@ Judges (``EnvConfig.judge``):
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
+
+from karl.geometry.jit import njit
 
 PHASE_OPEN = 0
 PHASE_CLOSING = 1
@@ -52,25 +59,419 @@ def kinematic_lift_time(settle_time: float, lift_height: float, tcp_speed: float
     return settle_time + lift_height / tcp_speed + 0.2 + hold_time
 
 
+#: Rules of the kinematic judge (``EnvConfig.close_rule``).
+CLOSE_RULES = ("contact", "keypoints")
+#: Spacing (m) of the object surface samples the contact rule tests the pads against.
+CONTACT_SPACING = 0.003
+#: Depth (m) of a pad's contact patch: the object's samples within this of its outermost point on that side.
+PATCH_DEPTH = 0.003
+
+
+@dataclass(frozen=True)
+class ContactModel:
+    """An object as the contact rule sees it (object frame, m): surface samples with outward normals
+    (faces buried inside another collision part dropped) and the half-spaces of its convex collision
+    parts (``plane_n · x ≤ plane_b`` inside; part ``k`` owns rows ``part_start[k] : part_start[k + 1]``)."""
+
+    points: np.ndarray
+    normals: np.ndarray
+    plane_n: np.ndarray
+    plane_b: np.ndarray
+    part_start: np.ndarray
+
+
+@dataclass(frozen=True)
+class PadGeometry:
+    """The 2F-85's pads in the TCP frame (m): x = closing axis, z = approach.
+
+    ``opening(t)`` = stroke − speed·t between the pads' inner faces; each pad's centre moves along its
+    chord from ``z_open`` (open) to ``z_closed`` (closed); ``finger_samples`` are points of both fingers
+    (pad and finger back) at the physics model's open stop (the stroke), for the penetration test.
+    """
+
+    stroke: float
+    speed: float
+    max_opening: float
+    min_opening: float
+    z_open: float
+    z_closed: float
+    half_y: float
+    half_z: float
+    hold_min_opening: float
+    finger_samples: np.ndarray
+
+
+_MODELS: dict[tuple[str, float], ContactModel] = {}
+_PADS: list[PadGeometry] = []
+
+
+def _part_meshes(obj):
+    import trimesh
+
+    from karl.geometry import quat_to_mat
+
+    out = []
+    for p in obj.parts:
+        if p.visual_only:
+            continue
+        if p.kind == "mesh":
+            m = trimesh.load(p.mesh_file, force="mesh")
+        elif p.kind == "box":
+            m = trimesh.creation.box(extents=2.0 * np.asarray(p.size, float))
+        elif p.kind == "cylinder":
+            m = trimesh.creation.cylinder(radius=p.size[0], height=2.0 * p.size[1], sections=48)
+        elif p.kind == "sphere":
+            m = trimesh.creation.icosphere(subdivisions=2, radius=p.size[0])
+        elif p.kind == "capsule":
+            m = trimesh.creation.capsule(radius=p.size[0], height=2.0 * p.size[1])
+        else:  # pragma: no cover - GeomPart documents these kinds only
+            raise ValueError(f"unknown part kind {p.kind!r}")
+        T = np.eye(4)
+        T[:3, :3] = quat_to_mat(np.asarray(p.quat, float))
+        T[:3, 3] = p.pos
+        m = m.copy()
+        m.apply_transform(T)
+        out.append(m)
+    return out
+
+
+def contact_model(obj, spacing: float = CONTACT_SPACING) -> ContactModel:
+    """:class:`ContactModel` of an :class:`~karl.objects.spec.ObjectSpec` (built once per object name;
+    evenly spaced samples, seed 0: the same on every machine)."""
+    import logging
+
+    import trimesh
+
+    key = (obj.name, float(spacing))
+    if key in _MODELS:
+        return _MODELS[key]
+    meshes = _part_meshes(obj)
+    ns, bs, start = [], [], [0]
+    for m in meshes:
+        h = m.convex_hull
+        n = np.asarray(h.face_normals, float)
+        ns.append(n)
+        bs.append(np.einsum("ij,ij->i", n, h.vertices[h.faces[:, 0]]))
+        start.append(start[-1] + len(n))
+    plane_n, plane_b, part_start = np.concatenate(ns), np.concatenate(bs), np.asarray(start, np.int64)
+    pts, nrm = [], []
+    level = logging.getLogger("trimesh").level
+    logging.getLogger("trimesh").setLevel(logging.ERROR)  # "only got k/n samples" is the spacing at work
+    try:
+        for m in meshes:
+            count = max(50, int(m.area / spacing**2))
+            x, f = trimesh.sample.sample_surface_even(m, count, radius=0.7 * spacing, seed=0)
+            pts.append(np.asarray(x, float))
+            nrm.append(np.asarray(m.face_normals[f], float))
+    finally:
+        logging.getLogger("trimesh").setLevel(level)
+    P, N = np.concatenate(pts), np.concatenate(nrm)
+    keep = _inside_depth(P, plane_n, plane_b, part_start) < 1e-3  # faces between parts are not surface
+    model = ContactModel(np.ascontiguousarray(P[keep]), np.ascontiguousarray(N[keep]), plane_n, plane_b,
+                         part_start)
+    _MODELS[key] = model
+    return model
+
+
+def pad_geometry() -> PadGeometry:
+    """:class:`PadGeometry` of the built-in robot (``robot.toml [gripper]``, the URDF's pads)."""
+    if _PADS:
+        return _PADS[0]
+    from karl.sim.config import load_robot_config
+    from karl.sim.robot import gripper_geometry
+
+    g = gripper_geometry()
+    gc = load_robot_config().gripper
+    tcp_z = float(g.tcp[2])
+    hx, hy, hz = float(g.pad_half[1]), float(g.pad_half[0]), float(g.pad_half[2])  # pad box in the base frame
+    z_open = float(g.pad_open[0, 2]) - tcp_z
+    face = 0.5 * gc.stroke  # the physics model's open stop: inner faces at ± stroke / 2
+    samples = []
+    for side in (1.0, -1.0):
+        # pad box (thickness 2 hx behind its face) and the finger back behind it (robot.py: 8 mm thick,
+        # 60 mm long, its centre 20 mm behind the pad's along the approach)
+        for x0, x1, z0, z1 in ((face, face + 2 * hx, z_open - hz, z_open + hz),
+                               (face + 2 * hx + 0.001, face + 2 * hx + 0.009, z_open - 0.05, z_open + 0.01)):
+            X, Y, Z = np.meshgrid(np.linspace(x0, x1, 3), np.linspace(-hy, hy, 3), np.linspace(z0, z1, 5),
+                                  indexing="ij")
+            samples.append(np.stack([side * X.ravel(), Y.ravel(), Z.ravel()], axis=1))
+    pads = PadGeometry(
+        stroke=float(gc.stroke), speed=float(gc.speed), max_opening=float(g.max_opening),
+        min_opening=float(abs(g.pad_closed[0, 0] - g.pad_closed[1, 0]) - 2 * hx),
+        z_open=z_open, z_closed=float(g.pad_closed[0, 2]) - tcp_z, half_y=hy, half_z=hz,
+        hold_min_opening=float(gc.hold_min_opening), finger_samples=np.concatenate(samples),
+    )
+    _PADS.append(pads)
+    return pads
+
+
+def pad_opening(pads: PadGeometry, t_phys) -> np.ndarray:
+    """m between the pads' inner faces ``t_phys`` s after the closure began (before they meet anything)."""
+    return np.clip(pads.stroke - pads.speed * np.asarray(t_phys, float), pads.min_opening, pads.stroke)
+
+
+def _pad_z(pads: PadGeometry, opening: np.ndarray) -> np.ndarray:
+    f = (pads.max_opening - opening) / (pads.max_opening - pads.min_opening)
+    return pads.z_open + (pads.z_closed - pads.z_open) * f
+
+
+def _inside_depth(X, plane_n, plane_b, part_start) -> np.ndarray:
+    """Depth (m) of points ``X`` (k, 3) inside the object: max over convex parts of the distance to the
+    part's nearest face (> 0 inside, ≤ 0 outside), ``max_p min_{f ∈ p} (b_f − n_f · x)``."""
+    return _inside_depth_kernel(np.ascontiguousarray(X, float), np.ascontiguousarray(plane_n, float),
+                                np.ascontiguousarray(plane_b, float), np.asarray(part_start, np.int64))
+
+
+@njit
+def _inside_depth_kernel(X, plane_n, plane_b, part_start):
+    out = np.empty(X.shape[0])
+    for i in range(X.shape[0]):
+        best = -np.inf
+        for p in range(part_start.shape[0] - 1):
+            worst = np.inf
+            for f in range(part_start[p], part_start[p + 1]):
+                d = plane_b[f] - (plane_n[f, 0] * X[i, 0] + plane_n[f, 1] * X[i, 1] + plane_n[f, 2] * X[i, 2])
+                if d < worst:
+                    worst = d
+                    if worst <= best:
+                        break  # this part cannot beat the best one
+            if worst > best:
+                best = worst
+        out[i] = best
+    return out
+
+
+def finger_penetration(model: ContactModel, T_obj_tcp: np.ndarray,
+                       pads: PadGeometry | None = None) -> np.ndarray:
+    """(m,) deepest point of either open finger inside the object for TCP poses ``T_obj_tcp`` (m, 4, 4)
+    in the object frame (0 when no finger touches it)."""
+    pads = pads or pad_geometry()
+    S = pads.finger_samples
+    X = np.einsum("mij,sj->msi", T_obj_tcp[:, :3, :3], S) + T_obj_tcp[:, None, :3, 3]
+    d = _inside_depth(X.reshape(-1, 3), model.plane_n, model.plane_b, model.part_start)
+    d = d.reshape(len(T_obj_tcp), -1)
+    return np.maximum(d.max(axis=1), 0.0)
+
+
+def pad_contacts(model: ContactModel, T_obj_tcp: np.ndarray, opening: np.ndarray,
+                 pads: PadGeometry | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where the closing pads meet the object, for TCP poses ``T_obj_tcp`` (m, 4, 4) (object frame) and
+    pad openings ``opening`` (m,).
+
+    Returns ``(reach, align, patch)``, each (m, 2) for the +x and −x pad: ``reach`` = how far (m) the
+    object extends towards that pad inside the pad's sweep (|y| ≤ pad half width, |z − z_pad| ≤ pad half
+    length; −1 when nothing lies there); ``align`` = mean ``n · (±x)`` of the surface normals of its contact
+    patch (the samples within :data:`PATCH_DEPTH` of the reach; 1 = a face square to the closing axis);
+    ``patch`` = the patch's smaller extent (m) across the pad (along y and z).
+    """
+    pads = pads or pad_geometry()
+    zp = _pad_z(pads, np.asarray(opening, float))
+    return _pad_contacts_kernel(model.points, model.normals, np.ascontiguousarray(T_obj_tcp, float), zp,
+                                pads.half_y, pads.half_z, PATCH_DEPTH)
+
+
+@njit
+def _pad_contacts_kernel(P, N, T, zp, hy, hz, depth):
+    m, M = T.shape[0], P.shape[0]
+    reach = np.full((m, 2), -1.0)
+    align = np.zeros((m, 2))
+    patch = np.zeros((m, 2))
+    xs = np.empty(M)
+    sel = np.empty(M, np.int64)
+    for e in range(m):
+        px, py, pz = T[e, 0, 3], T[e, 1, 3], T[e, 2, 3]
+        k = 0
+        for j in range(M):
+            dx, dy, dz = P[j, 0] - px, P[j, 1] - py, P[j, 2] - pz
+            y = dx * T[e, 0, 1] + dy * T[e, 1, 1] + dz * T[e, 2, 1]
+            if abs(y) > hy:
+                continue
+            z = dx * T[e, 0, 2] + dy * T[e, 1, 2] + dz * T[e, 2, 2]
+            if abs(z - zp[e]) > hz:
+                continue
+            x = dx * T[e, 0, 0] + dy * T[e, 1, 0] + dz * T[e, 2, 0]
+            xs[k] = x
+            sel[k] = j
+            k += 1
+            if x > 0.0:
+                reach[e, 0] = max(reach[e, 0], x)
+            else:
+                reach[e, 1] = max(reach[e, 1], -x)
+        for side in range(2):
+            s = 1.0 if side == 0 else -1.0
+            r = reach[e, side]
+            if r <= 0.0:
+                continue
+            cnt = 0
+            acc = 0.0
+            ylo = zlo = 1e9
+            yhi = zhi = -1e9
+            for i in range(k):
+                if s * xs[i] < r - depth or s * xs[i] <= 0.0:
+                    continue
+                j = sel[i]
+                acc += s * (N[j, 0] * T[e, 0, 0] + N[j, 1] * T[e, 1, 0] + N[j, 2] * T[e, 2, 0])
+                dx, dy, dz = P[j, 0] - px, P[j, 1] - py, P[j, 2] - pz
+                y = dx * T[e, 0, 1] + dy * T[e, 1, 1] + dz * T[e, 2, 1]
+                z = dx * T[e, 0, 2] + dy * T[e, 1, 2] + dz * T[e, 2, 2]
+                ylo, yhi, zlo, zhi = min(ylo, y), max(yhi, y), min(zlo, z), max(zhi, z)
+                cnt += 1
+            align[e, side] = acc / cnt
+            patch[e, side] = min(yhi - ylo, zhi - zlo)
+    return reach, align, patch
+
+
+@dataclass(frozen=True)
+class ContactThresholds:
+    """Thresholds of the contact rule (``EnvConfig.close_*``, :class:`KinematicJudge`)."""
+
+    max_penetration: float = 0.006
+    min_alignment: float = 0.3
+    min_patch: float = 0.003
+    slack: float = 0.003
+
+    @classmethod
+    def of(cls, cfg) -> "ContactThresholds":
+        return cls(cfg.close_max_penetration, cfg.close_min_alignment, cfg.close_min_patch,
+                   cfg.close_contact_slack)
+
+
+def contact_step(touched: np.ndarray, reach: np.ndarray, align: np.ndarray, patch: np.ndarray,
+                 opening: np.ndarray, th: ContactThresholds, hold_min_opening: float):
+    """One closing step of the contact rule for envs not yet decided.
+
+    ``touched`` (m, 2) is updated in place: a pad touches once the object reaches its face
+    (``reach ≥ opening / 2 − slack``).  Returns ``(decided, ok)`` (m,): decided when both pads touch;
+    ok = the opening at contact ``min(opening, reach₊ + reach₋) ≥ hold_min_opening`` ∧ both patches aligned
+    (``align ≥ min_alignment``) ∧ both at least ``min_patch`` across.
+    """
+    touched |= reach >= (0.5 * opening - th.slack)[:, None]
+    decided = touched.all(axis=1)
+    width = np.minimum(opening, np.maximum(reach, 0.0).sum(axis=1))
+    ok = (decided & (width >= hold_min_opening) & (align.min(axis=1) >= th.min_alignment)
+          & (patch.min(axis=1) >= th.min_patch))
+    return decided, ok
+
+
 class KinematicJudge:
-    """Closure test held over the whole closing time (module docstring)."""
+    """The training judge of a closure: cheap (numpy + one numba kernel, no MuJoCo stepping), calibrated
+    against :class:`PhysicsJudge` (``python -m karl.bench.judge_calibration``).
+
+    Rule ``contact`` (``close_rule``, the default) replays what decides the physics closure, on the *true*
+    object pose and the object's own geometry (:class:`ContactModel`: surface samples every 3 mm with
+    their normals, and its convex collision parts).  With ``T = T_obj_tcp`` the TCP pose in the object
+    frame at a closing step, ``o = stroke − speed · (t + Δt)`` the pads' opening (``t`` s into CLOSING,
+    the physics session is one control period ahead), ``z_pad(o)`` the pads' centre along the approach
+    (they move along their chord) and the pad's sweep ``Σ = {|y| ≤ 11 mm, |z − z_pad| ≤ 18.75 mm}``:
+
+    1. **fingers not inside** (first closing step): ``pen = max over finger samples of depth inside the
+       object ≤ close_max_penetration`` (physics: ``fingers_inside_object``, 1 cm of contact depth);
+    2. **both pads meet the object**: pad ± has touched once ``r± = max{±x : sample in Σ, ±x > 0} ≥ o/2
+       − close_contact_slack`` at some step (touches are kept: physics carries the object along its script
+       until both pads touch, then releases it); the closure is decided at the first step both have
+       touched, failed if that never happens during CLOSING (physics: ``no_contact`` / ``one_pad``);
+    3. **a grip that holds**, at that step: the opening ``min(o, r₊ + r₋) ≥ hold_min_opening`` (6 mm),
+       each pad's contact patch (samples in Σ within 3 mm of ``r±``) faces it
+       (``mean(±n_x) ≥ close_min_alignment``: a wedge or an edge squirts out, physics drops it) and is
+       at least ``close_min_patch`` across in y and z (a corner or rim slips).
+
+    What comes after the pads closed (the policy's motion during the rest of CLOSING, settle, lift and
+    hold) is not judged: physics then carries the object in the hand.
+
+    Rule ``keypoints`` (the first milestone's): at every closing step all 4 gripper keypoints within
+    ``close_distance`` of the grasp keypoints on the true pose (up to symmetry) and the TCP–object speed
+    below ``close_max_rel_speed``.  The curriculum's early stages loosen ``close_distance``, which only
+    this rule reads.
+
+    Measured (``python -m karl.bench.judge_calibration``; thresholds fitted on the even episodes of seed 0,
+    measured on 2463 fresh closures of seed 1 with the physics judge deciding them inside the episodes:
+    curriculum ``karl`` stage 5 env — W_KARL, 20 Hz, cell-safe limits, random start, blackouts —, motions
+    linear 0.5 / random 0.3 / linear_fast 0.2, objects cylinder, soda can, cereal box, coffee cup, milk
+    carton, proc box 0, proc cylinder 1, proc blob 0, 64 episodes each per controller), disagreement
+    with the physics verdict, % [Wilson 95 %]:
+
+    ====================  ======  =====================  =====================
+    controller            closes  ``keypoints`` (before)  ``contact`` (shipped)
+    ====================  ======  =====================  =====================
+    PBVS                     471     7.4 [5.4, 10.2]         4.5 [2.9, 6.7]
+    PBVS perturbed           821    33.4 [30.2, 36.7]       17.2 [14.7, 19.9]
+    KARL policy              587    39.9 [36.0, 43.9]       11.9 [9.5, 14.8]
+    KARL policy, sampled     584    38.2 [34.3, 42.2]       14.9 [12.2, 18.0]
+    pooled                  2463    31.1 [29.3, 33.0]       13.0 [11.7, 14.3]
+    ====================  ======  =====================  =====================
+
+    Pooled confusion of the contact rule (kinematic/physics): pass/pass 1205, pass/fail 198, fail/pass 121,
+    fail/fail 939.  Most of its pass/fail cases are grips physics drops after the pads closed (released,
+    then ``no_contact``; ``not_lifted``): it errs on the optimistic side.  The physics judge repeats itself
+    on 99.4 % of closures [99.0, 99.6] when the object starts 0.5 mm (σ per axis) elsewhere, so the rest
+    is the rule's, not physics noise.  The 5 % target is met for PBVS only.  Cost: ≈ 0.5 ms per 128-env
+    batch step while a few envs close (numba kernel over the ≈ 2.5–20 k surface samples), no MuJoCo.
+    """
 
     def __init__(self, n: int, close_distance: float, max_rel_speed: float) -> None:
         self.close_distance = close_distance
         self.max_rel_speed = max_rel_speed
         self.ok = np.zeros(n, bool)
         self.worst_err = np.zeros(n)  # m, largest keypoint error seen during the closure
+        # contact rule state
+        self.first = np.zeros(n, bool)  # the next observed step is the closure's first
+        self.decided = np.zeros(n, bool)
+        self.touched = np.zeros((n, 2), bool)
+        self.penetration = np.zeros(n)  # m, fingers inside the object at the first step
+        self.contact_opening = np.full(n, np.nan)  # m, pad opening when both pads touched
 
     def begin(self, idx: np.ndarray) -> None:
         self.ok[idx] = True
         self.worst_err[idx] = 0.0
+        self.first[idx] = True
+        self.decided[idx] = False
+        self.touched[idx] = False
+        self.penetration[idx] = 0.0
+        self.contact_opening[idx] = np.nan
 
-    def observe(self, closing: np.ndarray, err_true: np.ndarray, rel_speed: np.ndarray) -> None:
-        """One CLOSING step: keypoint error (m) on the true pose and TCP-object speed (m/s)."""
-        good = (err_true < self.close_distance) & (rel_speed < self.max_rel_speed)
-        self.ok = np.where(closing, self.ok & good, self.ok)
+    def observe(self, closing: np.ndarray, err_true: np.ndarray, rel_speed: np.ndarray, *,
+                T_world_tcp: np.ndarray | None = None, T_world_obj: np.ndarray | None = None,
+                phase_t: np.ndarray | None = None, dt: float | None = None, obj=None, cfg=None) -> None:
+        """One CLOSING step: keypoint error (m) on the true pose and TCP–object speed (m/s) (``keypoints``
+        rule); the TCP and true object poses (N, 4, 4), seconds into CLOSING, the control period, the
+        object (its :class:`ContactModel`) and the env config (rule, thresholds) for the ``contact`` rule.
+        Without them (or with ``cfg.close_rule == "keypoints"``) the keypoint rule decides."""
+        closing = np.asarray(closing, bool)
         self.worst_err = np.where(closing, np.maximum(self.worst_err, err_true), self.worst_err)
-
+        rule = getattr(cfg, "close_rule", "keypoints") if T_world_tcp is not None else "keypoints"
+        if rule == "keypoints":
+            good = (err_true < self.close_distance) & (rel_speed < self.max_rel_speed)
+            self.ok = np.where(closing, self.ok & good, self.ok)
+            self.first[closing] = False
+            return
+        first = closing & self.first
+        self.ok[first] = False  # pending until both pads touch
+        self.first[closing] = False
+        e = np.flatnonzero(closing & ~self.decided)
+        if e.size == 0:
+            return
+        pads = pad_geometry()
+        model = contact_model(obj)
+        th = ContactThresholds.of(cfg)
+        T = np.linalg.inv(T_world_obj[e]) @ T_world_tcp[e]
+        f = first[e]
+        if f.any():
+            pen = finger_penetration(model, T[f], pads)
+            self.penetration[e[f]] = pen
+            inside = e[f][pen > th.max_penetration]
+            self.decided[inside] = True  # fails: ok stays False
+            keep = ~np.isin(e, inside)
+            e, T = e[keep], T[keep]
+            if e.size == 0:
+                return
+        o = pad_opening(pads, np.asarray(phase_t, float)[e] + dt)
+        reach, align, patch = pad_contacts(model, T, o, pads)
+        touched = self.touched[e]
+        decided, ok = contact_step(touched, reach, align, patch, o, th, pads.hold_min_opening)
+        self.touched[e] = touched
+        self.decided[e] = decided
+        self.ok[e] = ok
+        self.contact_opening[e[decided]] = o[decided]
 
 class PhysicsJudge:
     """One MuJoCo physics session per closing env, stepped with the env (module docstring)."""
