@@ -59,7 +59,7 @@ def test_time_limit_rows_are_cumulative_successes_of_one_run():
 def test_earl_loses_the_object_for_good_in_the_tracking_loss_row():
     """Experiment D on a reduced count: after a forced 1-3 s blackout EARL (no re-registration) never gets
     the pose back, KARL re-registers seeded by its EKF; the pooled row pools the rows' episodes."""
-    res = run_experiment("tracking-loss", episodes=100, n_envs=50, judge="kinematic")  # rows: 70 / 30 / 50
+    res = run_experiment("tracking-loss", episodes=100, n_envs=50)  # physics judge; rows: 70 / 30 / 50
     cell = {(c["method"], c["row"]): c for c in res["rows"]}
     loss = {m: cell[(m, "tracking loss")] for m in ("earl", "karl")}
     # deterministic for the seed (every episode keyed); measured 28 % vs 8 % (the rest are mostly collisions of
