@@ -216,8 +216,8 @@ def _pad_z(pads: PadGeometry, opening: np.ndarray) -> np.ndarray:
 
 
 def _inside_depth(X, plane_n, plane_b, part_start) -> np.ndarray:
-    """Depth (m) of points ``X`` (k, 3) inside the object: max over convex parts of the distance to the
-    part's nearest face (> 0 inside, ≤ 0 outside), ``max_p min_{f ∈ p} (b_f − n_f · x)``."""
+    """Depth (m) of points ``X`` (k, 3) inside the object, clipped at 0:
+    ``max(0, max_p min_{f ∈ p} (b_f − n_f · x))`` over the convex parts ``p`` (0 outside or on the surface)."""
     return _inside_depth_kernel(np.ascontiguousarray(X, float), np.ascontiguousarray(plane_n, float),
                                 np.ascontiguousarray(plane_b, float), np.asarray(part_start, np.int64))
 
@@ -226,7 +226,7 @@ def _inside_depth(X, plane_n, plane_b, part_start) -> np.ndarray:
 def _inside_depth_kernel(X, plane_n, plane_b, part_start):
     out = np.empty(X.shape[0])
     for i in range(X.shape[0]):
-        best = -np.inf
+        best = 0.0  # only depths inside count: a face the point lies outside of ends that part at once
         for p in range(part_start.shape[0] - 1):
             worst = np.inf
             for f in range(part_start[p], part_start[p + 1]):
@@ -249,8 +249,7 @@ def finger_penetration(model: ContactModel, T_obj_tcp: np.ndarray,
     S = pads.finger_samples
     X = np.einsum("mij,sj->msi", T_obj_tcp[:, :3, :3], S) + T_obj_tcp[:, None, :3, 3]
     d = _inside_depth(X.reshape(-1, 3), model.plane_n, model.plane_b, model.part_start)
-    d = d.reshape(len(T_obj_tcp), -1)
-    return np.maximum(d.max(axis=1), 0.0)
+    return d.reshape(len(T_obj_tcp), -1).max(axis=1)
 
 
 def pad_contacts(model: ContactModel, T_obj_tcp: np.ndarray, opening: np.ndarray,
