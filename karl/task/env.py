@@ -40,7 +40,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from karl.errors import KarlError
-from karl.geometry import invert, make_T, transform_points
+from karl.geometry import invert, make_T, rotation_angle_between, transform_points
 from karl.geometry.jit import make_T_batch, mat_to_quat_batch, njit
 from karl.grasping.select import BatchedGraspSelector, GraspSelectionConfig
 from karl.objects.spec import ObjectSpec
@@ -212,7 +212,6 @@ class BatchedEnv:
         self._obs = np.zeros((n, self.obs_dim), np.float32)
         self._P_g_cache = np.zeros((n, 4, 3))
         self._lift_z_goal = np.zeros(n)
-        self._lift_T_tcp_obj = np.tile(np.eye(4), (n, 1, 1))
         #: Weighted reward terms summed over the running episode, (8, N) in ``TERM_NAMES`` order.
         self.episode_term_sums = np.zeros((len(TERM_NAMES), n))
         self.episode_terms = dict(zip(TERM_NAMES, self.episode_term_sums))
@@ -240,11 +239,11 @@ class BatchedEnv:
 
             reg = load_registration_model()
             obj_index = int(reg.object_index([self.obj.name])[0])
-            sampler = lambda name, seeded, pe, re, u: reg.sample(  # noqa: E731
+            sampler = lambda seeded, pe, re, u: reg.sample(  # noqa: E731
                 np.full(u.shape[0], obj_index, np.int32), np.ascontiguousarray(seeded, np.bool_),
                 np.ascontiguousarray(pe, np.float64), np.ascontiguousarray(re, np.float64),
                 np.ascontiguousarray(u, np.float64))
-        self.reacq = Reacquisition(n, self.obj.name, mode=self.cfg.reacquire, bridge_s=self.cfg.tracker_bridge_s,
+        self.reacq = Reacquisition(n, mode=self.cfg.reacquire, bridge_s=self.cfg.tracker_bridge_s,
                                    max_seeded=self.cfg.max_seeded_attempts, sampler=sampler)
         # The step's small batched products are fastest on one BLAS thread, and the second core
         # belongs to the collision worker: an idle OpenBLAS thread spinning on it would slow both.
@@ -504,24 +503,19 @@ class BatchedEnv:
 
     def _lift_command(self, idx: np.ndarray) -> np.ndarray:
         """Joint speeds (rad/s) that move the TCP straight up towards its lift goal, orientation held:
-        damped least squares ``q̇ = Jᵀ(JJᵀ + λ²I)⁻¹ [0, 0, v_z, 0, 0, 0]``, ``v_z`` P-controlled and
-        capped at the profile's TCP speed."""
-        eps = 1e-6
-        q = self.q[idx]
-        k = idx.size
-        Q = np.concatenate([q[:, None, :], q[:, None, :] + eps * np.eye(6)[None]], axis=1).reshape(-1, 6)
-        T = self._frames(q=Q)[1].reshape(k, 7, 4, 4)
-        J = np.zeros((k, 6, 6))
-        J[:, :3] = np.transpose((T[:, 1:, :3, 3] - T[:, :1, :3, 3]) / eps, (0, 2, 1))
-        dR = T[:, 1:, :3, :3] @ np.transpose(T[:, :1, :3, :3], (0, 1, 3, 2))
-        J[:, 3:] = np.transpose(0.5 * np.stack([dR[..., 2, 1] - dR[..., 1, 2], dR[..., 0, 2] - dR[..., 2, 0],
-                                                dR[..., 1, 0] - dR[..., 0, 1]], -1) / eps, (0, 2, 1))
-        z = T[:, 0, 2, 3]
+        damped least squares on the flange twist ``[0, 0, v_z, 0, 0, 0]`` (a pure translation moves the TCP
+        like the flange, :func:`karl.sim.grasp_physics.dls_joint_velocity`), ``v_z`` P-controlled and capped
+        at the profile's TCP speed."""
+        from karl.sim.grasp_physics import dls_joint_velocity
+
+        z = self._frames(idx)[1][:, 2, 3]
         vz = np.clip(4.0 * (self._lift_z_goal[idx] - z), 0.0, self.profile.tcp_speed)
-        twist = np.zeros((k, 6))
-        twist[:, 2] = vz
-        A = J @ np.transpose(J, (0, 2, 1)) + 0.05**2 * np.eye(6)
-        return np.einsum("kji,kj->ki", J, np.linalg.solve(A, twist[..., None])[..., 0])
+        twist = np.zeros(6)
+        out = np.empty((idx.size, 6))
+        for k, i in enumerate(idx.tolist()):
+            twist[2] = vz[k]
+            out[k] = dls_joint_velocity(self.q[i], twist)
+        return out
 
     # -- 2. gripper
     def _command_gripper(self, a: np.ndarray) -> np.ndarray:
@@ -549,9 +543,9 @@ class BatchedEnv:
     def _kinematics(self, dt: float) -> tuple:
         frames = self._frames()
         p_tcp = frames[1][:, :3, 3]
-        self.tcp_speed = np.linalg.norm(p_tcp - self.p_tcp_prev, axis=1) / dt
+        self._v_tcp = (p_tcp - self.p_tcp_prev) / dt  # m/s, world frame, over the step
+        self.tcp_speed = np.linalg.norm(self._v_tcp, axis=1)
         self.peak_tcp_speed = np.maximum(self.peak_tcp_speed, self.tcp_speed)
-        self._v_tcp = (p_tcp - self.p_tcp_prev) / dt
         self.p_tcp_prev = p_tcp
         self._P_g_cache = frames[3]
         return frames
@@ -579,8 +573,7 @@ class BatchedEnv:
             T_meas, mask = self._observe(slice(None), self.T_world_obj_true, T_world_cam, occluded)
             mask = mask & ~in_blackout
             pos_err = np.linalg.norm(self.ekf.p - self.T_world_obj_true[:, :3, 3], axis=1)
-            R_rel = np.transpose(self.ekf.T_world_obj[:, :3, :3], (0, 2, 1)) @ self.T_world_obj_true[:, :3, :3]
-            rot_err = np.arccos(np.clip((np.trace(R_rel, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0))
+            rot_err = rotation_angle_between(self.ekf.q, mat_to_quat_batch(self.T_world_obj_true))
             u = kr.uniform(self.keys, self.reacq.attempts, STREAM_REGISTRATION, 1)[:, 0]
             has_pose = self.reacq.step(self.cfg.dt, mask, pos_err, rot_err, u)
         else:  # the rendered pipeline decides tracking and re-registration itself

@@ -23,21 +23,20 @@ from collections.abc import Callable
 
 import numpy as np
 
-#: (object, seeded (N,) bool, pos_err (N,) m, rot_err (N,) rad, u (N,)) → (success (N,), latency_s (N,)).
-RegistrationSampler = Callable[[str, np.ndarray, np.ndarray, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
+#: (seeded (N,) bool, pos_err (N,) m, rot_err (N,) rad, u (N,)) → (success (N,), latency_s (N,)) for this
+#: env's object.
+RegistrationSampler = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
 
 
 class Reacquisition:
     """Pose availability of N envs: tracking, bridged gaps and re-registration attempts."""
 
     def __init__(
-        self, n: int, object_name: str, *, mode: str, bridge_s: float, max_seeded: int,
-        sampler: RegistrationSampler | None,
+        self, n: int, *, mode: str, bridge_s: float, max_seeded: int, sampler: RegistrationSampler | None,
     ) -> None:
         if mode == "reregister" and sampler is None:
             raise ValueError("re-registration needs a registration sampler")
         self.n = n
-        self.object_name = object_name
         self.mode = mode
         self.bridge_s = bridge_s
         self.max_seeded = max_seeded
@@ -81,7 +80,7 @@ class Reacquisition:
             if start.any():
                 e = np.flatnonzero(start)
                 seeded = self.seeded_failures[e] < self.max_seeded
-                ok, lat = self.sampler(self.object_name, seeded, seed_pos_err[e], seed_rot_err[e], u[e])
+                ok, lat = self.sampler(seeded, seed_pos_err[e], seed_rot_err[e], u[e])
                 self.pending[e] = True
                 self.pending_left[e] = np.asarray(lat, float)
                 self.pending_ok[e] = np.asarray(ok, bool)
