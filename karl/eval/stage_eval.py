@@ -20,12 +20,13 @@ def default_policy_path(curriculum: str) -> Path:
 
 
 #: Env settings that belong to the *method*, not to the task: kept from the policy's training.
-METHOD_KEYS = ("control_hz", "lost_pose_source", "reacquire", "grasp_guard", "max_seeded_attempts")
+METHOD_KEYS = ("control_hz", "lost_pose_source", "lost_target", "reacquire", "grasp_guard", "max_seeded_attempts")
 
 
 def method_settings(cfg, meta: dict[str, Any], obs_layout: int | None = None):
     """Keep what belongs to the *method* a policy was trained with (:data:`METHOD_KEYS`: control
-    rate, pose source while lost — EKF for KARL, last seen pose for EARL —, re-registration, the
+    rate, pose source while lost — EKF for KARL, last seen pose for EARL —, the target while lost
+    (recovery view or grasp), re-registration, the
     premature-grasp guard) and the observation layout it reads.  The task distribution (motions,
     workspace, time limit, blackouts, objects, judge) stays ``cfg``'s."""
     if obs_layout is not None:
