@@ -1,0 +1,320 @@
+"""``karl eval all --out DIR``: every table of the paper's experiments, one report.
+
+:func:`run_all` runs the experiments of ``config/experiments.toml`` (A-E and the per-object table),
+optionally the seed spread of the trained methods, and writes into ``DIR``:
+
+* ``<experiment>.json`` (the table as :func:`karl.eval.experiments.run_experiment` returns it) and
+  ``<experiment>.csv`` (one line per cell: rates with 95 % Wilson intervals, the paper's numbers);
+* ``seeds.json`` / ``seeds.csv`` when seed policies are given: the same distribution per training seed,
+  with mean ± std across seeds;
+* PNG plots (:mod:`karl.eval.plots`): success vs object speed, success within the time limit,
+  per-object success, stacked outcome breakdown per method;
+* ``report.md``: every table with intervals and the paper's numbers beside ours, the seed spread,
+  the plots and the conditions each number was measured under (simulator, perception, arm limits,
+  judge, objects, episodes, seed).
+
+Each table is written as soon as it is done, so an interrupted run keeps what it finished;
+:func:`write_report` rebuilds ``report.md`` and the plots from the JSON files alone.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import platform
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from karl.errors import KarlError
+
+#: Tables in report order (experiment names of config/experiments.toml).
+TABLES = ("speed", "time-limit", "workspace", "tracking-loss", "ablation", "objects")
+#: Outcome columns of the CSV files and the report (``<name>_pct``).
+COLUMNS = ("success", "timeout", "collision", "tracking_failure", "grasp_failure")
+#: The paper reports these (``paper_<name>_pct`` in every cell).
+PAPER_COLUMNS = ("success", "timeout", "collision", "tracking_failure")
+
+
+def run_all(
+    out: Path,
+    *,
+    tables: tuple[str, ...] = TABLES,
+    episodes: int | None = None,
+    seed: int = 0,
+    n_envs: int = 128,
+    judge: str = "physics",
+    objects: str | None = "builtin",
+    seed_policies: dict[str, list[Path]] | None = None,
+    seed_episodes: int | None = None,
+    record_failures: Path | None = None,
+    max_failures: int = 5,
+    on_progress: Callable[[str, int, int], None] | None = None,
+) -> Path:
+    """Run ``tables`` (and the seed spread), write every file into ``out``; returns ``out/report.md``.
+
+    Args:
+        out: report folder (created; existing table files in it are replaced).
+        tables: experiment names, a subset of :data:`TABLES` (or any experiment of the config).
+        episodes: episodes per row and method (default: the paper's counts, 1000; D's rows scale).
+        seed: evaluation seed; every method meets the same episodes.
+        n_envs: parallel envs per batch.
+        judge: ``physics`` (default) or ``kinematic``.
+        objects: objects of the rows that do not name their own (default: the six built-in objects).
+        seed_policies: ``{method: [policy files, one per training seed]}`` for the seed spread.
+        seed_episodes: episodes per seed policy (default: ``episodes`` or 1000).
+        record_failures: folder for videos and event logs of failed episodes (:mod:`karl.eval.failures`).
+        max_failures: failed episodes re-simulated per cell and object.
+        on_progress: ``(label, done, total)`` as episodes finish.
+    """
+    from karl.eval.experiments import get_experiment, run_experiment
+
+    out = Path(out)
+    for name in tables:  # unknown names fail now, before any episode
+        get_experiment(name)
+    for method, paths in (seed_policies or {}).items():
+        for p in paths:
+            if not Path(p).is_file():
+                raise KarlError(f"seed policy for {method!r} not found: {p}")
+    out.mkdir(parents=True, exist_ok=True)
+    meta = {"started": time.strftime("%Y-%m-%d %H:%M:%S"), "seed": seed, "judge": judge, "objects": objects,
+            "episodes": episodes, "n_envs": n_envs, **environment()}
+    for name in tables:
+        t0 = time.perf_counter()
+        res = run_experiment(name, episodes=episodes, seed=seed, n_envs=n_envs, judge=judge, objects=objects,
+                             on_progress=on_progress, record_failures=record_failures, max_failures=max_failures)
+        res["wall_s"] = time.perf_counter() - t0
+        _write_json(out / f"{name}.json", res)
+        write_csv(out / f"{name}.csv", res["rows"], name)
+    if seed_policies:
+        res = seed_spread(seed_policies, episodes=seed_episodes or episodes or 1000, seed=seed, n_envs=n_envs,
+                          judge=judge, on_progress=on_progress)
+        _write_json(out / "seeds.json", res)
+        write_csv(out / "seeds.csv", res["rows"], "seeds")
+    _write_json(out / "run.json", {**meta, "finished": time.strftime("%Y-%m-%d %H:%M:%S")})
+    return write_report(out)
+
+
+def environment() -> dict[str, str]:
+    """Versions of what produced a report: karl, MuJoCo, torch, SB3, Python, the machine."""
+    import mujoco
+    import stable_baselines3
+    import torch
+
+    import karl
+
+    return {"karl": getattr(karl, "__version__", "?"), "mujoco": mujoco.__version__, "torch": torch.__version__,
+            "stable_baselines3": stable_baselines3.__version__, "python": platform.python_version(),
+            "machine": f"{platform.machine()}, {_cpu_count()} CPU cores"}
+
+
+def _cpu_count() -> int:
+    import os
+
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def seed_spread(
+    seed_policies: dict[str, list[Path]],
+    *,
+    experiment: str = "objects",
+    row: int = 0,
+    episodes: int = 1000,
+    seed: int = 0,
+    n_envs: int = 128,
+    judge: str = "physics",
+    on_progress: Callable[[str, int, int], None] | None = None,
+) -> dict[str, Any]:
+    """Each training seed's policy on one row of ``experiment`` (default: the final-stage distribution
+    over the built-in objects); per method the mean ± std (sample std, ddof 1) of each outcome rate."""
+    from dataclasses import replace
+
+    from karl.control.policy import KarlPolicy
+    from karl.eval.episodes import EvalResult, run_episodes, summarise
+    from karl.eval.experiments import get_experiment, method_controller
+    from karl.objects.sets import resolve_objects
+
+    exp = get_experiment(experiment)
+    r = exp.rows[row]
+    names = resolve_objects(r.objects or "builtin")
+    methods = {m.name: m for m in exp.methods}
+    rows: list[dict[str, Any]] = []
+    spread: dict[str, Any] = {}
+    for name, paths in seed_policies.items():
+        if name not in methods:
+            raise KarlError(f"seed spread: {name!r} is not a method of {experiment!r} ({', '.join(methods)})")
+        per_seed = []
+        for k, path in enumerate(paths):
+            pol = KarlPolicy.load(Path(path))
+            method = replace(methods[name], policy=str(path))
+            controller, cfg = method_controller(method, pol, exp.env_config(r, method))
+            cfg = cfg.replace(judge=judge)
+            counts = np.full(len(names), episodes // len(names))
+            counts[: episodes % len(names)] += 1
+            parts = []
+            label = f"{name} seed policy {k}"
+            for j, obj in enumerate(names):
+                if counts[j]:
+                    parts.append(run_episodes(controller, cfg.replace(object=obj), int(counts[j]), n_envs=n_envs,
+                                              seed=seed, row=100 * row + j,
+                                              on_progress=(lambda d, t, label=label: on_progress(label, d, t))
+                                              if on_progress else None))
+            s = summarise(EvalResult.concat(parts))
+            s.update({"method": name, "label": methods[name].label, "row": f"seed policy {k} ({Path(path).name})",
+                      "policy": str(path), "training_seed": pol.meta.get("seed")})
+            rows.append(s)
+            per_seed.append(s)
+        spread[name] = {f"{c}_pct": _mean_std([s[f"{c}_pct"] for s in per_seed]) for c in COLUMNS}
+    return {"experiment": "seeds", "title": f"Seed spread: {exp.title}, {r.name}", "seed": seed, "judge": judge,
+            "episodes_per_policy": episodes, "objects": names, "rows": rows, "spread": spread}
+
+
+def _mean_std(values: list[float | None]) -> dict[str, float | None]:
+    v = np.array([x for x in values if x is not None], float)
+    if v.size == 0:
+        return {"mean": None, "std": None, "n": 0}
+    return {"mean": float(v.mean()), "std": float(v.std(ddof=1)) if v.size > 1 else None, "n": int(v.size)}
+
+
+def write_csv(path: Path, cells: list[dict[str, Any]], experiment: str) -> None:
+    """One line per cell: rates (%) with 95 % interval bounds, time to grasp, the paper's numbers."""
+    header = ["experiment", "row", "method", "label", "episodes"]
+    for c in COLUMNS:
+        header += [f"{c}_pct", f"{c}_ci95_lo", f"{c}_ci95_hi"]
+    header += ["median_time_to_grasp_s", "premature_grasp_pct", "peak_tcp_p95_m_s"]
+    header += [f"paper_{c}_pct" for c in PAPER_COLUMNS]
+    tmp = path.with_suffix(".csv.tmp")
+    with tmp.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(header)
+        for cell in cells:
+            line = [experiment, cell.get("row"), cell.get("method"), cell.get("label"), cell.get("episodes")]
+            for c in COLUMNS:
+                lo, hi = cell.get(f"{c}_ci95") or [None, None]
+                line += [_fmt(cell.get(f"{c}_pct")), _fmt(lo), _fmt(hi)]
+            line += [_fmt(cell.get("median_time_to_grasp_s")), _fmt(cell.get("premature_grasp_pct")),
+                     _fmt((cell.get("peak_tcp_speed_m_s") or {}).get("p95"))]
+            line += [_fmt(cell.get(f"paper_{c}_pct")) for c in PAPER_COLUMNS]
+            w.writerow(line)
+    tmp.replace(path)
+
+
+def _fmt(v: Any) -> str:
+    return "" if v is None else (f"{v:.4g}" if isinstance(v, float) else str(v))
+
+
+def _write_json(path: Path, data: Any) -> None:
+    from karl.jsonio import write_json_atomic  # strict JSON (NaN → null), atomic
+
+    write_json_atomic(path, data)
+
+
+# --------------------------------------------------------------------------- report.md
+def _pct(cell: dict[str, Any], key: str, ci: bool = False) -> str:
+    v = cell.get(f"{key}_pct")
+    if v is None:
+        return "–"
+    lo, hi = cell.get(f"{key}_ci95") or [None, None]
+    return f"{v:.1f} [{lo:.1f}, {hi:.1f}]" if ci and lo is not None else f"{v:.1f}"
+
+
+def _paper(cell: dict[str, Any], key: str) -> str:
+    v = cell.get(f"paper_{key}_pct")
+    return "–" if v is None else f"{v:.2f}"
+
+
+def conditions_line(res: dict[str, Any]) -> str:
+    """The conditions a table was measured under, in one sentence."""
+    c = res.get("conditions", {})
+    objs = c.get("objects") or res.get("objects") or []
+    objs_s = ", ".join(objs) if len(objs) <= 6 else f"{len(objs)} objects ({', '.join(objs[:3])}, …)"
+    per_row = res.get("episodes_per_row") or {}
+    eps = ", ".join(f"{k}: {v}" for k, v in per_row.items()) if per_row else str(res.get("episodes_per_policy", ""))
+    return (f"MuJoCo, {res.get('judge', c.get('judge'))}-judged grasps; perception: {c.get('perception', 'oracle')}; "
+            f"arm limits: {c.get('limit_profile', 'cell_safe')}; objects: {objs_s}; episodes per cell: {eps}; "
+            f"seed {res.get('seed')}")
+
+
+def table_markdown(res: dict[str, Any]) -> list[str]:
+    """A table's cells as markdown: ours with 95 % intervals, the paper's beside them."""
+    lines = [f"### {res['title']}", "", conditions_line(res), ""]
+    lines += ["| row | method | success % [95 % CI] | paper | timeout | paper | collision | paper | tracking failure "
+              "| paper | grasp failure | median time to grasp (s) |",
+              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for c in res["rows"]:
+        med = c.get("median_time_to_grasp_s")
+        lines.append(
+            f"| {c['row']} | {c['label']} | {_pct(c, 'success', True)} | {_paper(c, 'success')} "
+            f"| {_pct(c, 'timeout')} | {_paper(c, 'timeout')} | {_pct(c, 'collision')} | {_paper(c, 'collision')} "
+            f"| {_pct(c, 'tracking_failure')} | {_paper(c, 'tracking_failure')} | {_pct(c, 'grasp_failure')} "
+            f"| {'–' if med is None else f'{med:.2f}'} |")
+    groups: dict[tuple[str, ...], list[dict[str, Any]]] = {}  # rows with the same objects share a table
+    for c in res["rows"]:
+        if c.get("per_object"):
+            groups.setdefault(tuple(c["per_object"]), []).append(c)
+    for names, cells in groups.items():
+        lines += ["", "Per object (success %):", ""]
+        lines += ["| row | method | " + " | ".join(names) + " |", "| --- | --- | " + " | ".join("---" for _ in names) + " |"]
+        for c in cells:
+            vals = [c["per_object"][n].get("success_pct") for n in names]
+            lines.append(f"| {c['row']} | {c['label']} | " + " | ".join("–" if v is None else f"{v:.1f}" for v in vals)
+                         + " |")
+    return lines + [""]
+
+
+def seeds_markdown(res: dict[str, Any]) -> list[str]:
+    lines = [f"### {res['title']}", "", conditions_line(res), "",
+             "| method | policy | success % [95 % CI] | timeout | collision | tracking failure | grasp failure |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]
+    for c in res["rows"]:
+        lines.append(f"| {c['label']} | {c['row']} | {_pct(c, 'success', True)} | {_pct(c, 'timeout')} "
+                     f"| {_pct(c, 'collision')} | {_pct(c, 'tracking_failure')} | {_pct(c, 'grasp_failure')} |")
+    lines += ["", "Mean ± std across training seeds (percentage points):", "",
+              "| method | seeds | success | timeout | collision | tracking failure |", "| --- | --- | --- | --- | --- | --- |"]
+    for m, s in res["spread"].items():
+        def ms(k: str) -> str:
+            v = s[f"{k}_pct"]
+            if v["mean"] is None:
+                return "–"
+            return f"{v['mean']:.1f}" + ("" if v["std"] is None else f" ± {v['std']:.1f}")
+        lines.append(f"| {m} | {s['success_pct']['n']} | {ms('success')} | {ms('timeout')} | {ms('collision')} "
+                     f"| {ms('tracking_failure')} |")
+    return lines + [""]
+
+
+def write_report(out: Path) -> Path:
+    """``out/report.md`` and the plots, from the JSON files in ``out`` (no simulation)."""
+    from karl.eval.plots import write_plots
+
+    out = Path(out)
+    tables = {p.stem: json.loads(p.read_text()) for p in sorted(out.glob("*.json"))
+              if p.stem not in ("run", "seeds")}
+    if not tables:
+        raise KarlError(f"{out} holds no table JSON (run `karl eval all --out {out}` first)")
+    run = json.loads((out / "run.json").read_text()) if (out / "run.json").is_file() else {}
+    plots = write_plots(out, tables)
+    order = [t for t in TABLES if t in tables] + [t for t in tables if t not in TABLES]
+    lines = ["# KARL evaluation report", "",
+             "Generated by `karl eval all` from the JSON files in this folder (no hand-edited numbers). "
+             "Every rate is a percentage of episodes with its 95 % Wilson interval; \"paper\" columns are the "
+             "published numbers of the KARL paper (Isaac Gym, 1000 envs), shown for comparison, not measured here.",
+             ""]
+    if run:
+        lines += [f"Run: seed {run.get('seed')}, judge {run.get('judge')}, objects {run.get('objects')}, "
+                  f"episodes per cell {run.get('episodes') or 'paper counts'}; karl {run.get('karl')}, MuJoCo "
+                  f"{run.get('mujoco')}, torch {run.get('torch')}, SB3 {run.get('stable_baselines3')}, Python "
+                  f"{run.get('python')}, {run.get('machine')}; started {run.get('started')}, finished "
+                  f"{run.get('finished', '–')}.", ""]
+    if plots:
+        lines += ["## Plots", ""] + [f"![{p.stem}]({p.name})" for p in plots] + [""]
+    lines += ["## Tables", ""]
+    for name in order:
+        lines += table_markdown(tables[name])
+    if (out / "seeds.json").is_file():
+        lines += ["## Seed spread", ""] + seeds_markdown(json.loads((out / "seeds.json").read_text()))
+    path = out / "report.md"
+    path.write_text("\n".join(lines))
+    return path

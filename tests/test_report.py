@@ -1,0 +1,89 @@
+"""`karl eval all`'s report, plots and failure recordings, through the library and the CLI."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from karl.eval.episodes import run_episodes
+from karl.eval.experiments import get_experiment, method_controller
+from karl.eval.failures import failed_episodes, replay_episode
+from karl.eval.report import run_all, write_report
+from karl.task.config import load_env_config
+from karl_cli.main import app
+
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.fixture(scope="module")
+def report(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("report")
+    run_all(out, tables=("time-limit",), episodes=6, n_envs=6, judge="kinematic", objects="soda can")
+    return out
+
+
+def test_report_files_tables_and_paper_numbers(report: Path) -> None:
+    res = json.loads((report / "time-limit.json").read_text())
+    # three methods × seven limits, every cell with 6 episodes
+    assert [c["method"] for c in res["rows"]].count("pbvs") == 7
+    assert len(res["rows"]) == 21 and all(c["episodes"] == 6 for c in res["rows"])
+    karl35 = next(c for c in res["rows"] if c["method"] == "karl" and c["time_limit_s"] == 35.0)
+    assert karl35["paper_success_pct"] == 96.89 and karl35["paper_timeout_pct"] == 2.32
+    karl15 = next(c for c in res["rows"] if c["method"] == "karl" and c["time_limit_s"] == 15.0)
+    assert karl15["paper_timeout_pct"] is None  # the paper gives the other outcomes at 35 s only
+    # a tighter limit never has more successes than a looser one (same episodes, one run per method)
+    for m in ("earl", "karl", "pbvs"):
+        s = [c["success_pct"] for c in res["rows"] if c["method"] == m]
+        assert s == sorted(s, reverse=True)
+    rows = list(csv.DictReader((report / "time-limit.csv").open()))
+    assert len(rows) == 21 and float(rows[0]["success_ci95_hi"]) >= float(rows[0]["success_pct"])
+    md = (report / "report.md").read_text()
+    assert "B: success within a time limit" in md and "96.89" in md and "soda can" in md and "kinematic" in md
+    png = report / "success_within_time.png"
+    assert png.read_bytes()[:8] == PNG and png.stat().st_size > 5000
+
+
+def test_report_rebuilds_from_json_alone(report: Path) -> None:
+    (report / "report.md").unlink()
+    (report / "success_within_time.png").unlink()
+    write_report(report)
+    assert (report / "report.md").is_file() and (report / "success_within_time.png").is_file()
+
+
+def test_eval_all_refuses_bad_inputs_before_work(tmp_path: Path) -> None:
+    f = tmp_path / "file"
+    f.write_text("x")
+    r = CliRunner().invoke(app, ["eval", "all", "--out", str(f)])
+    assert r.exit_code == 1 and "is a file" in r.output
+    r = CliRunner().invoke(app, ["eval", "all", "--out", str(tmp_path / "r"), "--tables", "speed,nope"])
+    assert r.exit_code == 1 and "nope" in r.output and not (tmp_path / "r").exists()
+    r = CliRunner().invoke(app, ["eval", "all", "--out", str(tmp_path / "r"), "--seed-policy", "karl"])
+    assert r.exit_code == 1 and "METHOD=FILE" in r.output
+
+
+def test_failed_episode_replays_alone_with_same_outcome(tmp_path: Path) -> None:
+    """Episode k re-simulated in a one-env batch meets the same start, motion and noise: with the
+    (deterministic, per-env) PBVS controller it ends the same way at the same time."""
+    exp = get_experiment("tracking-loss")
+    method = next(m for m in exp.methods if m.policy == "pbvs")
+    controller, cfg = method_controller(method, None, exp.env_config(exp.rows[2], method))
+    cfg = cfg.replace(object="soda can", judge="kinematic", episode_time=12.0)
+    res = run_episodes(controller, cfg, 4, n_envs=4, seed=3, row=7)
+    k = 2
+    log = replay_episode(controller, cfg, seed=3, row=7, episode=k,
+                         video=tmp_path / "ep.mp4", size=(60, 80))
+    from karl.task.outcomes import OUTCOME_NAMES
+
+    assert log["outcome"] == OUTCOME_NAMES[int(res.outcome_codes[k])]
+    if np.isfinite(res.times_to_grasp[k]):
+        closed = [e for e in log["events"] if e["event"] == "closure judged" and e["kinematic_ok"]]
+        assert closed, log["events"]
+    assert log["events"][-1]["event"] == "outcome"
+    assert any(e["event"] == "blackout" for e in log["events"])  # the loss row forces one
+    assert (tmp_path / "ep.mp4").stat().st_size > 1000
+    assert failed_episodes(np.array([1, 2, 1, 3, 4]), 2) == [(1, "timeout"), (3, "collision")]
