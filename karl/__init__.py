@@ -16,3 +16,10 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 __version__ = "0.1.0"
 
 __all__ = ["__version__"]
+
+try:  # gymnasium.make("karl/DynamicGrasp-v0", ...) once karl is imported (karl.envs)
+    from karl.envs import register_envs
+
+    register_envs()
+except ImportError:  # pragma: no cover - gymnasium is a dependency; a broken install must not break `import karl`
+    pass

@@ -35,3 +35,11 @@ class UnknownNameError(KarlError):
 
 class NotImplementedYetError(KarlError):
     """A command whose issue has not landed yet."""
+
+
+class MissingExtraError(KarlError):
+    """An optional dependency (a pip extra such as ``karl[real]``) is not installed."""
+
+
+class HardwareError(KarlError):
+    """A robot, gripper or camera cannot be reached or reports a fault."""

@@ -6,7 +6,7 @@ from typing import Annotated
 
 import typer
 
-from karl_cli.common import console, handle_errors, print_json
+from karl_cli.common import check_counts, check_seed, console, handle_errors, print_json
 
 app = typer.Typer(help="Benchmarks: sim throughput, judge agreement, EKF and perception latency "
                        "(use --json for scripts).",
@@ -45,10 +45,9 @@ def sim_command(
     """Raw env-steps/s (random actions), PPO steps/s ratio vs a zero-cost env, memory, with the
     spread over repeats and the machine's load during each timed window."""
     from karl.bench.sim import bench_sim
-    from karl.errors import KarlError
 
-    if envs < 1 or steps < 1 or repeats < 1:
-        raise KarlError(f"--envs, --steps and --repeats must be positive (got {envs}, {steps}, {repeats})")
+    check_counts(envs=envs, steps=steps, repeats=repeats)
+    check_seed(seed)
     with console.status("timing the batched env" + (" and PPO (about 5 minutes)" if ppo else ""), spinner="dots"):
         res = bench_sim(envs, steps, ppo, seed, repeats=repeats, ppo_1024=ppo_1024)
     _show(res, json_out)
@@ -70,8 +69,8 @@ def judge_command(
     from karl.bench.judge import CONTROLLERS, bench_judge
     from karl.errors import KarlError
 
-    if episodes < 1 or envs < 1:
-        raise KarlError(f"--episodes and --envs must be positive (got {episodes}, {envs})")
+    check_counts(episodes=episodes, envs=envs)
+    check_seed(seed)
     if controller not in CONTROLLERS:
         raise KarlError(f"--controller must be one of {', '.join(CONTROLLERS)} (got {controller!r})")
     with console.status(f"judging closures ({controller}, {name})", spinner="dots") as status:
@@ -90,6 +89,7 @@ def ekf_command(seed: Annotated[int, typer.Option(help="Random seed.")] = 0, jso
     """EKF latency (single, batched 1024) and blackout accuracy of each filter variant."""
     from karl.bench.ekf import bench_ekf
 
+    check_seed(seed)
     _show(bench_ekf(seed=seed), json_out)
 
 
@@ -104,17 +104,25 @@ def grasps_command(
     """Seconds to sample and physics-verify a grasp pool (target: 200 candidates in ≤ 60 s)."""
     from karl.bench.grasps import bench_grasps
 
+    check_counts(n=n)
+    check_seed(seed)
     _show(bench_grasps(name, n, seed), json_out)
 
 
 @app.command("perception")
 @handle_errors
-def perception_command(seed: Annotated[int, typer.Option(help="Random seed.")] = 0, json_out: JSON = False) -> None:
-    """Per-frame perception latency (with the MuJoCo render share) and pose accuracy per motion."""
-    try:
-        from karl.bench.perception import bench_perception
-    except ImportError:
-        from karl_cli.common import not_done
+def perception_command(
+    seed: Annotated[int, typer.Option(help="Random seed.")] = 0,
+    mask: Annotated[str, typer.Option(help="Mask source the figures and targets describe: sensor (depth with the "
+                                           "table and the robot model removed; the default) or gt (the renderer's "
+                                           "segmentation).")] = "sensor",
+    compare: Annotated[bool, typer.Option(help="Also measure the other mask source in the same run and compare "
+                                               "(sensor / gt ratios).")] = True,
+    json_out: JSON = False,
+) -> None:
+    """Per-frame perception latency (with the MuJoCo render share) and pose accuracy per motion, for the
+    sensor-data mask and, beside it, the ground-truth segmentation mask."""
+    from karl.bench.perception import bench_perception
 
-        not_done("`karl bench perception`", "the perception issue")
-    _show(bench_perception(seed=seed), json_out)
+    check_seed(seed)
+    _show(bench_perception(seed=seed, mask=mask, compare=compare), json_out)  # a bad --mask fails before any work

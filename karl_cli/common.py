@@ -10,8 +10,10 @@ from typing import Any, TypeVar
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 
 from karl.errors import KarlError
+from karl.jsonio import _default, _strict, write_json_atomic  # noqa: F401 - re-exported for the commands
 
 console = Console(stderr=True)
 F = TypeVar("F", bound=Callable[..., Any])
@@ -25,29 +27,12 @@ def handle_errors(fn: F) -> F:
         try:
             return fn(*args, **kwargs)
         except KarlError as e:
-            console.print(f"[bold red]error:[/] {e}", highlight=False)
+            # soft_wrap: the message stays one line whatever the terminal width
+            # escape: a message may hold brackets (``karl[rerun]``, list reprs) that are not rich markup
+            console.print(f"[bold red]error:[/] {escape(str(e))}", highlight=False, soft_wrap=True)
             raise typer.Exit(code=1) from None
 
     return wrapper  # type: ignore[return-value]
-
-
-def _strict(data: Any) -> Any:
-    """``data`` with every non-finite float replaced by None (strict JSON has no NaN)."""
-    import math
-
-    import numpy as np
-
-    if isinstance(data, dict):
-        return {k: _strict(v) for k, v in data.items()}
-    if isinstance(data, (list, tuple)):
-        return [_strict(v) for v in data]
-    if isinstance(data, np.ndarray):
-        return _strict(data.tolist())
-    if isinstance(data, np.generic):
-        data = data.item()
-    if isinstance(data, float) and not math.isfinite(data):
-        return None
-    return data
 
 
 def print_json(data: Any) -> None:
@@ -55,52 +40,64 @@ def print_json(data: Any) -> None:
     sys.stdout.write(json.dumps(_strict(data), indent=2, default=_default, allow_nan=False) + "\n")
 
 
-def check_output_file(path: Any) -> None:
-    """Fail now, in one line, if a file cannot be written at ``path`` (before any long work)."""
+def _probe_folder(flag: str, path: Any, folder: Any) -> None:
+    """Fail unless a folder can be created (and removed again) inside ``folder``: a real write, since
+    permission bits say nothing for root or on a read-only file system."""
+    import os
+    import tempfile
+
+    try:
+        probe = tempfile.mkdtemp(prefix=".karl-probe-", dir=folder)
+    except OSError as e:
+        raise KarlError(f"{flag} {path}: cannot write into {folder} ({e.strerror})") from None
+    os.rmdir(probe)
+
+
+def _nearest_folder(flag: str, path: Any) -> Any:
+    """The closest existing ancestor of ``path``; fails when that is a file."""
+    from pathlib import Path
+
+    parent = Path(path).absolute().parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise KarlError(f"{flag} {path}: {parent} is a file, not a folder")
+    return parent
+
+
+def check_output_file(path: Any, flag: str = "--out") -> None:
+    """Fail now, in one line, if a file cannot be written at ``path`` (before any long work); writes nothing."""
     import os
     from pathlib import Path
 
     path = Path(path)
     if path.is_dir():
-        raise KarlError(f"--out {path} is a directory: give a file name")
-    parent = path.parent
-    while not parent.exists():
-        parent = parent.parent
-    if not parent.is_dir():
-        raise KarlError(f"--out {path}: {parent} is a file, not a folder")
-    if not os.access(parent, os.W_OK):
-        raise KarlError(f"--out {path}: {parent} is not writable")
+        raise KarlError(f"{flag} {path} is a directory: give a file name")
+    if path.exists() and not os.access(path, os.W_OK):
+        raise KarlError(f"{flag} {path} exists and is not writable")
+    _probe_folder(flag, path, _nearest_folder(flag, path))
 
 
-def write_json_atomic(path: Any, data: Any) -> None:
-    """Write ``data`` as JSON to ``path`` via a temporary file and a rename (never half a file)."""
-    import os
-    import tempfile
+def check_output_dir(path: Any, flag: str = "--out") -> None:
+    """Fail now, in one line, if ``path`` cannot be (or become) a writable folder; writes nothing."""
     from pathlib import Path
 
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(_strict(data), f, indent=2, default=_default, allow_nan=False)
-            f.write("\n")
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    if path.exists() and not path.is_dir():
+        raise KarlError(f"{flag} {path} is a file: give a folder")
+    _probe_folder(flag, path, path if path.exists() else _nearest_folder(flag, path))
 
 
-def _default(o: Any) -> Any:
-    import numpy as np
+def check_counts(**values: int | None) -> None:
+    """The same rule for every count option of every command: ``>= 1`` (None = the default, not checked).
 
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    return str(o)
+    Keyword names are the options' (``n_envs=0`` → ``--n-envs must be ≥ 1 (got 0)``)."""
+    for name, v in values.items():
+        if v is not None and v < 1:
+            raise KarlError(f"--{name.replace('_', '-')} must be ≥ 1 (got {v})")
 
 
-def not_done(what: str, issue: str) -> None:
-    console.print(f"[yellow]{what} is not implemented yet[/] (tracked in {issue}).")
-    raise typer.Exit(code=2)
+def check_seed(seed: int) -> None:
+    """Seeds are non-negative integers (numpy refuses negative ones)."""
+    if seed < 0:
+        raise KarlError(f"--seed must be ≥ 0 (got {seed})")

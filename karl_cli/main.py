@@ -10,8 +10,13 @@ import typer
 import karl
 from karl_cli import bench
 from karl_cli import eval as eval_cli
-from karl_cli.common import not_done
+from karl_cli import robot as robot_cli
+from karl_cli.export import export_command
+from karl_cli.grasps import grasps_command
+from karl_cli.objects import app as objects_app
+from karl_cli.register import register_command
 from karl_cli.run import run_command
+from karl_cli.sweep import sweep_command
 from karl_cli.train import train_command
 
 app = typer.Typer(
@@ -39,35 +44,21 @@ def main(
 
 
 app.command("train", help="Train curriculum stages with PPO (e.g. --stage 0..5).")(train_command)
-app.command("run", help="Run one simulated episode of the pipeline, with video and summary.")(run_command)
+app.command("run", help="Run one simulated episode of the pipeline, with video and summary (with --backend: "
+                        "the live loop through the robot protocols and the safety layer).")(run_command)
+app.command("sweep", help="Train a curriculum once per seed as Ray tasks (e.g. --seeds 0..4); needs karl[sweep].")(
+    sweep_command)
+app.command("export", help="Export a policy for deployment: ONNX with normalisation and metadata (needs karl[onnx]).")(
+    export_command)
 app.add_typer(eval_cli.app, name="eval")
 app.add_typer(bench.app, name="bench")
+app.command("replay", help="Replay a recorded session offline and check every command against the log.")(
+    robot_cli.replay_command)
+app.add_typer(robot_cli.calibrate_app, name="calibrate")
 
-try:  # object registry and grasp pools (their own modules)
-    from karl_cli.grasps import grasps_command
-    from karl_cli.objects import app as objects_app
-    from karl_cli.register import register_command
-
-    app.add_typer(objects_app, name="objects", help="List and inspect registered objects.")
-    app.command("register", help="Register an object from a mesh file.")(register_command)
-    app.command("grasps", help="Sample and physics-verify a grasp pool for an object.")(grasps_command)
-except ImportError:  # pragma: no cover - until the registry lands
-
-    @app.command("register", help="Register an object from a mesh file (not implemented yet).")
-    def _register() -> None:
-        not_done("`karl register`", "the object-registry issue")
-
-    @app.command("grasps", help="Sample and verify a grasp pool (not implemented yet).")
-    def _grasps() -> None:
-        not_done("`karl grasps`", "the object-registry issue")
-
-    objects_app = typer.Typer(help="List and inspect registered objects (not implemented yet).")
-
-    @objects_app.command("list")
-    def _list() -> None:
-        not_done("`karl objects list`", "the object-registry issue")
-
-    app.add_typer(objects_app, name="objects")
+app.add_typer(objects_app, name="objects", help="List and inspect registered objects.")
+app.command("register", help="Register an object from a mesh file.")(register_command)
+app.command("grasps", help="Sample and physics-verify a grasp pool for an object.")(grasps_command)
 
 
 if __name__ == "__main__":  # pragma: no cover

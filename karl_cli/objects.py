@@ -9,7 +9,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from karl.objects.registry import REGISTRY_ENV, ObjectEntry, find_object, list_objects, normalize_name
+from karl.objects.registry import GRASPS_FILE, REGISTRY_ENV, ObjectEntry, find_object, list_objects, normalize_name
 from karl_cli.common import handle_errors, print_json
 
 app = typer.Typer(help="List and inspect registered objects.", no_args_is_help=True)
@@ -34,7 +34,8 @@ def _pool_status(e: ObjectEntry) -> dict:
     from karl.grasping.pool import load_grasp_pool
 
     p = load_grasp_pool(e.grasps_file)
-    return {"status": "verified", **p.summary()}
+    return {"status": "verified", "file": str(e.grasps_file), "user_override": e.grasps_file != e.folder / GRASPS_FILE,
+            **p.summary()}
 
 
 def entry_dict(e: ObjectEntry, *, details: bool = False) -> dict:
@@ -86,8 +87,8 @@ def list_command(registry: RegistryOpt = None, json: JsonOpt = False, set_: SetO
     for r in rows:
         g = r["grasps"]
         status = f"{g['verified']} verified / {g['candidates']}" if g["status"] == "verified" else "[yellow]none[/]"
-        t.add_row(r["name"], ", ".join(r["aliases"]), _mm(r["size"]), f"{r['mass']:.3f}", status,
-                  "built-in" if r["builtin"] else "user")
+        where = "user" if not r["builtin"] else "built-in" + (" (user pool)" if g.get("user_override") else "")
+        t.add_row(r["name"], ", ".join(r["aliases"]), _mm(r["size"]), f"{r['mass']:.3f}", status, where)
     out.print(t)
 
 

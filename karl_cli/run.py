@@ -9,7 +9,8 @@ import typer
 from rich.progress import Progress
 
 from karl.pipeline.run import run_episode
-from karl_cli.common import console, handle_errors, print_json
+from karl.objects.registry import REGISTRY_ENV
+from karl_cli.common import check_output_dir, check_output_file, check_seed, console, handle_errors, print_json
 
 
 @handle_errors
@@ -17,6 +18,9 @@ def run_command(
     robot: Annotated[str, typer.Option(help="Robot backend (sim UR5e).")] = "ur5e",
     object_name: Annotated[str, typer.Option("--object", help='Target or request, e.g. "coffee cup" or "grab that milk carton".')] = "soda can",
     perception: Annotated[str, typer.Option(help="rendered (wrist-camera depth + ICP) or oracle.")] = "rendered",
+    mask: Annotated[str, typer.Option(help="Target mask of the rendered perception: sensor (depth with the table "
+                                           "and the robot model removed; the default) or gt (the renderer's "
+                                           "segmentation, for comparison).")] = "sensor",
     controller: Annotated[str, typer.Option(help="auto (policy if shipped), policy or pbvs.")] = "auto",
     policy: Annotated[Path | None, typer.Option(help="Policy file (default: shipped KARL policy).")] = None,
     motion: Annotated[str, typer.Option(help="Object motion pattern.")] = "linear",
@@ -30,19 +34,55 @@ def run_command(
                                                      "(the grasp backed off by the EKF's uncertainty).")] = False,
     out: Annotated[Path, typer.Option(help="Output folder for rollout.mp4 and summary.json.")] = Path("out/run"),
     video: Annotated[bool, typer.Option(help="Render and write a video.")] = True,
+    rerun: Annotated[Path | None, typer.Option(help="Also log the episode to this Rerun recording (.rrd): scene, "
+                                                    "wrist camera, poses, EKF uncertainty, grasp, gripper events; "
+                                                    "needs karl[rerun].")] = None,
+    registry: Annotated[Path | None, typer.Option("--registry", envvar=REGISTRY_ENV,
+                                                  help="User object registry folder.")] = None,
+    trajectory: Annotated[Path | None, typer.Option(help="Object trajectory file (CSV with columns t,x,y,z,qw,qx,qy,qz: "
+                                                         "s, m, unit wxyz; world frame, robot base at the origin) "
+                                                         "instead of --motion.")] = None,
+    viewer: Annotated[bool, typer.Option("--viewer", help="Show the episode in MuJoCo's passive viewer (needs a "
+                                                          "display).")] = False,
+    backend: Annotated[str | None, typer.Option(help="Run the live control loop through the robot and camera "
+                                                     "protocols and the safety layer instead of the simulated episode: "
+                                                     "sim (MuJoCo) or rtde (a UR5e, needs karl[real] and --host).")] = None,
+    host: Annotated[str | None, typer.Option(help="UR controller's IP address (--backend rtde).")] = None,
+    camera: Annotated[str | None, typer.Option(help="Live camera: sim or realsense (L515 / D4xx, needs karl[real]); "
+                                                    "default: sim with --backend sim, else realsense.")] = None,
+    dry_run: Annotated[bool, typer.Option("--dry-run", help="Live loop: read the robot and camera, run perception, "
+                                                            "EKF and policy, log the commands it would send; never "
+                                                            "moves the arm.")] = False,
+    record: Annotated[Path | None, typer.Option(help="Live loop: record the session (frames, joint states, commands, "
+                                                     "configs) to this file (.npz; see docs/session-format.md).")] = None,
+    max_time: Annotated[float, typer.Option(help="Live loop: session length limit, s.")] = 35.0,
+    safety_config: Annotated[Path | None, typer.Option(help="Live loop: safety config (default: "
+                                                            "karl/config/safety.toml).")] = None,
+    camera_config: Annotated[Path | None, typer.Option(help="Live loop: camera config with the [hand_eye] mount "
+                                                            "(default: karl/config/camera.toml).")] = None,
     json_out: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
 ) -> None:
-    """Track and grasp a moving object in simulation."""
-    from karl.errors import KarlError
+    """Track and grasp a moving object in simulation (or, with --backend, through the robot protocols)."""
+    check_seed(seed)  # every input is checked before the episode is simulated
+    if backend is not None or record is not None or dry_run:  # the live loop (karl.robot)
+        from karl_cli.robot import run_live_command
 
-    if seed < 0:
-        raise KarlError(f"--seed must be ≥ 0 (got {seed})")
+        run_live_command(
+            request=object_name, backend=backend or "sim", camera=camera, host=host, dry_run=dry_run, record=record,
+            controller=controller, policy=policy, motion=motion, scene=scene, workspace=workspace, seed=seed,
+            max_time=max_time, limit_profile=limit_profile, safety_config=safety_config, camera_config=camera_config,
+            json_out=json_out,
+        )
+        return
+    check_output_dir(out)
+    if rerun is not None:
+        check_output_file(rerun, "--rerun")
     with Progress(console=console, transient=True) as prog:
         task = prog.add_task("rollout", total=None)
         summary = run_episode(
-            object_name, robot=robot, perception=perception, controller=controller, policy_path=policy, motion=motion, scene=scene,
+            object_name, robot=robot, perception=perception, mask=mask, controller=controller, policy_path=policy, motion=motion, scene=scene,
             workspace=workspace, seed=seed, out=out, video=video, limit_profile=limit_profile, judge=judge,
-            recovery_view=recovery_view,
+            recovery_view=recovery_view, rerun=rerun, registry=registry, trajectory=trajectory, viewer=viewer,
             on_step=lambda k, n: prog.update(task, completed=k, total=n),
         )
     if json_out:
@@ -52,4 +92,5 @@ def run_command(
             f"{summary['object']}: [bold]{summary['outcome']}[/] after {summary['episode_time_s']:.1f} s "
             f"({summary['controller']}, peak TCP {summary['peak_tcp_speed_m_s']:.2f} m/s, "
             f"{summary['closures']} closure(s)), summary in {out / 'summary.json'}"
+            + (f", recording in {summary['rerun']}" if summary.get("rerun") else "")
         )

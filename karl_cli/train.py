@@ -11,7 +11,7 @@ from rich.table import Table
 
 from karl.control.curriculum import load_curriculum
 from karl.control.train import StageProgress, parse_stage_range, train_stages
-from karl_cli.common import console, handle_errors, print_json
+from karl_cli.common import check_counts, check_output_dir, check_seed, console, handle_errors, print_json
 
 
 def _table(p: StageProgress) -> Table:
@@ -45,7 +45,10 @@ def train_command(
     """Train curriculum stages with PPO; each stage starts from the previous stage's policy."""
     cur = load_curriculum(curriculum)
     stages = parse_stage_range(stage, len(cur.stages))
+    check_counts(steps=steps, envs=envs, checkpoint_every=checkpoint_every)
+    check_seed(seed)
     out = out or Path("runs") / curriculum
+    check_output_dir(out)
     def plain(p: StageProgress) -> None:  # log lines when stderr is not a terminal
         console.print(
             f"stage {p.stage} steps {p.steps} sps {p.steps_per_s:.0f} success {p.success_rate:.3f} "

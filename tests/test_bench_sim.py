@@ -33,13 +33,37 @@ def test_zero_observation_baseline_truncates_fixed_length_episodes():
 
 def test_raw_throughput_run_reports_its_figures_and_their_spread():
     r = bench_raw(num_envs=40, steps=3, worker=True, repeats=2)
-    assert r["collision_worker"] and r["env_steps_per_s"] > 0 and r["rss_mib_worker"] > 0
+    assert r["collision_worker"] and r["rss_mib_worker"] > 0
     s = r["env_steps_per_s_spread"]
     assert r["repeats"] == len(r["windows"]) == 2
     assert s["min"] <= s["median"] == r["env_steps_per_s"] <= s["max"]
     assert r["step_ms_percentiles"]["p50"] <= r["step_ms_percentiles"]["max"]
     for w in r["windows"]:
+        # env-steps/s and ms per batch step are two views of one timing: 40 env-steps per batch step
+        assert w["env_steps_per_s"] * w["ms_per_batch_step"] / 1e3 == pytest.approx(40)
         assert w["compiled_kernels"] >= 0 and w["other_processes_cores"] >= 0
+
+
+def test_throughput_of_a_step_of_known_duration():
+    """A batch step that takes 20 ms: 8 envs → at most 400 env-steps/s (sleep only overshoots), and the
+    per-step percentiles see every step (so a throughput that counted wrongly, or timed something else,
+    fails here)."""
+    import time
+
+    from karl.bench.sim import RawRun
+
+    run = RawRun(8, 4, seed=0, worker=False)
+    try:
+        run.env.step = lambda a: time.sleep(0.02)
+        for _ in range(2):
+            run.window()
+        r = run.summary()
+    finally:
+        run.close()
+    assert 200 <= r["env_steps_per_s"] <= 400
+    assert 20.0 <= r["ms_per_batch_step"] <= 40.0
+    assert r["step_ms_percentiles"]["p50"] >= 20.0 and len(run.step_ms) == 8
+    assert r["env_steps_per_s"] == pytest.approx(8e3 / r["ms_per_batch_step"], rel=0.05)
 
 
 def test_spread_and_machine_probe():

@@ -175,6 +175,76 @@ def test_imm_single_facade_equals_batched_rows():
         np.testing.assert_allclose(s.mode_probs, b.mode_probs[i], atol=1e-12)
 
 
+def _rot(q):
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_quat(np.roll(q, -1))  # scipy's order is (x, y, z, w)
+
+
+def _boxminus(a, b):
+    """Full 12-d error-state difference [δp, δθ, δv, δω] of nominal states a ⊟ b (13,)."""
+    return np.concatenate([a[:3] - b[:3], (_rot(a[3:7]) * _rot(b[3:7]).inv()).as_rotvec(), a[7:] - b[7:]])
+
+
+def _boxplus(x, d):
+    from scipy.spatial.transform import Rotation
+
+    q = np.roll((Rotation.from_rotvec(d[3:6]) * _rot(x[3:7])).as_quat(), 1)
+    return np.concatenate([x[:3] + d[:3], q if q[0] >= 0 else -q, x[7:10] + d[6:9], x[10:] + d[9:]])
+
+
+def test_imm_matches_a_textbook_imm_of_two_single_filters():
+    """The IMM against a reference written here: two fixed-Q :class:`PoseEKF` (smooth and manoeuvre
+    densities; that filter is cross-checked against filterpy) mixed, weighed and combined with full 12×12
+    covariances and scipy rotations.  The implementation's block-diagonal, isotropic moment matching
+    is an approximation, so the two agree to a tolerance far below the tracking error, not exactly."""
+    cfg = dataclasses.replace(CFG, adaptive=dataclasses.replace(CFG.adaptive, enabled=True))
+    ad = cfg.adaptive
+    fixed = dataclasses.replace(cfg, adaptive=dataclasses.replace(ad, enabled=False))
+    manoeuvre = dataclasses.replace(fixed, noise=dataclasses.replace(
+        CFG.noise, accel_density=ad.manoeuvre_accel_density, ang_accel_density=ad.manoeuvre_ang_accel_density))
+    rng = np.random.default_rng(3)
+    tr = speed_change_tracks(1, 0.03, 0.15, 2.0, 4.0, DT, rng)
+    zp, zq = noisy_measurements(tr, 0.005, np.radians(2), rng)
+    imm = AdaptivePoseEKF(cfg)
+    models = [PoseEKF(fixed), PoseEKF(manoeuvre)]
+    for m in models:
+        m._gate = np.inf  # the IMM corrects every model once any model accepts the pose
+        m.update_pq(zp[0, 0], zq[0, 0])
+    imm.update_pq(zp[0, 0], zq[0, 0])
+    mu = np.array([ad.initial_smooth_prob, 1 - ad.initial_smooth_prob])
+    a, b = np.exp(-DT / ad.smooth_sojourn_s), np.exp(-DT / ad.manoeuvre_sojourn_s)
+    Pi = np.array([[a, 1 - a], [1 - b, b]])
+    dp, dmu, track_err, mu_man = [], [], [], []
+    for k in range(1, tr.t.size):
+        c = mu @ Pi  # mixing: c_j = Σ_i Π_ij μ_i, μ_i|j = Π_ij μ_i / c_j
+        xs, Ps = [m.x.copy() for m in models], [m.P.copy() for m in models]
+        for j, m in enumerate(models):
+            w = Pi[:, j] * mu / c[j]
+            d = [_boxminus(xs[i], xs[j]) for i in range(2)]
+            dbar = w[0] * d[0] + w[1] * d[1]
+            P0 = sum(w[i] * (Ps[i] + np.outer(d[i] - dbar, d[i] - dbar)) for i in range(2))
+            m.x, m.P = _boxplus(xs[j], dbar), 0.5 * (P0 + P0.T)
+        loglik = []
+        for m in models:
+            m.predict(DT)
+            assert m.update_pq(zp[0, k], zq[0, k])
+            loglik.append(-0.5 * (m.y @ np.linalg.solve(m.S, m.y) + np.linalg.slogdet(m.S)[1]))
+        mu = c * np.exp(np.array(loglik) - max(loglik))
+        mu /= mu.sum()
+        d = [_boxminus(m.x, models[0].x) for m in models]
+        x = _boxplus(models[0].x, mu[0] * d[0] + mu[1] * d[1])
+        imm.predict(DT)
+        assert imm.update_pq(zp[0, k], zq[0, k])
+        dp.append(np.linalg.norm(imm.p_world_obj - x[:3]))
+        dmu.append(abs(imm.mode_probs[1] - mu[1]))
+        track_err.append(np.linalg.norm(x[:3] - tr.p_world_obj[0, k]))
+        mu_man.append(mu[1])
+    assert max(dp) < 2e-3 and max(dp) < 0.2 * max(track_err)
+    assert max(dmu) < 0.05
+    assert max(mu_man) > 0.9 and mu_man[10] < 0.1  # the reference itself switches: the check has teeth
+
+
 def test_imm_switches_to_the_manoeuvre_model_and_back():
     cfg = dataclasses.replace(CFG, adaptive=dataclasses.replace(CFG.adaptive, enabled=True))
     rng = np.random.default_rng(4)

@@ -308,20 +308,45 @@ def test_samples_match_the_belief():
     np.testing.assert_allclose(np.linalg.norm(qs, axis=1), 1.0, atol=1e-12)
 
 
-def test_update_with_T_equals_update_pq_and_initialises():
+def test_update_with_T_is_a_textbook_error_state_update():
+    """``update(T)`` against a reference written here from the equations, with scipy's rotations for the
+    SO(3) parts (not the filter's own helpers): residual [p_z − p, log(R_z R⁻¹)], K = P Hᵀ S⁻¹,
+    Joseph-form P⁺, re-centring q ← exp(δθ) ⊗ q with the reset Jacobian G = I + ½[δθ]×."""
+    from scipy.spatial.transform import Rotation
+
     rng = np.random.default_rng(12)
-    q = random_quat(rng)
-    a, b = PoseEKF(CFG), PoseEKF(CFG)
-    T = make_T([0.1, 0.2, 0.3], q)
-    assert a.update(T) and b.update_pq([0.1, 0.2, 0.3], mat_to_quat(T[:3, :3]))
-    assert a.initialized and a.last_status == STATUS_REINIT
-    for k in range(5):
-        T = make_T([0.1 + 0.01 * k, 0.2, 0.3], q)
-        a.step(DT, T)
-        b.predict(DT)
-        b.update_pq(T[:3, 3], mat_to_quat(T[:3, :3]))
-    np.testing.assert_allclose(a.x, b.x, atol=1e-15)
-    np.testing.assert_allclose(a.T_world_obj, make_T(a.p_world_obj, a.q_world_obj))
+    q0 = random_quat(rng)
+    ekf = PoseEKF(CFG)
+    T0 = make_T([0.1, 0.2, 0.3], q0)
+    assert ekf.update(T0) and ekf.initialized and ekf.last_status == STATUS_REINIT
+    np.testing.assert_allclose(ekf.T_world_obj, T0, atol=1e-12)  # the first pose initialises
+    R0 = Rotation.from_quat(np.roll(q0, -1))  # scipy: (x, y, z, w)
+    for k in range(1, 6):
+        R_true = Rotation.from_rotvec([0.0, 0.0, 0.02 * k]) * R0
+        T = np.eye(4)
+        T[:3, :3] = (Rotation.from_rotvec(rng.normal(0, 0.01, 3)) * R_true).as_matrix()
+        T[:3, 3] = [0.1 + 0.01 * k, 0.2, 0.3] + rng.normal(0, 0.002, 3)
+        ekf.predict(DT)
+        x, P = ekf.x.copy(), ekf.P.copy()
+        R_prior = Rotation.from_quat(np.roll(x[3:7], -1))
+        y = np.concatenate([T[:3, 3] - x[:3], (Rotation.from_matrix(T[:3, :3]) * R_prior.inv()).as_rotvec()])
+        H = np.hstack([np.eye(6), np.zeros((6, 6))])
+        S = H @ P @ H.T + ekf.R
+        K = np.linalg.solve(S, H @ P).T
+        dx = K @ y
+        I_KH = np.eye(12) - K @ H
+        P_post = I_KH @ P @ I_KH.T + K @ ekf.R @ K.T
+        a = 0.5 * dx[3:6]
+        G = np.eye(12)
+        G[3:6, 3:6] += np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+        assert ekf.update(T), k
+        np.testing.assert_allclose(ekf.x[:3], x[:3] + dx[:3], atol=1e-12)
+        R_post = Rotation.from_rotvec(dx[3:6]) * R_prior
+        assert (Rotation.from_quat(np.roll(ekf.x[3:7], -1)) * R_post.inv()).magnitude() < 1e-10
+        np.testing.assert_allclose(ekf.x[7:], x[7:] + dx[6:], atol=1e-12)
+        np.testing.assert_allclose(ekf.P, G @ P_post @ G.T, rtol=1e-8, atol=1e-18)
+        assert ekf.nis == pytest.approx(float(y @ np.linalg.solve(S, y)), rel=1e-8)  # Mahalanobis²
+    np.testing.assert_allclose(ekf.T_world_obj, make_T(ekf.p_world_obj, ekf.q_world_obj))
 
 
 def test_usage_errors_are_karl_errors():

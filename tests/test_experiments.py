@@ -41,19 +41,38 @@ def test_bad_experiment_files_fail_with_the_reason(tmp_path):
 
 
 def test_time_limit_rows_are_cumulative_successes_of_one_run():
+    """Each row's success is the share of the 35 s run's episodes grasped within its limit: recomputed here
+    from a separate run of the same keyed episodes (row 0, seed 0), so a wrong cut (or no cut) fails."""
+    from karl.assets import policy_path
+    from karl.control.policy import KarlPolicy
+    from karl.eval.episodes import run_episodes
+    from karl.eval.experiments import method_controller
+    from karl.task.outcomes import OUTCOME_SUCCESS, OUTCOME_TIMEOUT
+
     res = run_experiment("time-limit", episodes=40, n_envs=40, judge="kinematic")
     assert res["judge"] == "kinematic" and res["conditions"]["limit_profile"] == "cell_safe"
     for method in ("earl", "karl"):
         rows = [c for c in res["rows"] if c["method"] == method]
         assert [c["time_limit_s"] for c in rows] == [35.0, 30.0, 25.0, 20.0, 15.0, 10.0, 5.0]
-        succ = [c["success_pct"] for c in rows]
-        assert all(a >= b for a, b in zip(succ, succ[1:]))  # a shorter limit never helps
         for c in rows:
             total = sum(c[f"{k}_pct"] for k in ("success", "timeout", "collision", "tracking_failure", "grasp_failure"))
             assert total == pytest.approx(100.0)
             assert c["paper_success_pct"] is not None
             lo, hi = c["success_ci95"]
             assert lo <= c["success_pct"] <= hi
+    exp = get_experiment("time-limit")
+    method = next(m for m in exp.methods if m.name == "karl")
+    controller, cfg = method_controller(method, KarlPolicy.load(policy_path(method.policy)),
+                                        exp.env_config(exp.rows[0], method))
+    ref = run_episodes(controller, cfg.replace(judge="kinematic"), 40, n_envs=40, seed=0, row=0)
+    ok, t = ref.outcome_codes == OUTCOME_SUCCESS, ref.times_to_grasp
+    rows = [c for c in res["rows"] if c["method"] == "karl"]
+    for c in rows:
+        within = ok & (t <= c["time_limit_s"])
+        assert c["success_pct"] == pytest.approx(100 * within.mean()), c["time_limit_s"]
+        late = ok & ~within  # grasped after the limit: timeouts of the shorter episode
+        assert c["timeout_pct"] == pytest.approx(100 * ((ref.outcome_codes == OUTCOME_TIMEOUT) | late).mean())
+    assert rows[0]["success_pct"] > rows[-1]["success_pct"]  # some grasps take longer than 5 s
 
 
 def test_earl_loses_the_object_for_good_in_the_tracking_loss_row():

@@ -1,6 +1,7 @@
 """A few-thousand-step training smoke run, resume, policy files, and the shipped policies."""
 
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -31,8 +32,34 @@ def test_smoke_training_writes_policy_summary_and_checkpoint(tiny_run):
     assert json.loads((out / "stage0" / "summary.json").read_text())["stage"] == 0
     pol = KarlPolicy.load(out / "stage0" / "policy.pt")
     assert pol.obs_layout == 2  # new policies read the layout with the EKF's uncertainty
-    a = pol.act(np.zeros((5, 51), np.float32))
-    assert a.shape == (5, 7) and np.all(np.abs(a) <= 1)
+    # the loaded policy computes what the saved tensors say: an independent forward pass (normalise, three
+    # ELU layers, the action head, clip) on observations spread wide enough that some actions saturate
+    data = read_policy_file(out / "stage0" / "policy.pt")
+    st = {k: v.double().numpy() for k, v in data["policy_state"].items()}
+    obs = np.random.default_rng(1).normal(0, 3, (64, 51)).astype(np.float32)
+    mean, var = data["obs_mean"].double().numpy(), data["obs_var"].double().numpy()
+    h = np.clip((obs - mean) / np.sqrt(var + data["epsilon"]), -data["clip_obs"], data["clip_obs"])
+    for k in (0, 2, 4):
+        z = h @ st[f"mlp_extractor.policy_net.{k}.weight"].T + st[f"mlp_extractor.policy_net.{k}.bias"]
+        h = np.where(z > 0, z, np.expm1(z))  # ELU
+    ref = np.clip(h @ st["action_net.weight"].T + st["action_net.bias"], -1, 1)
+    np.testing.assert_allclose(pol.act(obs), ref, atol=1e-5)
+
+
+def test_policies_record_their_provenance_and_checksum(tiny_run):
+    from karl.control.provenance import config_files, file_sha256, weights_checksum
+
+    _, out, _ = tiny_run
+    for name in ("policy.pt", "checkpoint.pt"):
+        data = read_policy_file(out / "stage0" / name)
+        assert data["weights_sha256"] == weights_checksum(data)
+        p = data["meta"]["provenance"]
+        assert p["recorded_at"] == "train" and p["obs_layout"] == 2
+        assert p["configs"] == {n: file_sha256(f) for n, f in config_files("karl").items()}
+        assert p["libraries"]["torch"] == torch.__version__
+        umask = os.umask(0)
+        os.umask(umask)
+        assert (out / "stage0" / name).stat().st_mode & 0o777 == 0o666 & ~umask  # not mkstemp's 0600
 
 
 def test_resume_continues_from_the_checkpoint(tiny_run):
@@ -54,9 +81,11 @@ def test_next_stage_starts_from_previous_policy_or_explains(tmp_path: Path, tiny
 def test_stage_ranges():
     assert parse_stage_range("0..5", 6) == [0, 1, 2, 3, 4, 5]
     assert parse_stage_range("3", 6) == [3]
-    for bad in ("6", "2..1", "x", "0..9"):
+    for bad in ("6", "x", "0..9"):
         with pytest.raises(KarlError):
             parse_stage_range(bad, 6)
+    with pytest.raises(KarlError, match="reversed"):
+        parse_stage_range("2..1", 6)
 
 
 def test_corrupt_and_mismatched_policy_files_are_clear_errors(tmp_path: Path, tiny_run):

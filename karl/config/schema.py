@@ -40,6 +40,15 @@ def builtin_path(name: str) -> Path:
     return CONFIG_DIR / f"{name}.toml"
 
 
+def load_file(cls: type[T], path: str | Path | None, builtin: str, supported: int) -> T:
+    """Read the TOML file ``path`` (the built-in ``builtin`` when None), check its ``version`` and build
+    dataclass ``cls`` from it with :func:`from_dict`: the whole load of a one-table-per-field config."""
+    path = Path(path) if path is not None else builtin_path(builtin)
+    data = read_toml(path)
+    check_version(data, supported, str(path))
+    return from_dict(cls, data, str(path))
+
+
 def check_version(data: dict[str, Any], supported: int, where: str) -> None:
     """Require ``version == supported`` at the top of a config file."""
     v = data.get("version")

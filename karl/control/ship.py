@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import json
-import shutil
 from pathlib import Path
 from typing import Any
 
-from karl.control.policy import read_policy_file
+from karl.control.policy import CHECKSUM_KEY, read_policy_file, resave_policy_file
 from karl.control.train import POLICY_FILE, SUMMARY_FILE, stage_dir
 from karl.errors import KarlError
 
@@ -22,16 +21,21 @@ def stage_summaries(run_dir: Path) -> list[dict[str, Any]]:
 
 
 def ship_policy(run_dir: Path, curriculum: str, dest: Path, evaluation: dict[str, Any] | None = None) -> Path:
-    """Copy the last stage's policy to ``dest/<curriculum>.pt``; write ``<curriculum>.json`` beside it."""
+    """Write the last stage's policy to ``dest/<curriculum>.pt``; write ``<curriculum>.json`` beside it.
+
+    The shipped file always carries a weights checksum and a provenance record: a run trained
+    before karl recorded provenance gets one computed now (``"recorded_at": "ship"``: the
+    commit, config hashes and library versions at shipping time, not necessarily those of
+    training).  The weights are unchanged.
+    """
     run_dir, dest = Path(run_dir), Path(dest)
     summaries = stage_summaries(run_dir)
     if not summaries:
         raise KarlError(f"{run_dir} holds no finished stage (no stage*/summary.json)")
     last = stage_dir(run_dir, len(summaries) - 1) / POLICY_FILE
-    read_policy_file(last)  # validate before shipping
     dest.mkdir(parents=True, exist_ok=True)
-    target = dest / f"{curriculum}.pt"
-    shutil.copyfile(last, target)
+    target = resave_policy_file(last, dest / f"{curriculum}.pt", recorded_at="ship", with_configs=True)
+    shipped = read_policy_file(target)  # validate what was written
     record = {
         "curriculum": curriculum,
         "command": f"karl train --stage 0..{len(summaries) - 1} --curriculum {curriculum} --seed {summaries[0]['seed']}",
@@ -42,6 +46,8 @@ def ship_policy(run_dir: Path, curriculum: str, dest: Path, evaluation: dict[str
         "total_steps": sum(s["steps"] for s in summaries),
         "total_wall_s": sum(s["wall_s"] for s in summaries),
         "evaluation": evaluation or {},
+        "weights_sha256": shipped[CHECKSUM_KEY],
+        "provenance": shipped["meta"]["provenance"],
     }
     (dest / f"{curriculum}.json").write_text(json.dumps(record, indent=2))
     return target

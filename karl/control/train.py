@@ -35,6 +35,7 @@ from torch import nn
 
 from karl.control.curriculum import Curriculum, StageConfig
 from karl.control.policy import ACT_DIM, read_policy_file, save_policy_file
+from karl.control.provenance import collect_provenance
 from karl.task.rewards import TERM_NAMES
 from karl.errors import KarlError
 from karl.task.vec_env import KarlVecEnv
@@ -281,6 +282,8 @@ def train_stage(
     meta = {
         "curriculum": curriculum.name, "stage": stage_index, "seed": seed, "n_envs": n_envs,
         "init_policy": str(init_policy) if init_policy else "",
+        # code version, config hashes, observation layout and library versions (karl.control.provenance)
+        "provenance": collect_provenance(curriculum.name, env_cfg.obs_layout),
     }
 
     def save(checkpoint: bool) -> None:
@@ -323,6 +326,8 @@ def parse_stage_range(text: str, n_stages: int) -> list[int]:
             lo = hi = int(text)
     except ValueError:
         raise KarlError(f"--stage must be N or A..B (got {text!r})") from None
+    if lo > hi:
+        raise KarlError(f"--stage {text!r} is reversed: write the lower stage first ({hi}..{lo})")
     if not (0 <= lo <= hi < n_stages):
         raise KarlError(f"--stage {text!r} is outside this curriculum's stages 0..{n_stages - 1}")
     return list(range(lo, hi + 1))

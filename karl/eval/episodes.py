@@ -159,4 +159,5 @@ def conditions(cfg: EnvConfig, object_name: str) -> dict[str, Any]:
         if cfg.reacquire == "reregister" else "oracle (calibrated noise), no re-registration",
         "control_hz": cfg.control_hz, "episode_time_s": cfg.episode_time, "workspace": cfg.workspace,
         "motions": dict(cfg.motions), "blackout_prob": cfg.blackout_prob,
+        **({"trajectory": cfg.trajectory} if cfg.trajectory else {}),
     }

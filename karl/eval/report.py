@@ -79,9 +79,10 @@ def run_all(
         for p in paths:
             if not Path(p).is_file():
                 raise KarlError(f"seed policy for {method!r} not found: {p}")
+    policies = policy_records(tables, seed_policies)  # also loads (and so checks) every policy now
     out.mkdir(parents=True, exist_ok=True)
     meta = {"started": time.strftime("%Y-%m-%d %H:%M:%S"), "seed": seed, "judge": judge, "objects": objects,
-            "episodes": episodes, "n_envs": n_envs, **environment()}
+            "episodes": episodes, "n_envs": n_envs, **environment(), "policies": policies}
     for name in tables:
         t0 = time.perf_counter()
         res = run_experiment(name, episodes=episodes, seed=seed, n_envs=n_envs, judge=judge, objects=objects,
@@ -96,6 +97,37 @@ def run_all(
         write_csv(out / "seeds.csv", res["rows"], "seeds")
     _write_json(out / "run.json", {**meta, "finished": time.strftime("%Y-%m-%d %H:%M:%S")})
     return write_report(out)
+
+
+def policy_records(tables: tuple[str, ...], seed_policies: dict[str, list[Path]] | None = None) -> list[dict[str, Any]]:
+    """What each evaluated policy is: file, observation layout, curriculum stage and training steps, and
+    its provenance (when and at which commit it was recorded).  Observation layout 1 marks the first
+    milestone's policies (trained on the easier task, docs/eval.md)."""
+    from karl.assets import policy_path
+    from karl.control.policy import KarlPolicy
+    from karl.eval.experiments import PBVS, get_experiment
+
+    files: dict[str, list[str]] = {}
+    for name in tables:
+        for m in get_experiment(name).methods:
+            if m.policy != PBVS:
+                path = str(Path(m.policy) if m.policy.endswith(".pt") else policy_path(m.policy))
+                files.setdefault(path, [])
+                if m.name not in files[path]:
+                    files[path].append(m.name)
+    for method, paths in (seed_policies or {}).items():
+        for p in paths:
+            files.setdefault(str(p), []).append(f"{method} (seed spread)")
+    out = []
+    for path, methods in files.items():
+        pol = KarlPolicy.load(Path(path))
+        meta = pol.meta
+        prov = meta.get("provenance") or {}
+        out.append({"file": path, "methods": methods, "obs_layout": pol.obs_layout,
+                    "curriculum": meta.get("curriculum"), "stage": meta.get("stage"), "training_seed": meta.get("seed"),
+                    "stage_steps": meta.get("steps"), "recorded_at": prov.get("recorded_at"),
+                    "git_commit": prov.get("git_commit"), "git_dirty": prov.get("git_dirty")})
+    return out
 
 
 def environment() -> dict[str, str]:
@@ -308,6 +340,17 @@ def write_report(out: Path) -> Path:
                   f"{run.get('mujoco')}, torch {run.get('torch')}, SB3 {run.get('stable_baselines3')}, Python "
                   f"{run.get('python')}, {run.get('machine')}; started {run.get('started')}, finished "
                   f"{run.get('finished', '–')}.", ""]
+    if run.get("policies"):
+        lines += ["## Policies", "", "Observation layout 1 marks a first-milestone policy (trained on the easier task "
+                  "of docs/eval.md, before the real task); layout 2 policies were trained on the real task.", "",
+                  "| file | methods | obs layout | curriculum, last stage | stage steps | provenance |",
+                  "| --- | --- | --- | --- | --- | --- |"]
+        for r in run["policies"]:
+            commit = (r.get("git_commit") or "?")[:10] + (" (dirty)" if r.get("git_dirty") else "")
+            steps = "–" if r.get("stage_steps") is None else f"{r['stage_steps']:,}"
+            lines.append(f"| `{Path(r['file']).name}` | {', '.join(r['methods'])} | {r['obs_layout']} "
+                         f"| {r.get('curriculum')}, {r.get('stage')} | {steps} | {r.get('recorded_at')} at {commit} |")
+        lines.append("")
     if plots:
         lines += ["## Plots", ""] + [f"![{p.stem}]({p.name})" for p in plots] + [""]
     lines += ["## Tables", ""]

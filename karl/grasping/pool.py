@@ -178,8 +178,12 @@ def build_grasp_pool(
     refine_top: int = 30,
     refine_trials: int = 10,
     save: bool = True,
+    force: bool = False,
 ) -> GraspPool:
     """Sample ``n`` antipodal candidates for a registry object, verify them in physics, rank, store.
+
+    The pool goes to ``entry.pool_target``: the object's folder, or for a built-in object the
+    user registry's override (built-in assets are never written).
 
     Args:
         entry: :class:`karl.objects.registry.ObjectEntry`.
@@ -187,9 +191,11 @@ def build_grasp_pool(
         seed: RNG seed (sampling and perturbations).
         progress: ``(stage, done, total)`` callback, stage ``"sample"``, ``"verify"`` or ``"refine"``.
         refine_top / refine_trials: extra perturbed trials for the best grasps of the first pass.
-        save: write ``grasps.npz`` into the object folder.
+        save: write the pool (to ``entry.pool_target``).
+        force: replace a pool already there (else that is an error, raised before any work).
     Raises:
-        GraspPoolError: when no candidate can be sampled.
+        GraspPoolError: bad ``n`` or ``seed``; a pool already there without ``force``; no candidate
+            sampled; or, with ``save``, not one candidate held (nothing is written then).
     """
     import trimesh
 
@@ -199,6 +205,11 @@ def build_grasp_pool(
 
     if n <= 0:
         raise GraspPoolError(f"number of candidates must be positive (got {n})")
+    if seed < 0:
+        raise GraspPoolError(f"seed must be ≥ 0 (got {seed})")
+    target = Path(entry.pool_target)
+    if save:
+        check_pool_target(entry.name, target, force)
     t0 = time.perf_counter()
     rng = np.random.default_rng(seed)
     obj = spec_from_entry(entry)
@@ -226,5 +237,27 @@ def build_grasp_pool(
     pool = rank(first.T_obj_grasp, first.width, first.analytic, first.held, trials_held, trials, first.drift,
                 seed, time.perf_counter() - t0)
     if save:
-        save_grasp_pool(entry.grasps_file, pool)
+        if pool.n_held == 0:
+            raise GraspPoolError(
+                f"{entry.name}: none of the {len(pool)} candidates held in physics; no pool written "
+                "(try more candidates with --n, or check the object's size and mass)"
+            )
+        save_grasp_pool(target, pool)
     return pool
+
+
+def check_pool_target(name: str, target: Path, force: bool) -> None:
+    """Before building a pool: refuse to replace one without ``force``; make sure the folder can be written."""
+    if target.exists() and not force:
+        try:
+            old = load_grasp_pool(target)
+            what = f"{old.n_held} held of {len(old)} candidates"
+        except GraspPoolError:
+            what = "unreadable"
+        raise GraspPoolError(f"{name!r} already has a grasp pool ({what}) at {target}; pass --force to replace it")
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise GraspPoolError(f"cannot write the grasp pool of {name!r} into {target.parent}: {e.strerror}") from None
+    if not os.access(target.parent, os.W_OK):
+        raise GraspPoolError(f"cannot write the grasp pool of {name!r}: {target.parent} is not writable")

@@ -10,7 +10,8 @@ Pipeline (:func:`import_mesh`):
    "looks like millimetres" instead of being silently imported 1000 times too large.
 3. **repair**: merge duplicate vertices, drop degenerate and duplicate faces, fill small
    holes, make winding and normals consistent (outwards).  A mesh that is still flat or
-   has no volume is refused as degenerate.
+   has no volume is refused as degenerate.  So is an object outside the task's envelope
+   (:data:`LONGEST_SIDE_RANGE`, :data:`MIN_SHORTEST_SIDE`, :data:`MASS_RANGE`).
 4. **frame**: the ``up`` axis of the file becomes +z; the object frame origin is the
    **centre of the axis-aligned bounding box** (as for the simulator's primitives), so
    ``extent`` is symmetric and ``rest_height ≈ extent[2]`` (measured on the collision parts).
@@ -46,6 +47,14 @@ UP_AXES = ("x", "y", "z", "-x", "-y", "-z")
 MAX_METRES_EXTENT = 1.5
 #: Smallest extent (m) on every axis of a non-degenerate object (0.5 mm).
 MIN_EXTENT = 5e-4
+#: Object envelope of the task (m): the longest side must lie in this range (a wrist camera 0.2-0.6 m away keeps
+#: the object in view, and it stays a hand-sized household item like the built-ins, 90-280 mm) ...
+LONGEST_SIDE_RANGE = (0.02, 0.35)
+#: ... and the shortest side must reach this (m): thinner is a sheet the 2F-85's pads cannot close on.
+MIN_SHORTEST_SIDE = 0.005
+#: Mass range (kg) of an object: from a paper cup to about twice the heaviest built-in (milk carton, 1.05 kg),
+#: well inside the UR5e's 5 kg payload and what the physics grasp verification lifts and shakes.
+MASS_RANGE = (0.005, 2.0)
 #: Default density (kg/m³) when no mass is given: a mix of filled and empty household items.
 DEFAULT_DENSITY = 500.0
 #: A component is treated as convex when its hull volume is within this fraction of its volume.
@@ -325,6 +334,30 @@ def surface_keypoints(mesh: trimesh.Trimesh, k: int = N_SURFACE_KEYPOINTS, seed:
     return np.vstack([np.zeros((1, 3)), pts[chosen]])
 
 
+def check_size(size: np.ndarray, name: str) -> None:
+    """Refuse an object whose sides ``size`` (m, 3) leave :data:`LONGEST_SIDE_RANGE` /
+    :data:`MIN_SHORTEST_SIDE`; the message gives the bounds."""
+    lo, hi = LONGEST_SIDE_RANGE
+    size = np.asarray(size, float)
+    if not (lo <= size.max() <= hi) or size.min() < MIN_SHORTEST_SIDE:
+        dims = " × ".join(f"{1000 * x:.5g}" for x in size)
+        raise MeshImportError(
+            f"{name}: {dims} mm is outside the objects karl handles: the longest side must be "
+            f"{1000 * lo:.0f}-{1000 * hi:.0f} mm and the shortest at least {1000 * MIN_SHORTEST_SIDE:.0f} mm "
+            "(check --units/--scale)"
+        )
+
+
+def check_mass(mass: float, name: str, how: str = "") -> None:
+    """Refuse a mass (kg) outside :data:`MASS_RANGE`; ``how`` follows the value (e.g. volume and density)."""
+    lo, hi = MASS_RANGE
+    if not (np.isfinite(mass) and lo <= mass <= hi):
+        raise MeshImportError(
+            f"{name}: mass {mass:.4g} kg{how} is outside {lo * 1000:.0f} g - {hi:.1f} kg, the objects the 2F-85 "
+            "grasps in karl's task (pass --mass or --density)"
+        )
+
+
 def import_mesh(
     path: str | Path,
     *,
@@ -350,6 +383,8 @@ def import_mesh(
     """
     path = Path(path)
     s = resolve_scale(units, scale)
+    if mass is not None:
+        check_mass(mass, path.name)  # before any work
     raw = load_mesh(path)
     ext = raw.bounds[1] - raw.bounds[0]
     if s is None:
@@ -377,6 +412,7 @@ def import_mesh(
         hull_vol = 0.0
     if hull_vol < (MIN_EXTENT**3):
         raise MeshImportError(f"{path.name}: degenerate mesh: it encloses no volume")
+    check_size(2 * extent, path.name)  # before the convex decomposition
     centre = (lo + hi) / 2
     mesh.apply_translation(-centre)
     T_src_obj = np.eye(4)

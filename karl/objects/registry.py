@@ -17,6 +17,11 @@ One object is one folder named after its slug (``coffee_cup``)::
     collision/part_NN.obj  convex parts for MuJoCo
     grasps.npz           grasp pool (karl grasps), optional
 
+Built-in objects are read-only: ``karl grasps`` on a built-in writes the new pool into the user
+registry as an override, ``<user registry>/.pools/<slug>.npz``, which is then used in place of
+the shipped pool (delete the file to go back to it).  An existing pool is never replaced
+without ``force``.
+
 The registry knows where an object's grasp pool lives (:attr:`ObjectEntry.grasps_file`,
 :attr:`ObjectSpec.grasps_file`) but never reads it: :func:`load_object` returns the object
 without grasps, and :func:`karl.grasping.load_target` returns it with its pool loaded.  This
@@ -35,6 +40,7 @@ failure leaves nothing behind.
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as _dt
 import logging
 import os
@@ -62,6 +68,8 @@ META_FILE = "meta.toml"
 MESH_FILE = "mesh.obj"
 COLLISION_DIR = "collision"
 GRASPS_FILE = "grasps.npz"
+#: Folder of the user registry holding pools built for built-in objects (a dot: no object slug starts with one).
+POOL_OVERRIDES_DIR = ".pools"
 META_VERSION = 1
 SYMMETRIES = ("none", "z", "full")
 _NAME_RE = re.compile(r"^[a-z0-9][a-z0-9 ._'-]{0,62}$")
@@ -116,6 +124,8 @@ class ObjectEntry:
     folder: Path
     meta: ObjectMeta
     builtin: bool
+    #: For a built-in listed with a user registry: where that registry keeps its pool override.
+    pool_override: Path | None = None
 
     @property
     def name(self) -> str:
@@ -123,7 +133,15 @@ class ObjectEntry:
 
     @property
     def grasps_file(self) -> Path:
+        """The pool in use: the user's override of a built-in's pool when there is one, else the folder's."""
+        if self.pool_override is not None and self.pool_override.is_file():
+            return self.pool_override
         return self.folder / GRASPS_FILE
+
+    @property
+    def pool_target(self) -> Path:
+        """Where a new pool is written: the user registry for a built-in, the object's folder otherwise."""
+        return self.pool_override if self.pool_override is not None else self.folder / GRASPS_FILE
 
     @property
     def has_grasps(self) -> bool:
@@ -190,11 +208,15 @@ def _scan(root: Path, builtin: bool) -> list[ObjectEntry]:
 
 def list_objects(registry: Path | str | None = None) -> list[ObjectEntry]:
     """All registered objects: user registry first, then built-ins not shadowed by a user object."""
-    user = _scan(user_registry_dir(registry), builtin=False)
-    taken = {normalize_name(e.name) for e in user}
-    builtin = [e for e in _scan(BUILTIN_DIR, builtin=True) if normalize_name(e.name) not in taken]
-    if user_registry_dir(registry).resolve() == BUILTIN_DIR.resolve():
+    root = user_registry_dir(registry)
+    user = _scan(root, builtin=False)
+    if root.resolve() == BUILTIN_DIR.resolve():  # generating the built-ins themselves
         return user
+    taken = {normalize_name(e.name) for e in user}
+    builtin = [
+        dataclasses.replace(e, pool_override=root / POOL_OVERRIDES_DIR / f"{e.folder.name}.npz")
+        for e in _scan(BUILTIN_DIR, builtin=True) if normalize_name(e.name) not in taken
+    ]
     return user + builtin
 
 
@@ -363,7 +385,7 @@ def register_object(
         MeshImportError, RegistryError: with a one-line reason; nothing is written.
     """
     from karl.objects.gripper_fit import check_fits_gripper
-    from karl.objects.mesh_import import file_sha256, import_mesh
+    from karl.objects.mesh_import import check_mass, file_sha256, import_mesh
     from karl.sim.robot import gripper_geometry
 
     name = _check_name(name)
@@ -380,6 +402,9 @@ def register_object(
                       max_parts=max_parts, seed=seed)
     stroke = gripper_geometry().max_opening
     check_fits_gripper(imp.visual, stroke, name=mesh_path.name)
+    if mass is None:  # an explicit mass was checked before the import
+        vol = imp.mass.volume
+        check_mass(imp.mass.mass, mesh_path.name, f" ({vol * 1e6:.4g} cm³ at {imp.mass.mass / vol:.4g} kg/m³)")
 
     try:
         root.mkdir(parents=True, exist_ok=True)

@@ -10,6 +10,11 @@ AR(1) coefficient to the rest, and writes the ``[oracle]`` table of ``karl/confi
 
     python -m karl.perception.calibration            # measure and rewrite [oracle]
     python -m karl.perception.calibration --dry-run  # measure and print only
+    python -m karl.perception.calibration --mask gt --dry-run --json stats.json  # ground-truth mask
+
+The mask comes from the sensor data by default (``--mask sensor``: depth with the table plane and
+the robot model removed, :mod:`karl.perception.depth_segmentation`), as in ``karl run``;
+``--mask gt`` measures the pipeline on the renderer's segmentation instead, for comparison.
 """
 
 from __future__ import annotations
@@ -123,8 +128,10 @@ def measure(
     frames: int = 120,
     objects: tuple[str, ...] | None = None,
     patterns: tuple[str, ...] | None = None,
+    mask: str = "sensor",
 ) -> dict:
-    """Run the scripted patterns and return :func:`error_statistics` plus what was run."""
+    """Run the scripted patterns with the mask from ``mask`` (``sensor`` or ``gt``) and return
+    :func:`error_statistics` plus what was run."""
     cfg = load_perception_config()
     objects = objects or available_objects()
     patterns = patterns or tuple(PATTERNS)
@@ -133,13 +140,15 @@ def measure(
         sim = PerceptionSim(load_object(name))
         try:
             for j, p in enumerate(patterns):
-                logs = run_trajectory(sim, PATTERNS[p], n_frames=frames, seed=seed + 1000 * i + j, cfg=cfg)
+                logs = run_trajectory(
+                    sim, PATTERNS[p], n_frames=frames, seed=seed + 1000 * i + j, cfg=cfg, mask=mask
+                )
                 runs.append((logs, sim.obj.diameter))
                 log.info("calibration: %s / %s done", name, p)
         finally:
             sim.close()
     stats = error_statistics(runs)
-    stats.update(objects=list(objects), patterns=list(patterns), frames=frames, seed=seed)
+    stats.update(objects=list(objects), patterns=list(patterns), frames=frames, seed=seed, mask=mask)
     return stats
 
 
@@ -203,13 +212,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--objects", nargs="*", default=None, help="object names (default: %s)" % ", ".join(DEFAULT_OBJECTS)
     )
+    ap.add_argument("--mask", choices=("sensor", "gt"), default="sensor", help="mask source (default: sensor)")
     ap.add_argument("--dry-run", action="store_true", help="print the statistics, do not write the config")
+    ap.add_argument("--json", type=Path, default=None, help="also write the statistics to this JSON file")
     a = ap.parse_args(argv)
-    stats = measure(seed=a.seed, frames=a.frames, objects=tuple(a.objects) if a.objects else None)
-    cmd = f"python -m karl.perception.calibration --seed {a.seed} --frames {a.frames}"
+    stats = measure(seed=a.seed, frames=a.frames, objects=tuple(a.objects) if a.objects else None, mask=a.mask)
+    cmd = f"python -m karl.perception.calibration --seed {a.seed} --frames {a.frames} --mask {a.mask}"
     if a.objects:
         cmd += " --objects " + " ".join(repr(o) for o in a.objects)
+    stats["command"] = cmd
     print(json.dumps(stats, indent=2))
+    if a.json is not None:
+        a.json.write_text(json.dumps(stats, indent=2) + "\n")
     if not a.dry_run:
         print(f"wrote {write_oracle(stats, cmd)}")
     return 0

@@ -338,6 +338,34 @@ class WristCamera:
             noise_ms=noise_ms,
         )
 
+    def render_depth(self, data: mujoco.MjData, model: mujoco.MjModel | None = None) -> np.ndarray:
+        """Clean z-depth (H, W) float32 in metres (0 where nothing is hit) of ``model`` posed by
+        ``data``, from this camera: no segmentation, no sensor noise, no range cut.
+
+        ``model`` defaults to the camera's own; another one must share its meshes and textures
+        (a copy with some geoms moved to a hidden group, as
+        :class:`karl.perception.depth_segmentation.RobotDepthRenderer` uses to render the robot
+        alone).  Uses its own scene, so :meth:`render_rgb` without ``data`` still shows the last
+        :meth:`render`.
+        """
+        if self._con is None:
+            raise RenderError("render_depth called after close()")
+        if getattr(self, "_depth_scene", None) is None:
+            self._depth_scene = mujoco.MjvScene(self.model, maxgeom=2000)
+        self._gl.make_current()
+        mujoco.mjv_updateScene(
+            model or self.model, data, self._opt, None, self._cam, mujoco.mjtCatBit.mjCAT_ALL.value,
+            self._depth_scene,
+        )
+        flags = self._depth_scene.flags  # flat id colours: no lighting, the cheapest pass
+        flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = True
+        flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = True
+        mujoco.mjr_render(self._rect, self._depth_scene, self._con)
+        mujoco.mjr_readPixels(None, self._depth_buf, self._rect, self._con)
+        depth = self._linear_depth(self._depth_buf[::-1])
+        depth[depth >= self._zfar * np.float32(0.999)] = 0.0  # background: nothing was hit
+        return depth
+
     def render_rgb(self, data: mujoco.MjData | None = None, *, shadows: bool = False) -> np.ndarray:
         """Colour image (H, W, 3) uint8; shadows and reflections only with ``shadows=True`` (videos;
         the scene's lights must cast shadows for them to show).  Without ``data`` it reuses the

@@ -145,6 +145,91 @@ class TrackingConfig:
     """Predict the camera-frame pose with the last frame-to-frame motion before ICP."""
 
 
+#: Table-plane sources of :class:`SegmentationConfig`.
+PLANE_SOURCES = ("ransac", "known")
+
+
+@dataclass(frozen=True)
+class SegmentationConfig:
+    """Target mask from the sensor data (:mod:`karl.perception.depth_segmentation`).
+
+    The table plane and the robot (the MuJoCo model rendered at the joint state) are removed from
+    the depth, the rest is cut into clusters at depth jumps, and the cluster the object's model
+    fits best (size, colour when the frame has one, nearness to the predicted pose) is the mask.
+    """
+
+    plane: str
+    """``ransac``: fitted every frame among the points near the known table plane; ``known``: the
+    plane ``z_world = table_height`` itself (needs the frame's camera pose)."""
+    table_height: float
+    """Height of the table top in the world frame, m (karl scenes: 0)."""
+    plane_window: float
+    """RANSAC samples only points within this of the known plane, and rejects a fit whose offset
+    from it exceeds this, m."""
+    plane_max_tilt_deg: float
+    """A fitted plane's normal may differ from the known one's by at most this, deg."""
+    ransac_iterations: int
+    ransac_points: int
+    """Points sampled from the frame for RANSAC (deterministic stride)."""
+    plane_min_inliers: int
+    """Fewer RANSAC inliers than this: the known plane is used, points."""
+    clearance_min: float
+    """A point is table (or below it) when its height above the plane is below
+    max(clearance_min, clearance_sigmas × σ(z)), m; σ(z) from ``camera.toml [depth_noise]``."""
+    clearance_sigmas: float
+    robot_depth_tolerance: float
+    """An observed pixel no more than this in front of the rendered robot surface is robot, m."""
+    robot_dilate_px: int
+    """The rendered robot silhouette is grown by this many pixels (calibration, edge pixels), px."""
+    jump_min: float
+    """8-neighbour pixels join one cluster when their depths differ by less than
+    max(jump_min, jump_rel × z), m."""
+    jump_rel: float
+    attach_px: int
+    """Smaller clusters within this many pixels of the chosen one join it when the union still
+    fits the model (a cup's handle, cut off from the body by a depth jump), px."""
+    size_tolerance: float
+    """A cluster whose largest extent exceeds (1 + size_tolerance) × the model diameter is not the
+    object."""
+    track_margin: float
+    """Temporal gate: cluster points must lie within the object's bounding sphere about the
+    predicted pose, grown by this, m ..."""
+    track_margin_growth: float
+    """... plus this per consecutive frame without a mask, m ..."""
+    track_margin_max: float
+    """... up to this, m."""
+    min_track_overlap: float
+    """Fraction of a cluster's points inside that sphere below which it is not the tracked object."""
+    redetect_frames: int
+    """After this many consecutive frames without a mask the temporal gate is dropped (detect
+    afresh by size and colour)."""
+    fit_hypotheses: int
+    """Detection without a prior: rotations of the quick registration that checks each candidate
+    cluster against the model (plus the upright ones of ``registration.cold_upright_yaws``)."""
+    fit_iterations: int
+    """ICP iterations of that check's refinement."""
+    fit_min_score: float
+    """A candidate whose quick-registration score is below this is not the object."""
+    fit_memory_frames: int
+    """A failed candidate is skipped for this many frames ..."""
+    fit_memory_radius: float
+    """... when a cluster's world-frame centroid lies within this of the failed one's, m."""
+    colour_weight: float
+    """Exponent of the colour score (0: colour ignored; used only when the frame has RGB)."""
+    colour_sigma: float
+    """Chromaticity distance at which the colour score falls to exp(−1/2) (chromaticity: rgb / sum)."""
+    min_score: float
+    """Best cluster score below this: no mask."""
+
+    def validate(self) -> None:
+        if self.plane not in PLANE_SOURCES:
+            raise ConfigError(f"segmentation.plane must be one of {PLANE_SOURCES} (got {self.plane!r})")
+        if self.ransac_iterations < 1 or self.ransac_points < 3 or self.robot_dilate_px < 0:
+            raise ConfigError("segmentation: need ransac_iterations ≥ 1, ransac_points ≥ 3, robot_dilate_px ≥ 0")
+        if not 0 <= self.min_track_overlap <= 1 or self.jump_min <= 0 or self.colour_sigma <= 0:
+            raise ConfigError("segmentation: need 0 ≤ min_track_overlap ≤ 1, jump_min > 0, colour_sigma > 0")
+
+
 @dataclass(frozen=True)
 class OracleConfig:
     """Noise of the oracle, measured from the rendered pipeline (stages 3–4).
@@ -193,6 +278,7 @@ class PerceptionConfig:
     score: ScoreConfig
     registration: RegistrationConfig
     tracking: TrackingConfig
+    segmentation: SegmentationConfig
     oracle: OracleConfig
 
 

@@ -27,8 +27,17 @@ from karl.perception.metrics import (
     rotation_error_vector,
     translation_error,
 )
+from karl.perception.camera import valid_depth
+from karl.perception.depth_segmentation import DepthMaskTracker, RobotDepthRenderer, mask_iou
+from karl.perception.mask import assess_mask
 from karl.perception.registration import IcpRegistrar
-from karl.perception.rendered import REGISTERED_COLD, REGISTERED_SEEDED, TRACKED, RenderedPerception
+from karl.perception.rendered import (
+    REGISTERED_COLD,
+    REGISTERED_SEEDED,
+    TRACKED,
+    RenderedPerception,
+    build_perception,
+)
 from karl.sim.config import SceneConfig
 from karl.sim.scene import build_scene
 
@@ -152,6 +161,22 @@ class PerceptionSim:
     def targets(self) -> dict[str, np.ndarray]:
         return {self.obj.name: self.geom_ids}
 
+    def gt_mask(self, frame) -> np.ndarray:
+        """(H, W) bool: the object's pixels in the frame's segmentation (ground truth)."""
+        return np.isin(frame.geom_ids, self.geom_ids)
+
+    def perception(self, mask: str = "sensor", cfg: PerceptionConfig | None = None, seed: int = 0) -> RenderedPerception:
+        """The rendered perception of this scene's object, its mask from ``mask`` (``sensor``/``gt``)."""
+        return build_perception(
+            self.obj, mask, camera=self.camera, data=self.data, object_geoms=self.geom_ids, cfg=cfg, seed=seed
+        )
+
+    def sensor_masks(self, cfg: PerceptionConfig | None = None, seed: int = 0) -> DepthMaskTracker:
+        """A sensor-data mask tracker for this scene (the robot rendered from :attr:`data`)."""
+        return DepthMaskTracker(
+            self.obj, RobotDepthRenderer(self.camera, self.data), cfg=cfg, noise=self.camera.cfg.depth_noise, seed=seed
+        )
+
     def close(self) -> None:
         self.camera.close()
 
@@ -205,7 +230,13 @@ def scripted_trajectory(
 
 @dataclass
 class FrameLog:
-    """Per-frame record of :func:`run_trajectory` (errors NaN when there is no pose)."""
+    """Per-frame record of :func:`run_trajectory` (errors NaN when there is no pose).
+
+    ``in_view`` is ground truth whatever the mask source: the object's segmentation has at least
+    ``mask.min_pixels`` pixels with depth.  ``mask_iou`` compares the pipeline's mask with that
+    segmentation's pixels with depth (1 for the ground-truth source; 0 when the object is in view
+    and the pipeline has no mask).
+    """
 
     k: int
     in_view: bool
@@ -221,6 +252,10 @@ class FrameLog:
     add_s: float
     err_cam: list  # (6,) δp (m), δθ (rad) camera frame
     fitness: float
+    mask_iou: float = float("nan")
+    mask_source: str = "gt"
+    mask_cpu_ms: float = float("nan")
+    pose_cpu_ms: float = float("nan")
 
 
 def run_trajectory(
@@ -231,13 +266,16 @@ def run_trajectory(
     seed: int,
     cfg: PerceptionConfig | None = None,
     rate_hz: float | None = None,
+    mask: str = "sensor",
 ) -> list[FrameLog]:
-    """Run the rendered perception along one scripted trajectory (starting with a cold registration)."""
+    """Run the rendered perception along one scripted trajectory (starting with a cold
+    registration), its mask from ``mask`` (``sensor``: depth and robot model; ``gt``: the
+    renderer's segmentation)."""
     cfg = cfg or load_perception_config()
     rng = np.random.default_rng(seed)
     dt = 1.0 / (rate_hz or sim.camera.cfg.rate_hz)
     T_obj, q = scripted_trajectory(sim, motion, n_frames, dt, rng)
-    per = RenderedPerception(sim.obj, sim.targets(), cfg=cfg)
+    per = sim.perception(mask, cfg, seed=seed)
     sym = object_symmetry(sim.obj)
     cloud = per.registrar.cloud
     logs = []
@@ -248,7 +286,10 @@ def run_trajectory(
         if not started:
             started = per.start(frame, sim.obj.name).ok
         step = per.step(frame)
-        in_view = step.visible
+        truth = sim.gt_mask(frame)
+        in_view = assess_mask(frame, truth, cfg.mask)[2] is None
+        ok = valid_depth(frame.depth)
+        iou = mask_iou(None if step.mask is None else step.mask & ok, truth & ok) if in_view else float("nan")
         T_gt = invert(frame.T_world_cam) @ T_obj[k]
         if step.T_cam_obj is not None:
             te = float(translation_error(step.T_cam_obj, T_gt))
@@ -277,6 +318,10 @@ def run_trajectory(
                 ad,
                 err,
                 float(fit),
+                iou,
+                mask,
+                step.mask_cpu_ms,
+                step.pose_cpu_ms,
             )
         )
     return logs
@@ -297,12 +342,16 @@ def summarise(logs: list[FrameLog], diameter: float) -> dict:
     te = [g.t_err for g in posed]
     re = [g.r_err_deg for g in posed]
     ad = [g.add_s for g in posed]
+    iou = [g.mask_iou for g in in_view if np.isfinite(g.mask_iou)]
     frame_ms = [g.render_ms + g.mask_ms + g.pose_ms for g in tracked]
     return {
         "frames": len(logs),
         "in_view_frames": len(in_view),
         "posed_frames": len(posed),
         "kept_fraction": len(posed) / len(in_view) if in_view else float("nan"),
+        "posed_out_of_view": int(sum(not g.in_view and np.isfinite(g.t_err) for g in logs)),
+        "mask_iou_median": med(iou),
+        "mask_iou_p10": pct(iou, 10),
         "track_losses": int(sum(g.track_lost for g in logs)),
         "reregistrations": int(sum(g.status in (REGISTERED_SEEDED, REGISTERED_COLD) for g in logs)),
         "t_err_median_mm": med(te) * 1e3,
@@ -314,6 +363,7 @@ def summarise(logs: list[FrameLog], diameter: float) -> dict:
         "render_ms_median": med([g.render_ms for g in logs]),
         "sensor_noise_ms_median": med([g.noise_ms for g in logs]),
         "mask_ms_median": med([g.mask_ms for g in logs]),
+        "mask_cpu_ms_median": med([g.mask_cpu_ms for g in logs]),
         "track_ms_median": med([g.pose_ms for g in tracked]),
         "frame_ms_median": med(frame_ms),
         "frame_ms_p95": pct(frame_ms, 95),
@@ -341,9 +391,12 @@ def registration_trials(
     prior_pos_sigma: float = 0.015,
     prior_rot_sigma_deg: float = 10.0,
     cfg: PerceptionConfig | None = None,
+    mask: str = "sensor",
 ) -> list[dict]:
     """Registration alone on ``n`` random views (half upright on the table, half arbitrary; the arm
-    at home moved by up to the camera-sway amplitude per joint).
+    at home moved by up to the camera-sway amplitude per joint), on the mask from ``mask``
+    (``sensor``: :class:`~karl.perception.depth_segmentation.DepthMaskTracker` on the view, no
+    prior; ``gt``: the segmentation).  A view where the sensor mask finds nothing is a failure.
 
     Seeded trials use a prior = truth perturbed by N(0, ``prior_pos_sigma``) per axis and a
     rotation of N(0, ``prior_rot_sigma_deg``) per axis: an EKF mean after a short loss.
@@ -352,13 +405,15 @@ def registration_trials(
     cfg = cfg or load_perception_config()
     rng = np.random.default_rng(seed)
     reg = IcpRegistrar(sim.obj, cfg)
+    segmenter = sim.sensor_masks(cfg, seed=seed) if mask == "sensor" else None
     sym = object_symmetry(sim.obj)
     out = []
     for i in range(n):
         T_w = _random_view_pose(sim, rng, upright=i % 2 == 0)
         sim.set_state(T_w, sim.home + CAMERA_SWAY_AMPLITUDE * rng.uniform(-1, 1, 6))
         frame = sim.render(rng)
-        mask = np.isin(frame.geom_ids, sim.geom_ids)
+        truth = sim.gt_mask(frame)
+        m = truth if segmenter is None else segmenter.segment(frame).mask
         T_gt = invert(frame.T_world_cam) @ T_w
         prior = None
         if seeded:
@@ -367,8 +422,9 @@ def registration_trials(
             prior[:3, :3] = (
                 quat_to_mat(rotvec_to_quat(rng.normal(0, np.deg2rad(prior_rot_sigma_deg), 3))) @ prior[:3, :3]
             )
-        r = reg.register(frame, mask, prior)
+        r = reg.register(frame, m, prior)
         rec = {
+            "mask_iou": mask_iou(None if m is None else m & valid_depth(frame.depth), truth & valid_depth(frame.depth)),
             "ms": r.ms,
             "ok": r.ok,
             "reason": r.reason,
@@ -401,6 +457,7 @@ def summarise_trials(trials: list[dict]) -> dict:
         "n_hypotheses": int(max(t["n_hypotheses"] for t in trials)) if trials else 0,
         "t_err_median_mm": float(np.nanmedian([t["t_err_mm"] for t in trials])) if trials else float("nan"),
         "r_err_median_deg": float(np.nanmedian([t["r_err_deg"] for t in trials])) if trials else float("nan"),
+        "mask_iou_median": float(np.nanmedian([t["mask_iou"] for t in trials])) if trials else float("nan"),
     }
 
 

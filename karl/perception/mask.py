@@ -38,8 +38,9 @@ def mask_box(mask: np.ndarray) -> tuple[int, int, int, int] | None:
     return int(cols[0]), int(rows[0]), int(cols[-1]), int(rows[-1])
 
 
-def _assess(frame: RgbdFrame, mask: np.ndarray, cfg: MaskConfig) -> tuple[int, int, str | None]:
-    """(valid-depth pixels, mask pixels, loss reason or None)."""
+def assess_mask(frame: RgbdFrame, mask: np.ndarray, cfg: MaskConfig) -> tuple[int, int, str | None]:
+    """(valid-depth pixels, mask pixels, loss reason or None) of a target mask in ``frame``: lost
+    when fewer than ``cfg.min_pixels`` of its pixels carry depth."""
     n_mask = int(mask.sum())
     if n_mask == 0:
         return 0, 0, Reason.NOT_IN_VIEW
@@ -84,7 +85,7 @@ class SegmentationDetector:
         if frame.geom_ids is None:
             raise KarlError("SegmentationDetector needs a rendered frame with geom_ids")
         mask = np.isin(frame.geom_ids, self.targets[name])
-        n_valid, n_mask, reason = _assess(frame, mask, self.cfg)
+        n_valid, n_mask, reason = assess_mask(frame, mask, self.cfg)
         if reason is not None:
             return Detection(name=name, mask=None, n_pixels=n_valid, reason=reason)
         return Detection(
@@ -113,13 +114,14 @@ class SegmentationMaskTracker:
         self.lost_frames = 0
         return self.update(frame)
 
-    def update(self, frame: RgbdFrame) -> MaskResult:
+    def update(self, frame: RgbdFrame, prior_T_cam_obj: np.ndarray | None = None) -> MaskResult:
+        """This frame's mask from the segmentation (``prior_T_cam_obj`` is not needed: ignored)."""
         if self.ids is None:
             return MaskResult(None, reason=Reason.NOT_INITIALISED)
         if frame.geom_ids is None:
             raise KarlError("SegmentationMaskTracker needs rendered frames with geom_ids")
         mask = np.isin(frame.geom_ids, self.ids)
-        n_valid, n_mask, reason = _assess(frame, mask, self.cfg)
+        n_valid, n_mask, reason = assess_mask(frame, mask, self.cfg)
         if reason is not None:
             self.lost_frames += 1
             return MaskResult(None, n_pixels=n_valid, n_mask=n_mask, reason=reason)

@@ -7,8 +7,10 @@ implementations without touching the pipeline:
 =====================  ==========================================  =============================
 protocol               karl implementation                         paper component
 =====================  ==========================================  =============================
-:class:`Detector`      :class:`karl.perception.mask.SegmentationDetector`  Grounding DINO
-:class:`MaskTracker`   :class:`karl.perception.mask.SegmentationMaskTracker`  ToMP (2D tracker)
+:class:`Detector`      :class:`karl.perception.depth_segmentation.DepthMaskTracker`  Grounding DINO
+                       (ground truth: :class:`karl.perception.mask.SegmentationDetector`)
+:class:`MaskTracker`   :class:`karl.perception.depth_segmentation.DepthMaskTracker`  ToMP (2D tracker)
+                       (ground truth: :class:`karl.perception.mask.SegmentationMaskTracker`)
 :class:`PoseRegistrar` :class:`karl.perception.registration.IcpRegistrar`  FoundationPose
 :class:`PoseTracker`   :class:`karl.perception.tracking.IcpPoseTracker`  BundleTrack + R2D2
 =====================  ==========================================  =============================
@@ -50,6 +52,9 @@ class Reason:
     """A tracker was asked to update before it was initialised (or after a loss)."""
     NOT_IN_SCENE = "not_in_scene"
     """The requested target is a known object but not one this detector can see."""
+    NO_MATCHING_CLUSTER = "no_matching_cluster"
+    """Depth clusters remain after removing the table and the robot, but none fits the object's
+    model (too large, or away from the predicted pose)."""
 
 
 @dataclass
@@ -137,7 +142,10 @@ class MaskTracker(Protocol):
 
     def init(self, frame: RgbdFrame, detection: Detection) -> MaskResult: ...
 
-    def update(self, frame: RgbdFrame) -> MaskResult: ...
+    def update(self, frame: RgbdFrame, prior_T_cam_obj: np.ndarray | None = None) -> MaskResult:
+        """The mask in ``frame``; ``prior_T_cam_obj`` (4, 4), the predicted pose in this camera
+        frame when there is one, lets a tracker keep to the object it follows."""
+        ...
 
 
 @runtime_checkable

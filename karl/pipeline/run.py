@@ -2,7 +2,10 @@
 
 1. The request ("grab that coffee cup") is resolved to a registry object (language stage).
 2. Every control step the wrist camera's depth + segmentation is rendered and the perception
-   pipeline runs on it (``perception="rendered"``, the default): mask tracking, cold then
+   pipeline runs on it (``perception="rendered"``, the default): the target's mask from the
+   sensor data (``mask="sensor"``, the default: table plane and robot removed from the depth, the
+   cluster that fits the object kept; the segmentation only scores it) or from the segmentation
+   buffer (``mask="gt"``), cold then
    frame-to-frame ICP pose tracking, seeded re-registration after a loss.  The EKF is updated
    with each pose and bridges the steps without one.  ``perception="oracle"`` uses the
    calibrated oracle instead (as in training and batched evaluation).
@@ -21,7 +24,7 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Protocol, Sequence
 
 import numpy as np
 
@@ -32,6 +35,23 @@ from karl.task.config import load_env_config
 ROBOTS = ("ur5e",)
 CONTROLLERS = ("auto", "policy", "pbvs")
 PERCEPTION = ("rendered", "oracle")
+#: Mask sources of the rendered perception (``karl.perception.rendered.MASK_SOURCES``).
+MASKS = ("sensor", "gt")
+
+
+class EpisodeObserver(Protocol):
+    """Something that watches an episode (e.g. :class:`karl.pipeline.rerun_log.RerunRecorder`).
+
+    ``start`` runs once after the initial registration (step 0), ``step`` after every control step
+    ``k`` (1-based), ``finish`` with the summary.  ``perceive`` is the rendered-perception hook, or
+    None with oracle perception.  Observers read the simulator; they must not change it.
+    """
+
+    def start(self, sim: BatchedEnv, perceive: Any) -> None: ...
+
+    def step(self, k: int, sim: BatchedEnv, perceive: Any) -> None: ...
+
+    def finish(self, summary: dict[str, Any]) -> None: ...
 
 
 def run_episode(
@@ -39,6 +59,7 @@ def run_episode(
     *,
     robot: str = "ur5e",
     perception: str = "rendered",
+    mask: str = "sensor",
     controller: str = "auto",
     policy_path: Path | None = None,
     motion: str = "linear",
@@ -52,8 +73,27 @@ def run_episode(
     limit_profile: str = "cell_safe",
     recovery_view: bool = False,
     on_step: Callable[[int, int], None] | None = None,
+    rerun: Path | None = None,
+    observers: Sequence[EpisodeObserver] = (),
+    registry: Path | None = None,
+    trajectory: Path | None = None,
+    viewer: bool = False,
 ) -> dict[str, Any]:
-    """Run one episode; writes ``out/summary.json`` (and ``out/rollout.mp4``)."""
+    """Run one episode; writes ``out/summary.json`` (and ``out/rollout.mp4``).
+
+    ``mask``: where the rendered perception's target mask comes from: ``sensor`` (depth and the
+    robot model; the segmentation only scores it, ``mask_iou_median`` in the summary) or ``gt``
+    (the renderer's segmentation, for comparison).
+
+    ``registry``: the user object registry folder (default: see :func:`karl.objects.user_registry_dir`).
+
+    ``rerun``: also log the episode to this Rerun recording (``.rrd``, needs the ``rerun`` extra).
+    ``observers``: more :class:`EpisodeObserver` hooks.
+
+    ``trajectory``: a trajectory file (CSV, :mod:`karl.sim.trajectory_file`) the object follows instead
+    of ``motion`` (it starts where the file does, not near the camera).
+    ``viewer``: show the episode in MuJoCo's passive viewer (:mod:`karl.pipeline.viewer`; needs a display).
+    """
     from karl.errors import UnknownNameError
 
     if robot not in ROBOTS:
@@ -62,22 +102,46 @@ def run_episode(
         raise UnknownNameError("controller", controller, CONTROLLERS)
     if perception not in PERCEPTION:
         raise UnknownNameError("perception", perception, PERCEPTION)
+    if mask not in MASKS:
+        raise UnknownNameError("mask source", mask, MASKS)
+    if seed < 0:
+        raise KarlError(f"seed must be ≥ 0 (got {seed})")
+    if viewer:  # no display: one line now, not after the set-up
+        from karl.pipeline.viewer import check_display
+
+        check_display()
+    if trajectory is not None:
+        from karl.sim.trajectory_file import load_trajectory
+
+        load_trajectory(trajectory)  # a bad file: one line, before any work
+    from karl.grasping import load_target
     from karl.perception.language import known_objects, resolve_target
 
-    object_name = resolve_target(request, known_objects())
+    object_name = resolve_target(request, known_objects(registry))
+    target = load_target(object_name, registry)  # no pool, or one with no held grasp: one line, before any work
+    observers = list(observers)
+    if rerun is not None:  # before the long set-up: a missing extra fails at once
+        from karl.pipeline.rerun_log import RerunRecorder
+
+        observers.append(RerunRecorder(rerun, seed=seed))
+    if viewer:
+        from karl.pipeline.viewer import PassiveViewer
+
+        observers.append(PassiveViewer())
     ctl_name, act, method = _controller(controller, policy_path)
     cfg = method(load_env_config().replace(
         object=object_name, motions={motion: 1.0}, scene=scene, workspace=workspace, episode_time=max_time,
+        trajectory="" if trajectory is None else str(trajectory),
         judge=judge, start="home", object_start="near", limit_profile=limit_profile,
     ))
     if recovery_view:
         cfg = cfg.replace(lost_target="view")
-    sim = BatchedEnv(1, cfg, seed=seed)
+    sim = BatchedEnv(1, cfg, seed=seed, obj=target)
     perceive = None
     if perception == "rendered":
         from karl.pipeline.perception_loop import RenderedMeasurement
 
-        perceive = RenderedMeasurement(sim.obj, request, scene, seed=seed)
+        perceive = RenderedMeasurement(sim.obj, request, scene, seed=seed, mask=mask)
         T0, ok = perceive(sim, sim.T_world_cam())  # initial detection + cold registration
         if not ok[0]:
             raise KarlError(f"could not find {request!r} in the first wrist-camera frame")
@@ -88,6 +152,13 @@ def run_episode(
         from karl.pipeline.video import SceneRenderer
 
         renderer = SceneRenderer(sim.obj, scene)
+    if out is not None:  # before the episode, not after it
+        try:
+            Path(out).mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise KarlError(f"cannot create the output folder {out}: {e.strerror}") from None
+    for o in observers:
+        o.start(sim, perceive)
     t0 = time.perf_counter()
     obs = sim._obs.copy()
     trace = []
@@ -98,12 +169,15 @@ def run_episode(
         trace.append({"t": round((k + 1) * cfg.dt, 3), "dist": float(sim.dist[0]), "visible": bool(sim.visible[0])})
         if renderer is not None:
             frames.append(renderer.frame(sim.q[0], sim.motion.p_world_obj[0], sim.motion.q_world_obj[0], bool(sim.closed[0])))
+        for o in observers:
+            o.step(k + 1, sim, perceive)
         if on_step:
             on_step(k + 1, cfg.max_steps)
         if r.terminated[0] or r.truncated[0]:
             break
     summary = {
-        "object": sim.obj.name, "robot": robot, "controller": ctl_name, "motion": motion, "scene": scene,
+        "object": sim.obj.name, "robot": robot, "controller": ctl_name, "scene": scene,
+        "motion": motion if trajectory is None else f"trajectory:{Path(trajectory).name}",
         "seed": seed, "outcome": OUTCOME_NAMES[int(sim.outcome[0])],
         "time_to_grasp_s": None if np.isnan(sim.time_to_grasp[0]) else float(sim.time_to_grasp[0]),
         "grasp_attempts": int(sim.closures[0]),
@@ -113,9 +187,15 @@ def run_episode(
         "peak_tcp_speed_m_s": float(sim.peak_tcp_speed[0]), "closures": int(sim.closures[0]),
         "premature_grasps": int(sim.premature[0]),
     }
+    if rerun is not None:
+        summary["rerun"] = str(rerun)
+    for o in observers:
+        o.finish(summary)
     if perceive is not None:
         summary["perception_status"] = dict(perceive.status)
         summary["perception_ms_median"] = float(np.median(perceive.ms)) if perceive.ms else None
+        summary["mask"] = perceive.mask
+        summary["mask_iou_median"] = float(np.median(perceive.iou)) if perceive.iou else None
         perceive.close()
     if out is not None:
         out = Path(out)
@@ -145,7 +225,7 @@ def _controller(name: str, policy_path: Path | None):
             return "policy", (lambda sim, obs: pol.act(obs)), (lambda cfg: method_settings(cfg, pol.meta,
                                                                                            pol.obs_layout))
         except KarlError:
-            if name == "policy":
+            if name == "policy" or policy_path is not None:  # a file the user named must load
                 raise
     pbvs = PBVSController()
     return "pbvs", (lambda sim, obs: pbvs.act(sim)), (lambda cfg: cfg)

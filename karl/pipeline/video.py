@@ -16,6 +16,20 @@ from karl.sim.config import SceneConfig  # noqa: E402
 from karl.sim.scene import build_scene  # noqa: E402
 
 
+def pose_scene(model: mujoco.MjModel, data: mujoco.MjData, info, q: np.ndarray, p_world_obj: np.ndarray,
+               q_world_obj: np.ndarray, closed: bool) -> None:
+    """Pose a kinematic-mode scene (``info``: its :func:`~karl.sim.scene.build_scene` info): arm joints
+    ``q`` (6,) rad, the object at ``p_world_obj`` (3,) m / ``q_world_obj`` (4,) wxyz, the fingers
+    drawn partly closed when ``closed``; then ``mj_forward``."""
+    data.qpos[:] = info.home_qpos
+    data.qpos[info.arm_qpos_adr] = q
+    oa = info.object_qpos_adr
+    data.qpos[oa : oa + 3] = p_world_obj
+    data.qpos[oa + 3 : oa + 7] = q_world_obj
+    data.qpos[info.finger_qpos_adr] = info.gripper.slide_travel * (0.6 if closed else 0.0)
+    mujoco.mj_forward(model, data)
+
+
 class SceneRenderer:
     """Colour frames of a visual copy of the scene, posed from kinematic-mode state."""
 
@@ -33,14 +47,8 @@ class SceneRenderer:
             ) from None
 
     def frame(self, q: np.ndarray, p_world_obj: np.ndarray, q_world_obj: np.ndarray, closed: bool) -> np.ndarray:
-        d, info = self.data, self.info
-        d.qpos[:] = info.home_qpos
-        d.qpos[info.arm_qpos_adr] = q
-        oa = info.object_qpos_adr
-        d.qpos[oa : oa + 3] = p_world_obj
-        d.qpos[oa + 3 : oa + 7] = q_world_obj
-        d.qpos[info.finger_qpos_adr] = info.gripper.slide_travel * (0.6 if closed else 0.0)
-        mujoco.mj_forward(self.model, d)
+        d = self.data
+        pose_scene(self.model, d, self.info, q, p_world_obj, q_world_obj, closed)
         self.overview.update_scene(d, camera="overview")
         a = self.overview.render()
         self.wrist.update_scene(d, camera="wrist_cam")

@@ -166,6 +166,43 @@ class DepthNoiseConfig:
 
 
 @dataclass(frozen=True)
+class HandEyeConfig:
+    """``camera.toml [hand_eye]``: the camera mount measured by ``karl calibrate hand-eye``.
+
+    ``T_flange_cam`` = (``t_flange_cam`` m, ``q_flange_cam`` wxyz): the camera's optical frame (OpenCV
+    axes) in the flange (``tool0``) frame.  The simulated camera keeps its modelled mount
+    (``mount_pos``, ``tilt_deg``); the real-robot backends use this one.
+    """
+
+    t_flange_cam: tuple[float, float, float]
+    q_flange_cam: tuple[float, float, float, float]
+    #: ``cv2.calibrateHandEye`` method (``tsai``, ``park``, ``horaud``, ``andreff``, ``daniilidis``).
+    method: str
+    #: Board views used.
+    poses: int
+    #: Consistency of the solution over the views (board position / orientation spread in the base frame).
+    residual_mm: float
+    residual_deg: float
+    #: Where it was measured (``sim`` or the camera model) and when (ISO 8601).
+    camera: str = ""
+    date: str = ""
+
+    def validate(self) -> None:
+        n = float(np.linalg.norm(self.q_flange_cam))
+        if abs(n - 1.0) > 1e-3:
+            raise ConfigError(f"hand_eye.q_flange_cam must be a unit quaternion (norm {n:.4f})")
+        if float(np.linalg.norm(self.t_flange_cam)) > 0.5:
+            raise ConfigError("hand_eye.t_flange_cam is more than 0.5 m from the flange")
+
+    @property
+    def T_flange_cam(self) -> np.ndarray:
+        """(4, 4) mount."""
+        from karl.geometry import make_T
+
+        return make_T(np.asarray(self.t_flange_cam), np.asarray(self.q_flange_cam))
+
+
+@dataclass(frozen=True)
 class CameraConfig:
     """Wrist camera: image size (px), vertical FoV (deg), depth range (m), rate (Hz), mount."""
 
@@ -180,6 +217,8 @@ class CameraConfig:
     tilt_deg: float
     min_visible_fraction: float
     depth_noise: DepthNoiseConfig
+    #: Measured mount of the real camera (``[hand_eye]``), None until calibrated.
+    hand_eye: HandEyeConfig | None = None
 
     def validate(self) -> None:
         if self.width <= 0 or self.height <= 0:
@@ -251,6 +290,22 @@ class MotionConfig:
     spike_speed: tuple[float, float] = (0.0, 0.0)
     spike_duration: float = 0.0
     spike_interval: tuple[float, float] = (0.0, 0.0)
+    #: ``bounce`` (the straight-line patterns above, reflected at the workspace walls) or one of
+    #: the closed-form paths of :mod:`karl.sim.motion_families` (``arc``, ``sinusoid``,
+    #: ``conveyor``, ``bspline``, ``spin``); ``trajectory`` is a file's (:attr:`trajectory_file`).
+    family: str = "bounce"
+    #: sinusoid: lateral amplitude (m) and frequency (Hz) ranges.
+    amplitude: tuple[float, float] = (0.0, 0.0)
+    frequency: tuple[float, float] = (0.0, 0.0)
+    #: conveyor: speed swing as a fraction of the mean speed (in [0, 1]) and its period range (s).
+    speed_variation: float = 0.0
+    speed_period: tuple[float, float] = (0.0, 0.0)
+    #: bspline: number of random waypoints of the closed path.
+    waypoints: int = 0
+    #: spin: rotation rate range (deg/s) in place.
+    spin_rate_deg: tuple[float, float] = (0.0, 0.0)
+    #: trajectory: the CSV file (:mod:`karl.sim.trajectory_file`).
+    trajectory_file: str = ""
 
     def validate(self) -> None:
         if not 0 <= self.speed[0] <= self.speed[1]:
@@ -259,6 +314,9 @@ class MotionConfig:
             raise ConfigError(f"motion {self.name}: rotation_deg ≥ 0 and rotation_period > 0 required")
         if self.spike_duration > 0 and not 0 < self.spike_interval[0] <= self.spike_interval[1]:
             raise ConfigError(f"motion {self.name}: spike_interval must be positive and ordered")
+        from karl.sim.motion_families import check_family
+
+        check_family(self)
 
     @property
     def has_spikes(self) -> bool:
@@ -310,9 +368,23 @@ def load_motions(path: Path | None = None) -> dict[str, MotionConfig]:
     path = path or builtin_path("motions")
     data = read_toml(path)
     check_version(data, SUPPORTED_VERSION, str(path))
-    if set(data) - {"version", "motions"}:
-        raise ConfigError(f"{path}: unknown top-level keys {sorted(set(data) - {'version', 'motions'})}")
+    if set(data) - {"version", "motions", "trajectory"}:
+        raise ConfigError(f"{path}: unknown top-level keys {sorted(set(data) - {'version', 'motions', 'trajectory'})}")
     return _named_tables(data, "motions", MotionConfig, str(path))
+
+
+@lru_cache(maxsize=8)
+def load_trajectory_limits(path: Path | None = None):
+    """``motions.toml [trajectory]``: the checks of a trajectory file
+    (:class:`karl.sim.trajectory_file.TrajectoryLimits`)."""
+    from karl.sim.trajectory_file import TrajectoryLimits
+
+    path = path or builtin_path("motions")
+    data = read_toml(path)
+    check_version(data, SUPPORTED_VERSION, str(path))
+    if not isinstance(data.get("trajectory"), dict):
+        raise ConfigError(f"{path}: needs a [trajectory] table (checks of trajectory files)")
+    return from_dict(TrajectoryLimits, data["trajectory"], f"{path}:trajectory")
 
 
 def get_limit_profile(name: str | None = None) -> LimitProfile:

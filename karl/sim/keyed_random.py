@@ -63,6 +63,9 @@ class Stream(IntEnum):
     MOTION_ROTATION = 13
     #: ObjectMotion spike k: its velocity, and the gap after it (counter k ≥ 0).
     MOTION_SPIKE = 14
+    #: Closed-form motion families (:mod:`karl.sim.motion_families`): the path's numbers (counter 0)
+    #: and the B-spline's waypoints (counter 1).
+    MOTION_FAMILY = 15
     #: Arm start pose (normals; counter 0).
     START_NORMAL = 101
 

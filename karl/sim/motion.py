@@ -35,6 +35,11 @@ Two sources of randomness:
 
 :meth:`ObjectMotion.step` takes a ``paused`` mask: paused envs keep pose, velocities, timers and
 motion time as they are (the env pauses the mover while the gripper lifts the object).
+
+Families: the rules above are the ``bounce`` family.  A pattern naming another ``family`` (arc,
+sinusoid, conveyor, B-spline, spin, or a trajectory file) takes its pose from the closed form of
+:mod:`karl.sim.motion_families` at the episode's motion time instead, with its own keyed draws;
+the same arrays hold its pose and velocities, and ``paused`` works the same way.
 """
 
 from __future__ import annotations
@@ -45,6 +50,7 @@ import numpy as np
 
 from karl.geometry.jit import njit, quat_mul_into, quat_normalize_inplace, rotvec_to_quat_into
 from karl.sim import keyed_random as kr
+from karl.sim import motion_families as mf
 from karl.sim.config import MotionConfig, Workspace
 
 #: Slack (s) when comparing the motion time with an event's time, so that a sum of steps that
@@ -87,6 +93,10 @@ class ObjectMotion:
         self.next_rot = np.ones(n, np.int64)  # number of the next rotation segment (from next_rot · period)
         self.spike_k = np.zeros(n, np.int64)  # number of the current (on) or next (off) spike
         self.spike_at = np.full(n, np.inf)  # motion time of the next spike switch (start if off, stop if on)
+        # other families (karl.sim.motion_families): family code and per-episode path numbers
+        self.family = np.zeros(n, np.int8)
+        self.path = np.zeros((n, mf.N_PARAMS))
+        self.trajectories: list = []  # Trajectory objects the trajectory family's rows index
 
     def reset(self, idx: np.ndarray, cfg: MotionConfig, rng: np.random.Generator) -> None:
         """Start envs ``idx`` on a boundary face with motion pattern ``cfg``."""
@@ -163,6 +173,14 @@ class ObjectMotion:
                       self.next_dir, self.rot_max, self.rot_period, self.next_rot, self.w_world, self.spike_cfg,
                       self.spike_on, self.spike_at, self.spike_k, self.v_base, self.v_world, self.p_world_obj,
                       self.lower, self.upper, True)
+        codes = np.array([mf.family_code(c.family) for c in cfgs], np.int8)[which]
+        self.family[idx] = codes
+        other = codes != mf.BOUNCE
+        if other.any():
+            for j in np.unique(which[other]).tolist():
+                sel = which == j
+                self.path[idx[sel]] = mf.draw(cfgs[j], keys[sel], self.lower, self.upper, self._trajectory_index(cfgs[j]))
+            self._place_families(idx[other])
 
     def _pattern_table(self, cfgs: list[MotionConfig]) -> np.ndarray:
         """(M, 11) per-pattern numbers: planar, speed lo/hi, rotation (rad), rotation period,
@@ -183,7 +201,9 @@ class ObjectMotion:
         Every env takes its events from its key (``rng`` is accepted for older callers and unused).
         """
         moving = np.ones(self.n, bool) if paused is None else ~np.asarray(paused, bool).reshape(self.n)
-        keyed = np.flatnonzero(moving & self.keyed)
+        other = self.family != mf.BOUNCE
+        bounce = moving & ~other
+        keyed = np.flatnonzero(bounce & self.keyed)
         if keyed.size:
             _keyed_events(keyed.astype(np.int64), self.key, self.t, self.planar, self.speed, self.dir_period,
                           self.next_dir, self.rot_max, self.rot_period, self.next_rot, self.w_world, self.spike_cfg,
@@ -192,9 +212,34 @@ class ObjectMotion:
         # translate with reflection at the workspace box, rotate q ← exp(w dt) ⊗ q (w world frame)
         self.p_world_obj, self.v_world, self.v_base, self.q_world_obj = _integrate(
             self.p_world_obj, self.v_world, self.v_base, self.spike_on, self.w_world, self.q_world_obj,
-            self.lower, self.upper, float(dt), moving,
+            self.lower, self.upper, float(dt), bounce,
         )
         self.t[moving] += dt
+        if other.any():
+            self._place_families(np.flatnonzero(moving & other))
+
+    def _trajectory_index(self, cfg: MotionConfig) -> int:
+        """Index in :attr:`trajectories` of the file of a trajectory-family pattern (loaded once)."""
+        if mf.family_code(cfg.family) != mf.TRAJECTORY:
+            return 0
+        from karl.sim.trajectory_file import load_trajectory
+
+        traj = load_trajectory(cfg.trajectory_file)
+        if traj not in self.trajectories:
+            self.trajectories.append(traj)
+        return self.trajectories.index(traj)
+
+    def _place_families(self, rows: np.ndarray) -> None:
+        """Pose and velocities of rows ``rows`` of the non-bounce families at their motion time."""
+        for code in np.unique(self.family[rows]).tolist():
+            r = rows[self.family[rows] == code]
+            par, t = self.path[r], self.t[r]
+            p, q = mf.pose(code, par, t, self.trajectories)
+            v, w = mf.velocities(code, par, t, self.trajectories)
+            if code in mf.CLOSED_FORM:
+                p = np.clip(p, self.lower, self.upper)
+            self.p_world_obj[r], self.q_world_obj[r] = p, q
+            self.v_world[r], self.v_base[r], self.w_world[r] = v, v, w
 
 
 @njit

@@ -12,6 +12,7 @@ Two model variants share one builder:
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import mujoco
@@ -198,6 +199,7 @@ def build_scene(
     mode: str = "kinematic",
     robot_cfg: RobotConfig | None = None,
     camera_cfg: CameraConfig | None = None,
+    decorate: Callable[[mujoco.MjSpec], None] | None = None,
 ) -> tuple[mujoco.MjModel, SceneInfo]:
     """Build and compile the eye-on-hand scene.
 
@@ -205,10 +207,14 @@ def build_scene(
         obj: the target object.
         scene: scene contents (obstacles, visuals).
         mode: ``"kinematic"`` (training) or ``"physics"`` (closure and lift).
+        decorate: called with the assembled spec before it is compiled, to add static, non-colliding
+            extras (e.g. the hand-eye calibration board of :mod:`karl.robot.handeye`).
     Returns:
         The model and the ids of everything the simulator touches.
     """
     spec, geo = build_spec(obj, scene, mode=mode, robot_cfg=robot_cfg, camera_cfg=camera_cfg)
+    if decorate is not None:
+        decorate(spec)
     model = spec.compile()
     robot_cfg = robot_cfg or load_robot_config()
     info = _scene_info(model, geo, obj, mode)

@@ -69,6 +69,9 @@ class EnvConfig:
     max_seeded_attempts: int = 3
     obs_layout: int = 2
     collision_worker: bool = False
+    #: A trajectory file (CSV, :mod:`karl.sim.trajectory_file`) every episode's object follows
+    #: instead of ``motions``; "" = none.
+    trajectory: str = ""
 
     def validate(self) -> None:
         if self.scene not in SCENES:
@@ -125,6 +128,10 @@ class EnvConfig:
         from karl.sim.config import load_robot_config
 
         load_robot_config().limits(self.limit_profile)  # unknown profile: one-line error
+        if self.trajectory:
+            from karl.sim.trajectory_file import load_trajectory
+
+            load_trajectory(self.trajectory)  # a bad file: one-line error now, not at the first reset
 
     @property
     def dt(self) -> float:

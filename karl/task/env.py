@@ -252,7 +252,15 @@ class BatchedEnv:
 
     # ------------------------------------------------------------------ set-up
     def _configure_motions(self) -> None:
-        """Motion patterns and their probabilities from ``cfg.motions``."""
+        """Motion patterns and their probabilities from ``cfg.motions``, or the trajectory file
+        ``cfg.trajectory`` for every episode."""
+        if self.cfg.trajectory:
+            from karl.sim.trajectory_file import check_clearance, load_trajectory, trajectory_motion
+
+            check_clearance(load_trajectory(self.cfg.trajectory), self.obj.rest_height, self.obj.name)
+            self._motion_cdf = np.ones(1)
+            self._motions = [trajectory_motion(self.cfg.trajectory)]
+            return
         names = list(self.cfg.motions)
         probs = np.array([self.cfg.motions[m] for m in names], float)
         self._motion_cdf = np.cumsum(probs / probs.sum())
@@ -304,16 +312,25 @@ class BatchedEnv:
         self._next_episode = 0
 
     # ------------------------------------------------------------------ reset
-    def reset(self, idx: np.ndarray) -> np.ndarray:
-        """Start the next episodes in envs ``idx`` (others untouched); returns the full observation."""
+    def reset(self, idx: np.ndarray, episodes: np.ndarray | None = None) -> np.ndarray:
+        """Start the next episodes in envs ``idx`` (others untouched); returns the full observation.
+
+        ``episodes`` (one number per env in ``idx``) starts those episodes of the ``(seed, row)`` key
+        instead, without advancing the counter: e.g. to re-simulate a failed evaluation episode alone.
+        """
         idx = np.asarray(idx, dtype=int).reshape(-1)
         k = idx.size
         if k == 0:
             return self._obs
         if self.phys_judge is not None:
             self.phys_judge.end_all(idx)
-        ep = self._next_episode + np.arange(k, dtype=np.int64)
-        self._next_episode += k
+        if episodes is None:
+            ep = self._next_episode + np.arange(k, dtype=np.int64)
+            self._next_episode += k
+        else:
+            ep = np.asarray(episodes, dtype=np.int64).reshape(-1)
+            if ep.size != k or (ep < 0).any():
+                raise KarlError(f"reset: need one episode number ≥ 0 per env (got {ep.tolist()} for {k} envs)")
         self.episode_index[idx] = ep
         keys = kr.episode_keys(self._seed, self._row, ep)
         self.keys[idx] = keys
@@ -389,7 +406,12 @@ class BatchedEnv:
         self._write_obs(idx)
 
     def _place_near(self, idx: np.ndarray, keys: np.ndarray) -> None:
-        """Stage-0 start: object close below the camera's view, still inside the workspace."""
+        """Stage-0 start: object close below the camera's view, still inside the workspace (the
+        straight-line patterns only: the other motion families start on their own path)."""
+        keep = self.motion.family[idx] == 0
+        idx, keys = idx[keep], keys[keep]
+        if idx.size == 0:
+            return
         p = self._frames(idx)[1][:, :3, 3].copy()
         r = self.cfg.near_radius
         u = kr.uniform(keys, 0, STREAM_NEAR, 3)

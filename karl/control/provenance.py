@@ -1,0 +1,274 @@
+"""Where a policy came from, and a checksum of its weights.
+
+A policy file (:mod:`karl.control.policy`) carries two records written here:
+
+* ``weights_sha256`` (top level): SHA-256 over the network tensors, the observation
+  statistics and the numbers that shape the network (:func:`weights_checksum`).  The loader
+  recomputes it and refuses a file whose bytes changed since it was written.
+* ``meta["provenance"]`` (:func:`collect_provenance`)::
+
+      version             1
+      recorded_at         "train" (written by karl train), "ship" (computed when the run was
+                          shipped because its files predate provenance) or "resave"
+      git_commit          40 hex digits of the checked-out commit, or None outside a checkout
+      git_dirty           True when a tracked file differs from the index, None when unknown
+      obs_layout          observation layout the policy reads (karl.task.observation)
+      obs_terms           [[name, width], ...] of that layout: what "layout N" meant then
+      configs             {file name: SHA-256} of the curriculum, env and robot config files
+                          (None when unknown)
+      libraries           {karl, torch, stable_baselines3, mujoco, numpy, python: version}
+
+At load, :func:`check_provenance` refuses an observation layout this karl does not read the
+same way and :func:`config_drift` names the config files that changed since training.
+
+The git state is read from the ``.git`` folder's files (HEAD, refs, index) without running
+git, so recording it never touches the repository.  ``git_dirty`` compares each tracked
+file with its index entry (size and blob hash); changes staged but not committed are not
+seen.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import platform
+import struct
+import tomllib
+from collections.abc import Mapping
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+PROVENANCE_VERSION = 1
+#: Provenance ``recorded_at`` values.
+RECORDED_AT = ("train", "ship", "resave")
+#: Config files (besides the curriculum's) a policy's behaviour depends on.
+CONFIG_NAMES = ("env", "robot")
+_LIBRARIES = ("karl", "torch", "stable_baselines3", "mujoco", "numpy")
+_REPO_ROOT = Path(__file__).resolve().parents[2]
+
+
+# ------------------------------------------------------------------ weights checksum
+
+
+def _as_array(v: Any) -> np.ndarray:
+    """A tensor or array as a contiguous numpy array (CPU)."""
+    if hasattr(v, "detach"):
+        v = v.detach().cpu().numpy()
+    return np.ascontiguousarray(np.asarray(v))
+
+
+def weights_checksum(data: Mapping[str, Any]) -> str:
+    """SHA-256 (hex) of a policy file's weights: every ``policy_state`` tensor (name, dtype,
+    shape, bytes, in sorted name order), ``obs_mean``, ``obs_var`` and the scalars
+    ``net_arch``, ``obs_dim``, ``act_dim``, ``clip_obs``, ``epsilon``, ``log_std_init``.
+
+    Raises:
+        KeyError: a field it covers is absent (the loader checks for them first).
+    """
+    h = hashlib.sha256()
+    state = data["policy_state"]
+    for name in sorted(state):
+        a = _as_array(state[name])
+        h.update(f"{name}|{a.dtype.str}|{a.shape}|".encode())
+        h.update(a.tobytes())
+    for name in ("obs_mean", "obs_var"):
+        a = _as_array(data[name]).astype(np.float64)
+        h.update(f"{name}|{a.shape}|".encode())
+        h.update(a.tobytes())
+    scalars = [list(data["net_arch"]), int(data["obs_dim"]), int(data["act_dim"]), float(data["clip_obs"]),
+               float(data["epsilon"]), float(data.get("log_std_init", 0.0))]
+    h.update(repr(scalars).encode())
+    return h.hexdigest()
+
+
+# ------------------------------------------------------------------ git state from files
+
+
+def _git_dir(root: Path) -> Path | None:
+    """The ``.git`` folder of the checkout at ``root`` (following a ``gitdir:`` file), or None."""
+    dot = root / ".git"
+    if dot.is_dir():
+        return dot
+    if dot.is_file():
+        text = dot.read_text().strip()
+        if text.startswith("gitdir:"):
+            p = Path(text.split(":", 1)[1].strip())
+            return p if p.is_absolute() else (root / p).resolve()
+    return None
+
+
+def _resolve_ref(git: Path, ref: str) -> str | None:
+    """Commit id of ``ref`` (``refs/heads/main``) from loose refs, else ``packed-refs``."""
+    loose = git / ref
+    if loose.is_file():
+        return loose.read_text().strip() or None
+    packed = git / "packed-refs"
+    if packed.is_file():
+        for line in packed.read_text().splitlines():
+            parts = line.split()
+            if len(parts) == 2 and parts[1] == ref:
+                return parts[0]
+    return None
+
+
+def git_commit(root: Path = _REPO_ROOT) -> str | None:
+    """The commit checked out at ``root`` (40 hex digits), or None when it is no git checkout."""
+    git = _git_dir(root)
+    if git is None or not (git / "HEAD").is_file():
+        return None
+    head = (git / "HEAD").read_text().strip()
+    if head.startswith("ref:"):
+        return _resolve_ref(git, head.split(":", 1)[1].strip())
+    return head or None
+
+
+def _index_entries(index: bytes) -> list[tuple[str, int, int, bytes]]:
+    """(path, mode, size, blob sha1) of each entry of a version 2 or 3 git index file."""
+    if index[:4] != b"DIRC" or struct.unpack(">I", index[4:8])[0] not in (2, 3):
+        raise ValueError("unsupported git index")
+    count = struct.unpack(">I", index[8:12])[0]
+    out, pos = [], 12
+    for _ in range(count):
+        mode, = struct.unpack(">I", index[pos + 24:pos + 28])
+        size, = struct.unpack(">I", index[pos + 36:pos + 40])
+        sha = index[pos + 40:pos + 60]
+        flags, = struct.unpack(">H", index[pos + 60:pos + 62])
+        start = pos + 62 + (2 if flags & 0x4000 else 0)
+        end = index.index(b"\0", start)
+        out.append((index[start:end].decode("utf-8", "surrogateescape"), mode, size, sha))
+        pos += (end - pos + 8) // 8 * 8  # entries are NUL-padded to a multiple of 8 bytes
+    return out
+
+
+def git_dirty(root: Path = _REPO_ROOT) -> bool | None:
+    """True when a tracked file of the checkout at ``root`` differs from its index entry
+    (missing, other size, other content); None when the index cannot be read."""
+    git = _git_dir(root)
+    if git is None or not (git / "index").is_file():
+        return None
+    try:
+        entries = _index_entries((git / "index").read_bytes())
+    except (ValueError, struct.error, IndexError):
+        return None
+    for path, mode, size, sha in entries:
+        kind = mode >> 12
+        if kind == 0o16:  # a submodule (gitlink): its own checkout
+            continue
+        f = root / path
+        try:
+            body = f.readlink().as_posix().encode() if kind == 0o12 else f.read_bytes()
+        except OSError:
+            return True
+        if kind != 0o12 and len(body) & 0xFFFFFFFF != size:
+            return True
+        if hashlib.sha1(b"blob %d\0" % len(body) + body).digest() != sha:
+            return True
+    return False
+
+
+# ------------------------------------------------------------------ provenance
+
+
+def file_sha256(path: Path) -> str:
+    """SHA-256 (hex) of a file's bytes."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def config_files(curriculum: str) -> dict[str, Path]:
+    """The config files a policy of ``curriculum`` is trained with: its curriculum file (and the
+    base curriculum of a variant), ``env.toml`` and ``robot.toml``; file name → path."""
+    from karl.config.schema import builtin_path
+
+    out: dict[str, Path] = {}
+    cur = builtin_path(f"curriculum_{curriculum}")
+    if cur.is_file():
+        out[cur.name] = cur
+        base = tomllib.loads(cur.read_text()).get("base")
+        if isinstance(base, str) and builtin_path(f"curriculum_{base}").is_file():
+            out[builtin_path(f"curriculum_{base}").name] = builtin_path(f"curriculum_{base}")
+    for name in CONFIG_NAMES:
+        out[builtin_path(name).name] = builtin_path(name)
+    return out
+
+
+def obs_terms(layout: int) -> list[list[Any]]:
+    """[[name, width], ...] of observation layout ``layout`` as this karl defines it."""
+    from karl.task.observation import OBS_TERMS, OBS_TERMS_V2
+
+    terms = {1: OBS_TERMS, 2: OBS_TERMS + OBS_TERMS_V2}.get(int(layout))
+    if terms is None:
+        raise ValueError(f"unknown observation layout {layout}")
+    return [[n, int(w)] for n, w in terms]
+
+
+def library_versions() -> dict[str, str | None]:
+    """Versions of karl, torch, stable-baselines3, MuJoCo, numpy and Python."""
+    out: dict[str, str | None] = {}
+    for name in _LIBRARIES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = None
+    out["python"] = platform.python_version()
+    return out
+
+
+def collect_provenance(curriculum: str, obs_layout: int, *, recorded_at: str = "train",
+                       root: Path = _REPO_ROOT, with_configs: bool = True) -> dict[str, Any]:
+    """The provenance record of a policy trained (or shipped) now from the checkout at ``root``.
+
+    Args:
+        curriculum: curriculum name (its config files are hashed).
+        obs_layout: observation layout the policy reads.
+        recorded_at: ``train``, ``ship`` or ``resave`` (see the module docstring).
+        with_configs: hash the config files; False records None for each (the configs the
+            policy was trained with are unknown, as for a file re-saved long after training).
+    """
+    if recorded_at not in RECORDED_AT:
+        raise ValueError(f"recorded_at must be one of {RECORDED_AT}")
+    files = config_files(curriculum)
+    return {
+        "version": PROVENANCE_VERSION,
+        "recorded_at": recorded_at,
+        "git_commit": git_commit(root),
+        "git_dirty": git_dirty(root),
+        "obs_layout": int(obs_layout),
+        "obs_terms": obs_terms(obs_layout),
+        "configs": {name: file_sha256(p) if with_configs else None for name, p in files.items()},
+        "libraries": library_versions(),
+    }
+
+
+def check_provenance(prov: Any, obs_layout: int) -> str | None:
+    """Why ``prov`` (a policy's provenance) is unusable for a file with ``obs_layout``, or None.
+
+    Refused: a record that is not a table, an observation layout other than the file's, or
+    a layout whose terms this karl defines differently.
+    """
+    if not isinstance(prov, Mapping):
+        return "meta.provenance is not a table"
+    for key in ("obs_layout", "obs_terms"):
+        if key not in prov:
+            return f"meta.provenance has no field {key!r}"
+    if prov["obs_layout"] != obs_layout:
+        return (f"meta.provenance says observation layout {prov['obs_layout']!r} but the weights read "
+                f"layout {obs_layout}")
+    if [list(t) for t in prov["obs_terms"]] != obs_terms(obs_layout):
+        return (f"observation layout {obs_layout} was {prov['obs_terms']!r} when trained; this karl reads it "
+                f"as {obs_terms(obs_layout)}")
+    return None
+
+
+def config_drift(prov: Mapping[str, Any]) -> list[str]:
+    """Config files whose SHA-256 differs from the one recorded in ``prov`` (unknown hashes and
+    files no longer present are skipped)."""
+    from karl.config.schema import CONFIG_DIR
+
+    changed = []
+    for name, sha in (prov.get("configs") or {}).items():
+        path = CONFIG_DIR / name
+        if sha is not None and path.is_file() and file_sha256(path) != sha:
+            changed.append(name)
+    return changed

@@ -1,0 +1,117 @@
+"""Ship the real-task runs of scripts/train_real_task.sh into assets/policies/, with their records.
+
+    .venv/bin/python scripts/ship_real_task.py [--episodes 500] [--seed 9000] [--runs runs/real]
+                                               [--only karl,earl] [--choose 0]
+
+For each curriculum with finished runs (``runs/real/<curriculum>_s<seed>/``, every stage's
+``summary.json`` present) this script
+
+1. picks the run to ship: with several training seeds the one whose final training success rate is the
+   median (never chosen by a test-set number); ``--choose SEED`` overrides;
+2. copies its last stage's policy to ``assets/policies/<curriculum>.pt`` through
+   :func:`karl.control.ship.ship_policy` (weights checksum and provenance added);
+3. evaluates the shipped file on its final stage's distribution, physics-judged, over the built-in objects
+   and over the held-out shapes (``--episodes`` each, evaluation seed ``--seed``), and writes the record
+   ``assets/policies/<curriculum>.json``: the training commands, seeds, steps and wall time per stage, git
+   commit and config hashes (provenance), and every evaluation number with its conditions;
+4. rewrites ``assets/policies/README.md`` from the records.
+
+No number in a record is typed by hand: everything comes from the run folders and the evaluation.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from karl.control.ship import ship_policy, stage_summaries, write_readme  # noqa: E402
+from karl.control.curriculum import load_curriculum  # noqa: E402
+from karl.eval.stage_eval import evaluate_stage  # noqa: E402
+
+CURRICULA = ("karl", "earl", "karl_no_ekf", "earl_ekf")
+
+
+def finished_runs(runs: Path, curriculum: str) -> dict[int, Path]:
+    """``{training seed: run folder}`` of the runs whose every stage finished."""
+    n_stages = len(load_curriculum(curriculum).stages)
+    out = {}
+    for d in sorted(runs.glob(f"{curriculum}_s*")):
+        if not d.is_dir():
+            continue
+        try:
+            seed = int(d.name.rsplit("_s", 1)[1])
+        except ValueError:
+            continue
+        if len(stage_summaries(d)) == n_stages:
+            out[seed] = d
+    return out
+
+
+def median_seed(runs: dict[int, Path]) -> int:
+    """The seed whose final-stage training success rate is the median (lower median for an even count)."""
+    final = sorted((stage_summaries(d)[-1]["success_rate"], s) for s, d in runs.items())
+    return final[(len(final) - 1) // 2][1]
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--runs", type=Path, default=ROOT / "runs" / "real")
+    ap.add_argument("--dest", type=Path, default=ROOT / "assets" / "policies")
+    ap.add_argument("--episodes", type=int, default=500)
+    ap.add_argument("--seed", type=int, default=9000)
+    ap.add_argument("--envs", type=int, default=128)
+    ap.add_argument("--only", default=",".join(CURRICULA))
+    ap.add_argument("--choose", type=int, default=None, help="training seed to ship (default: the median)")
+    args = ap.parse_args(argv)
+    records = {}
+    for cur in [c.strip() for c in args.only.split(",") if c.strip()]:
+        runs = finished_runs(args.runs, cur)
+        if not runs:
+            print(f"{cur}: no finished run in {args.runs}; skipped", file=sys.stderr)
+            continue
+        chosen = args.choose if args.choose in runs else median_seed(runs)
+        run = runs[chosen]
+        target = ship_policy(run, cur, args.dest)
+        n_stages = len(stage_summaries(run))
+        evaluation = {}
+        for label, objects in (("built-in objects", "builtin"), ("held-out shapes", "heldout")):
+            t0 = time.perf_counter()
+            res = evaluate_stage(n_stages - 1, policy=target, curriculum=cur, episodes=args.episodes, seed=args.seed,
+                                 n_envs=args.envs, judge="physics", objects=objects)
+            res["eval_wall_s"] = time.perf_counter() - t0
+            res["command"] = (f"karl eval stage {n_stages - 1} --curriculum {cur} --policy {target.name} "
+                              f"--object {objects} --episodes {args.episodes} --seed {args.seed} --judge physics")
+            evaluation[label] = res
+            print(f"{cur} seed {chosen}, {label}: success {res['success_pct']:.1f} %", file=sys.stderr)
+        record_path = args.dest / f"{cur}.json"
+        record = json.loads(record_path.read_text())
+        record["evaluation"] = evaluation
+        record["training_seeds"] = {str(s): {"run": str(d.relative_to(ROOT) if d.is_relative_to(ROOT) else d),
+                                             "final_training_success": stage_summaries(d)[-1]["success_rate"],
+                                             "total_steps": sum(x["steps"] for x in stage_summaries(d)),
+                                             "total_wall_s": sum(x["wall_s"] for x in stage_summaries(d))}
+                                    for s, d in runs.items()}
+        record["shipped_seed"] = chosen
+        record["shipped_because"] = ("the only finished training seed" if len(runs) == 1 else
+                                     "median final-stage training success among the finished seeds"
+                                     if args.choose is None else "chosen with --choose")
+        record["task"] = "real task (docs/task.md): cell_safe limits, grasp events, training objects, losses"
+        record_path.write_text(json.dumps(record, indent=2))
+        records[cur] = record
+    if records:
+        for cur in CURRICULA:  # the README lists every shipped policy, retrained or not
+            p = args.dest / f"{cur}.json"
+            if cur not in records and p.is_file():
+                records[cur] = json.loads(p.read_text())
+        write_readme(args.dest, records)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
