@@ -238,7 +238,7 @@ def trajectories_command(
                                                 "s, m and a unit wxyz quaternion, world frame, robot base at the origin).")],
     object_: Annotated[str | None, typer.Option(
         "--object", help="Object name, or a set (builtin, heldout, ...): every file runs once per object "
-                         "(default: the stage's object).")] = None,
+                         "(default: soda can).")] = None,
     policy: Annotated[Path | None, typer.Option(help="Policy file (default: the shipped policy).")] = None,
     curriculum: Annotated[str, typer.Option(help="karl or earl.")] = "karl",
     stage: Annotated[int | None, typer.Option(help="Stage whose distribution (time limit, perception) is used "

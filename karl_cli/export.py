@@ -14,7 +14,7 @@ from karl_cli.common import check_output_file, console, handle_errors, print_jso
 def export_command(
     policy: Annotated[str, typer.Argument(help="Policy file (.pt), or a shipped policy's name (karl, earl, ...).")],
     onnx: Annotated[Path, typer.Option("--onnx", help="Write the policy as ONNX here (observation normalisation "
-                                                      "and metadata included); needs karl[onnx].")],
+                                                      "and metadata included); needs the onnx extra.")],
     json_out: Annotated[bool, typer.Option("--json", help="Print the export summary as JSON.")] = False,
 ) -> None:
     """Export a policy as one ONNX graph: raw observation in, action in [-1, 1] out; onnxruntime alone runs it."""

@@ -46,9 +46,9 @@ def main(
 app.command("train", help="Train curriculum stages with PPO (e.g. --stage 0..5).")(train_command)
 app.command("run", help="Run one simulated episode of the pipeline, with video and summary (with --backend: "
                         "the live loop through the robot protocols and the safety layer).")(run_command)
-app.command("sweep", help="Train a curriculum once per seed as Ray tasks (e.g. --seeds 0..4); needs karl[sweep].")(
+app.command("sweep", help="Train a curriculum once per seed as Ray tasks (e.g. --seeds 0..4); needs the sweep extra.")(
     sweep_command)
-app.command("export", help="Export a policy for deployment: ONNX with normalisation and metadata (needs karl[onnx]).")(
+app.command("export", help="Export a policy for deployment: ONNX with normalisation and metadata (needs the onnx extra).")(
     export_command)
 app.add_typer(eval_cli.app, name="eval")
 app.add_typer(bench.app, name="bench")

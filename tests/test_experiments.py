@@ -11,7 +11,10 @@ pytestmark = pytest.mark.slow
 
 def test_every_experiment_loads_with_valid_cells_and_paper_columns():
     exps = load_experiments()
-    assert list(exps) == ["speed", "time-limit", "workspace", "tracking-loss", "ablation"]
+    assert list(exps) == ["speed", "time-limit", "workspace", "tracking-loss", "ablation", "objects"]
+    assert [m.policy for m in exps["speed"].methods] == ["earl", "karl", "pbvs"]  # PBVS is the third method of A-D
+    assert [r.objects for r in exps["objects"].rows] == ["builtin", "heldout"]
+    assert exps["speed"].paper_other["collision"]["karl"][4] == 18.58  # the paper's other outcome columns
     assert len(exps["speed"].rows) == 6 and len(exps["workspace"].rows) == 4
     assert exps["time-limit"].time_limits == (35.0, 30.0, 25.0, 20.0, 15.0, 10.0, 5.0)
     ab = exps["ablation"]

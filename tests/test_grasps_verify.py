@@ -57,10 +57,28 @@ def test_shipped_pools_meet_the_targets():
         assert pool.n_held >= 50, e.name
         assert np.all(pool.held[: pool.n_held]) and not np.any(pool.held[pool.n_held:])
         assert np.all(np.diff(pool.score[: pool.n_held]) <= 1e-12)
-        assert pool.seconds <= 60.0, (e.name, pool.seconds)
+        # the stored bookkeeping agrees with itself: a held grasp held at least its nominal trial, a failed
+        # one ran only that trial and scores 0 (the build time is measured by `karl bench grasps`, not here)
+        assert np.all(pool.trials_held <= pool.trials) and np.all(pool.trials_held[pool.held] >= 1)
+        assert np.all(pool.trials[~pool.held] == 1) and np.all(pool.score[~pool.held] == 0)
         # 200 candidates were asked for; a slim procedural shape may yield fewer collision-free ones
         assert 100 <= len(pool) <= 200, e.name
         assert len(pool) == 200 or e.meta.generator, e.name
+
+
+@pytest.mark.parametrize("name", ["soda can", "cereal box", "toy duck"])
+def test_shipped_verdicts_reproduce_in_physics_today(name):
+    """The stored verdicts are re-checked, not trusted: the best held grasps still hold in a fresh nominal
+    trial and the first failed candidates still fail (the pool was built by the same deterministic trial)."""
+    e = find_object(name)
+    pool = load_grasp_pool(e.grasps_file)
+    rig = GripperRig(load_target(name))
+    held = verify_grasps(rig, pool.T_obj_grasp[:3], pool.width[:3], VerifyConfig(n_perturbed=0))
+    assert held.held.all(), name
+    failed = np.flatnonzero(~pool.held)[:3]
+    if len(failed):
+        res = verify_grasps(rig, pool.T_obj_grasp[failed], pool.width[failed], VerifyConfig(n_perturbed=0))
+        assert not res.held.any(), name
 
 
 @pytest.mark.slow

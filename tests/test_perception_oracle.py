@@ -153,9 +153,19 @@ def test_calibration_statistics_and_writer(tmp_path):
     load_perception_config.cache_clear()
 
 
-def test_builtin_oracle_calibration_is_measured():
+def test_builtin_oracle_calibration_is_measured_and_is_what_the_oracle_samples():
     o = load_perception_config().oracle
     assert "python -m karl.perception.calibration" in o.source and o.n_frames > 0
+    # plausible for a wrist-camera ICP pipeline: mm-level, a few degrees, not a placeholder of zeros
+    assert all(0.0002 < s < 0.02 for s in o.pos_sigma_cam), o.pos_sigma_cam
+    assert all(0.05 < s < 10.0 for s in o.rot_sigma_deg), o.rot_sigma_deg
+    assert 0.0 < o.kept_fraction <= 1.0 and 0.0 <= o.outlier_fraction < 0.5
+    # and the oracle used by training and evaluation draws exactly these (stationary) statistics
+    proc = OracleNoise(20000, np.random.default_rng(5), o)
+    d = np.concatenate([proc.sample() for _ in range(3)])
+    np.testing.assert_allclose(d.mean(0), 0.0, atol=0.05 * np.concatenate([o.pos_sigma_cam, o.rot_sigma_rad]).max())
+    np.testing.assert_allclose(d[:, 0:3].std(0), o.pos_sigma_cam, rtol=0.05)
+    np.testing.assert_allclose(np.rad2deg(d[:, 3:6].std(0)), o.rot_sigma_deg, rtol=0.05)
 
 
 def test_bench_smoke():
@@ -165,6 +175,7 @@ def test_bench_smoke():
         seed=0, frames=8, objects=("box",), patterns=("linear_3",), cold_trials=1, seeded_trials=1
     )
     json.dumps(r)
+    lat = r["latency_ms"]
     for k in (
         "render_depth_seg_median",
         "mask_median",
@@ -173,7 +184,13 @@ def test_bench_smoke():
         "seeded_registration_median",
         "cold_registration_median",
     ):
-        assert r["latency_ms"][k] > 0
+        assert lat[k] > 0
+    # a frame is render + mask + pose of the same frame: never cheaper than its parts
+    assert lat["frame_median"] >= lat["track_median"] and lat["frame_median"] >= lat["perception_share_median"]
+    assert lat["frame_p95"] >= lat["frame_median"]
+    acc = r["accuracy"]["linear_3"]["box"]
+    assert acc["posed_frames"] <= acc["in_view_frames"] <= acc["frames"]
+    assert acc["t_err_median_mm"] < 20.0, acc  # a slow box tracked by ICP: millimetres, not centimetres
     assert set(r["targets"]) >= {
         "slow_t_err_median_mm",
         "slow_kept_fraction",

@@ -11,8 +11,34 @@ pytestmark = pytest.mark.slow
 
 @pytest.mark.parametrize("curriculum", ["karl", "earl", "karl_no_ekf", "earl_ekf"])
 def test_shipped_policy_files_load(curriculum):
+    from karl.control.policy import read_policy_file
+    from karl.control.provenance import weights_checksum
+
     pol = KarlPolicy.load(policy_path(curriculum))
     assert pol.meta["curriculum"] == curriculum
+    data = read_policy_file(policy_path(curriculum))  # checked against their stored weights checksum
+    assert data["weights_sha256"] == weights_checksum(data)
+    assert data["meta"]["provenance"]["obs_layout"] == pol.obs_layout
+
+
+def test_the_physics_judge_holds_nothing_for_a_policy_that_closes_on_air(tmp_path):
+    """The negative control of the band test below: the KARL network with its action head replaced by
+    "arm still, gripper closed" closes again and again away from the object; a judge that always said
+    "held" would score it, the physics judge must not."""
+    import torch
+
+    from karl.control.policy import save_policy_file
+
+    data = torch.load(policy_path("karl"), weights_only=True)
+    state = dict(data["policy_state"])
+    state["action_net.weight"] = torch.zeros_like(state["action_net.weight"])
+    state["action_net.bias"] = torch.tensor([0.0] * 6 + [5.0])  # joints 0, gripper closed
+    save_policy_file(tmp_path / "close.pt", {**{k: v for k, v in data.items() if k not in ("format", "weights_sha256")},
+                                             "policy_state": state})
+    res = evaluate_stage(5, curriculum="karl", policy=tmp_path / "close.pt", episodes=4, n_envs=4, seed=123,
+                         judge="physics", objects="cylinder")
+    assert res["closures_per_episode"] >= 1.0  # closures did happen and were judged
+    assert res["success_pct"] == 0.0, res
 
 
 def test_karl_policy_on_the_real_task_matches_its_measured_baseline():

@@ -254,3 +254,143 @@ def test_close_rule_and_thresholds_are_validated():
         load_env_config().replace(close_min_alignment=1.5)
     with pytest.raises(ConfigError):
         load_env_config().replace(close_max_penetration=-0.001)
+
+
+def test_a_failed_closure_reopens_and_a_retry_on_the_grasp_succeeds():
+    """Close at once (far from the object): the closure fails and reopens; PBVS then drives to the grasp
+    and closes again, and that retry ends the episode as a success (two closures, one failed attempt)."""
+    cfg = load_env_config().replace(object_start="near", motions={"static": 1.0}, episode_time=25.0,
+                                    tracking_failure_after=3.0)
+    sim = BatchedEnv(4, cfg, seed=2)
+    a = np.zeros((4, 7))
+    a[:, 6] = 1.0
+    sim.step(a)
+    assert np.all(sim.phase == PHASE_CLOSING)
+    done = np.zeros(4, bool)
+    outcome = np.zeros(4, int)
+    for _ in range(cfg.max_steps - 1):
+        r = sim.step(PBVSController().act(sim))
+        new = (r.terminated | r.truncated) & ~done
+        outcome[new] = sim.outcome[new]
+        done |= new
+        if done.all():
+            break
+    ok = outcome == OUTCOME_SUCCESS
+    assert ok.mean() >= 0.5, outcome
+    assert np.all(sim.attempts[ok] >= 1) and np.all(sim.closures[ok] >= 2)  # the failure, then the retry
+
+
+def test_losing_the_view_ends_the_episode_as_a_tracking_failure_after_the_limit():
+    """The arm swings away from a static object: the object leaves the view and, with no pose for more
+    than ``tracking_failure_after`` s, the episode terminates (not truncates) as a tracking failure."""
+    for after in (1.0, 2.0):
+        cfg = load_env_config().replace(motions={"static": 1.0}, tracking_failure_after=after,
+                                        terminate_on_collision=False, episode_time=8.0, object_start="near")
+        sim = BatchedEnv(4, cfg, seed=0)
+        a = np.zeros((4, 7))
+        a[:, 0], a[:, 6] = 1.0, -1.0  # base joint at full speed, gripper open
+        first_lost, t_end = np.full(4, np.nan), np.full(4, np.nan)
+        for k in range(cfg.max_steps):
+            r = sim.step(a)
+            t = (k + 1) * cfg.dt
+            first_lost = np.where(np.isnan(first_lost) & ~sim.visible, t, first_lost)
+            assert not r.truncated.any()
+            ends = r.terminated & np.isnan(t_end)
+            assert np.all(sim.outcome[ends] == OUTCOME_TRACKING)
+            t_end[ends] = t
+            if not np.isnan(t_end).any():
+                break
+        np.testing.assert_allclose(t_end - first_lost, after, atol=1e-9)
+    # without the limit the same swing runs to the time limit
+    cfg = cfg.replace(tracking_failure_after=-1.0, episode_time=3.0)
+    _, outcomes = _hold_still(cfg.replace(motions={"static": 1.0}), 2)
+    assert np.all(outcomes == OUTCOME_TIMEOUT)
+
+
+def _blackout_run(source: str, n: int = 3):
+    cfg = load_env_config().replace(motions={"linear": 1.0}, blackout_prob=1.0, blackout_start=[0.4, 0.8],
+                                    blackout_time=[0.6, 1.2], tracking_failure_after=-1.0,
+                                    terminate_on_collision=False, episode_time=2.5, object_start="near",
+                                    lost_pose_source=source)
+    sim = BatchedEnv(n, cfg, seed=4)
+    a = np.zeros((n, 7))
+    a[:, 6] = -1
+    log = []
+    for k in range(cfg.max_steps):
+        sim.step(a)
+        log.append(((k + 1) * cfg.dt, sim.visible.copy(), sim.lost_time.copy(), sim.T_world_obj_est[:, :3, 3].copy(),
+                    sim.T_world_obj_true[:, :3, 3].copy()))
+    return sim, log
+
+
+def test_the_blackout_window_and_the_pose_source_while_out_of_view():
+    """Inside each env's blackout window [start, end) the mask is gone (and only there); meanwhile the
+    observed pose is the EKF's prediction (KARL, moving on with the estimated velocity) or the last seen
+    pose (EARL, frozen), on the same episodes."""
+    runs = {src: _blackout_run(src) for src in ("ekf", "last")}
+    err_end = {}
+    for src, (sim, log) in runs.items():
+        start, end = sim.blackout[:, 0], sim.blackout[:, 1]
+        assert np.all(end - start >= 0.6 - 1e-9) and np.all(end - start <= 1.2 + 1e-9)
+        last_seen = None
+        for t, vis, lost, est, _ in log:
+            inside = (t >= start - 1e-9) & (t < end - 1e-9)
+            np.testing.assert_array_equal(vis, ~inside)
+            if last_seen is None:
+                last_seen = (t, est.copy())
+            seen_t = np.where(vis, t, last_seen[0])
+            np.testing.assert_allclose(lost, np.where(vis, 0.0, t - seen_t), atol=1e-9)
+            if src == "last":
+                np.testing.assert_array_equal(est[~vis], last_seen[1][~vis])  # frozen at the last sighting
+            last_seen = (seen_t, np.where(vis[:, None], est, last_seen[1]))
+        # the estimate's error on the last blind step of each env
+        err = []
+        for i in range(len(start)):
+            t_last = max(t for t, vis, *_ in log if not vis[i])
+            _, _, _, est, true = next(x for x in log if x[0] == t_last)
+            err.append(np.linalg.norm(est[i] - true[i]))
+        err_end[src] = np.array(err)
+    np.testing.assert_array_equal(runs["ekf"][1][5][4], runs["last"][1][5][4])  # same episodes
+    est_ekf = np.array([x[3] for x in runs["ekf"][1]])
+    blind = ~np.array([x[1] for x in runs["ekf"][1]])
+    moved = np.linalg.norm(np.diff(est_ekf, axis=0), axis=2)[blind[1:] & blind[:-1]]
+    assert np.all(moved > 1e-4)  # the EKF's prediction moves on while blind
+    assert np.all(err_end["ekf"] < 0.5 * err_end["last"]), err_end
+
+
+def test_reward_terms_inside_the_env_follow_the_documented_formulas():
+    """Every weighted term the env returns, recomputed here from the env's own state with the formulas of
+    karl.task.rewards written out (φ(d) = 1 − tanh(5 d), ψ = φ(d)(1 − tanh(2 θ)), 0.35 m, 0.12 m), and
+    their sum is the reward."""
+    from karl.task.rewards import DEFAULT_WEIGHTS as W
+
+    cfg = load_env_config().replace(terminate_on_collision=False, episode_time=6.0, object_start="near")
+    sim = BatchedEnv(8, cfg, seed=7)
+    rng = np.random.default_rng(1)
+    phi = lambda d: 1.0 - np.tanh(5.0 * d)  # noqa: E731
+    psi = lambda d, th: phi(d) * (1.0 - np.tanh(2.0 * th))  # noqa: E731
+    seen = {k: False for k in ("dist_over", "collision", "view", "move", "gripper_penalty")}
+    for k in range(40):
+        d0, th0 = sim.dist.copy(), sim.rot_err.copy()
+        a = rng.uniform(-1, 1, (8, 7))
+        a[:, 6] = 1.0 if k == 0 else -1.0  # one closure far from the object, on the first step
+        was_closing = sim.phase == PHASE_CLOSING
+        r = sim.step(a)
+        d, th = sim.dist, sim.rot_err
+        failed = was_closing & (sim.phase == PHASE_REOPENING)
+        expect = {
+            "grasp": np.zeros(8),
+            "dist": W.dist * (phi(d) - phi(d0)),
+            "dist_over": -W.dist_over * (d > 0.35),
+            "align": W.align * (psi(d, th) - psi(d0, th0)),
+            "collision": -W.collision * sim.collision,
+            "view": -W.view * ~sim.visible,
+            "gripper_penalty": -W.gripper_penalty * failed,
+            "move": -W.move * (d < 0.12) * np.mean(sim.qvel**2, axis=1),
+        }
+        for name, v in expect.items():
+            np.testing.assert_allclose(r.terms[name], v, atol=1e-9, err_msg=f"{name} at step {k}")
+            if name in seen:
+                seen[name] |= bool(np.any(v != 0))
+        np.testing.assert_allclose(r.reward, sum(r.terms.values()), rtol=1e-6, atol=1e-6)
+    assert seen["gripper_penalty"] and seen["move"], seen  # the rarer terms were exercised

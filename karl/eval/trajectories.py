@@ -4,8 +4,8 @@ Every ``*.csv`` file of the folder (sorted by name, not recursive) is a trajecto
 (:mod:`karl.sim.trajectory_file`) the object follows for a whole episode of the chosen stage's
 distribution (default: the curriculum's last stage), with the policy's own method settings
 (:func:`karl.eval.stage_eval.method_settings`).  All files are read and checked before the first
-episode, so a bad file fails the command at once, in one line.  With several objects (a name list
-or a set, ``--object``) every file runs once per object.  Episode keys are ``(seed, object index,
+episode, so a bad file fails the command at once, in one line.  The object is :data:`DEFAULT_OBJECT`
+unless named; with several (a name list or a set, ``--object``) every file runs once per object.  Episode keys are ``(seed, object index,
 0)``: every file meets the same arm start and perception noise, so files compare on their motion.
 
 The result (JSON-able) holds one record per (file, object) — outcome, time to grasp (s), closures,
@@ -24,6 +24,9 @@ import numpy as np
 from karl.errors import KarlError
 from karl.eval.episodes import EvalResult, policy_controller, run_episodes, summarise
 from karl.task.outcomes import OUTCOME_NAMES
+
+#: The object when none is named (``karl run``'s default; a stage's own object is a whole set).
+DEFAULT_OBJECT = "soda can"
 
 
 def trajectory_files(folder: str | Path) -> list[Path]:
@@ -63,7 +66,7 @@ def evaluate_trajectories(
     path = Path(policy) if policy else default_policy_path(curriculum)
     pol = KarlPolicy.load(path)
     cfg = method_settings(st.env_config(), pol.meta, pol.obs_layout).replace(judge=judge)
-    names = resolve_objects(objects) if objects else [cfg.object]
+    names = resolve_objects(objects or DEFAULT_OBJECT)
     for name in names:
         spec = load_object(name)
         for traj in trajs:

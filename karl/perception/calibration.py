@@ -212,11 +212,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--objects", nargs="*", default=None, help="object names (default: %s)" % ", ".join(DEFAULT_OBJECTS)
     )
-    ap.add_argument("--mask", choices=("sensor", "gt"), default="sensor", help="mask source (default: sensor)")
+    ap.add_argument("--mask", choices=("sensor", "gt"), default="sensor", help="mask source (default sensor)")
     ap.add_argument("--dry-run", action="store_true", help="print the statistics, do not write the config")
     ap.add_argument("--json", type=Path, default=None, help="also write the statistics to this JSON file")
     a = ap.parse_args(argv)
-    stats = measure(seed=a.seed, frames=a.frames, objects=tuple(a.objects) if a.objects else None, mask=a.mask)
+    objects = tuple(a.objects) if a.objects else None
+    stats = measure(seed=a.seed, frames=a.frames, objects=objects, mask=a.mask)
     cmd = f"python -m karl.perception.calibration --seed {a.seed} --frames {a.frames} --mask {a.mask}"
     if a.objects:
         cmd += " --objects " + " ".join(repr(o) for o in a.objects)

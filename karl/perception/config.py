@@ -209,7 +209,8 @@ class SegmentationConfig:
     fit_iterations: int
     """ICP iterations of that check's refinement."""
     fit_min_score: float
-    """A candidate whose quick-registration score is below this is not the object."""
+    """A candidate whose quick registration scores below this (depth/mask consistency² × the
+    fitted model's in-image fraction) is not the object."""
     fit_memory_frames: int
     """A failed candidate is skipped for this many frames ..."""
     fit_memory_radius: float
@@ -225,9 +226,13 @@ class SegmentationConfig:
         if self.plane not in PLANE_SOURCES:
             raise ConfigError(f"segmentation.plane must be one of {PLANE_SOURCES} (got {self.plane!r})")
         if self.ransac_iterations < 1 or self.ransac_points < 3 or self.robot_dilate_px < 0:
-            raise ConfigError("segmentation: need ransac_iterations ≥ 1, ransac_points ≥ 3, robot_dilate_px ≥ 0")
+            raise ConfigError(
+                "segmentation: need ransac_iterations ≥ 1, ransac_points ≥ 3, robot_dilate_px ≥ 0"
+            )
         if not 0 <= self.min_track_overlap <= 1 or self.jump_min <= 0 or self.colour_sigma <= 0:
-            raise ConfigError("segmentation: need 0 ≤ min_track_overlap ≤ 1, jump_min > 0, colour_sigma > 0")
+            raise ConfigError(
+                "segmentation: need 0 ≤ min_track_overlap ≤ 1, jump_min > 0, colour_sigma > 0"
+            )
 
 
 @dataclass(frozen=True)

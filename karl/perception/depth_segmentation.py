@@ -117,7 +117,12 @@ class RobotDepthRenderer:
         }
         K, w, h = camera.K, camera.width, camera.height
         sides = np.array(  # inward normals of the frustum's four side planes (OpenCV camera frame)
-            [[K[0, 0], 0.0, K[0, 2]], [-K[0, 0], 0.0, w - K[0, 2]], [0.0, K[1, 1], K[1, 2]], [0.0, -K[1, 1], h - K[1, 2]]]
+            [
+                [K[0, 0], 0.0, K[0, 2]],
+                [-K[0, 0], 0.0, w - K[0, 2]],
+                [0.0, K[1, 1], K[1, 2]],
+                [0.0, -K[1, 1], h - K[1, 2]],
+            ]
         )
         self._sides = sides / np.linalg.norm(sides, axis=1, keepdims=True)
         self._hand_model = copy.copy(self._model)
@@ -276,15 +281,16 @@ def fit_table_plane(
     nn = np.linalg.svd(inl - c, full_matrices=False)[2][2]  # least-squares normal of the inliers
     nn = nn if nn @ (-c) > 0 else -nn
     fit = Plane(nn, float(-nn @ c), True, len(inl))
-    if prior is not None and (
-        nn @ prior.n < np.cos(np.deg2rad(cfg.plane_max_tilt_deg)) or abs(prior.n @ c + prior.d) > cfg.plane_window
-    ):
+    tilted = prior is not None and nn @ prior.n < np.cos(np.deg2rad(cfg.plane_max_tilt_deg))
+    if tilted or (prior is not None and abs(prior.n @ c + prior.d) > cfg.plane_window):
         return prior
     return fit
 
 
 # ---------------------------------------------------------------------------------------- clusters
-def depth_clusters(depth: np.ndarray, fg: np.ndarray, cfg: SegmentationConfig) -> tuple[np.ndarray, np.ndarray]:
+def depth_clusters(
+    depth: np.ndarray, fg: np.ndarray, cfg: SegmentationConfig
+) -> tuple[np.ndarray, np.ndarray]:
     """Connected regions of ``fg`` (H, W) bool, cut where the depth (H, W, m) jumps.
 
     Two 8-neighbours join when their depths differ by less than max(jump_min, jump_rel × z).
@@ -376,8 +382,9 @@ class ClusterScore:
     fits: bool
     """Passes the size gate and, when it applies, the temporal gate."""
     model_fit: float = float("nan")
-    """Score of a quick registration of the object's model on the cluster (ICP fitness ×
-    depth/mask consistency²; detection without a prior only), NaN when not run."""
+    """How well a quick registration of the object's model explains the cluster: depth/mask
+    consistency² × the part of the fitted model inside the image (0 when ICP's inlier fraction is
+    below ``registration.min_score``); detection without a prior only, NaN when not run."""
 
 
 def score_clusters(
@@ -425,7 +432,8 @@ def score_clusters(
             col = rgb[px[:, 1], px[:, 0]].astype(float).mean(0)
             dist = np.linalg.norm(col / max(col.sum(), 1e-9) - shape.chroma)
             colour = float(np.exp(-0.5 * (dist / cfg.colour_sigma) ** 2) ** cfg.colour_weight)
-        out.append(ClusterScore(k, len(Pk), extent, size, temporal, colour, size * temporal * colour, bool(fits)))
+        total = size * temporal * colour
+        out.append(ClusterScore(k, len(Pk), extent, size, temporal, colour, total, bool(fits)))
     return out
 
 
@@ -526,7 +534,8 @@ class DepthMaskTracker:
         Twc = None if frame.T_world_cam is None else np.asarray(frame.T_world_cam, float)
         P_grid = backproject(depth, K, grid & ok & ~rob)
         plane = fit_table_plane(P_grid, Twc, self.cfg, self.noise, self.rng)
-        # height above the plane of every pixel: h = z (n · ray(u, v)) + d, ray = ((u−cx)/fx, (v−cy)/fy, 1)
+        # height above the plane of every pixel: h = z (n · ray(u, v)) + d,
+        # ray = ((u − cx)/fx, (v − cy)/fy, 1)
         rx = (np.arange(W) - K[0, 2]) / K[0, 0]
         ry = (np.arange(Hh) - K[1, 2]) / K[1, 1]
         n_ray = (plane.n[0] * rx[None, :] + plane.n[1] * ry[:, None] + plane.n[2]).astype(np.float32)
@@ -542,7 +551,8 @@ class DepthMaskTracker:
             return Segment(None, reason, plane, timing=tm)
         P, pix = backproject(depth, K, (labels >= 0) & (labels < n_big), return_pixels=True)
         gate = prior_T_cam_obj is not None and self.lost_frames < self.cfg.redetect_frames
-        margin = min(self.cfg.track_margin + self.cfg.track_margin_growth * self.lost_frames, self.cfg.track_margin_max)
+        c = self.cfg
+        margin = min(c.track_margin + c.track_margin_growth * self.lost_frames, c.track_margin_max)
         scores = score_clusters(
             labels,
             n_big,
@@ -572,8 +582,8 @@ class DepthMaskTracker:
     def _model_fit(
         self, frame: RgbdFrame, labels: np.ndarray, fit: list[ClusterScore], Twc: np.ndarray | None
     ) -> list[ClusterScore]:
-        """The clusters of ``fit`` a quick registration of the model explains (score ≥
-        ``fit_min_score``), their ``total`` multiplied by that score.
+        """The clusters of ``fit`` a quick registration of the model explains
+        (:attr:`ClusterScore.model_fit` ≥ ``fit_min_score``), their ``total`` multiplied by it.
 
         A cluster that fails is remembered by its world-frame centroid for ``fit_memory_frames``
         frames and skipped meanwhile (the shelf and the wall do not move), so a long search
@@ -607,8 +617,13 @@ class DepthMaskTracker:
             # a fit the image border cuts (a fragment of the shelf at the edge) cannot be refuted
             # by the depth beyond the border: weigh it by the part of the model inside the image
             inside = 0.0 if T is None else in_image_fraction(np.asarray(T), self._fit_reg.cloud, frame)
-            sc.model_fit = float(r.fitness) * inside
-            import logging; logging.getLogger("dbg").warning("fit %s %s %s %s", sc.n_pixels, r.extras.get("icp_fitness"), r.extras.get("consistency"), inside)
+            # the model's silhouette must agree with the depth around the cluster (consistency: a
+            # fragment of a larger surface leaves model points off the mask at matching depth, or
+            # in front of farther depth); the ICP inlier fraction only has to pass registration's
+            # bar (it is low for large objects in noisy depth even at the right pose)
+            cons, icp_fit = r.extras.get("consistency", 0.0), r.extras.get("icp_fitness", 0.0)
+            ok_icp = icp_fit >= self.pcfg.registration.min_score
+            sc.model_fit = float(cons**2 * inside) if ok_icp else 0.0
             if sc.model_fit >= c.fit_min_score:
                 sc.total *= sc.model_fit
                 out.append(sc)
@@ -640,7 +655,8 @@ class DepthMaskTracker:
         if seg.mask is None:
             return Detection(name=name, mask=None, reason=seg.reason)
         best = max((s for s in seg.scores if s.fits), key=lambda s: s.total)
-        return Detection(name=name, mask=seg.mask, box=mask_box(seg.mask), n_pixels=int(seg.mask.sum()), score=best.total)
+        n = int(seg.mask.sum())
+        return Detection(name=name, mask=seg.mask, box=mask_box(seg.mask), n_pixels=n, score=best.total)
 
     def init(self, frame: RgbdFrame, detection: Detection) -> MaskResult:
         """Start tracking the detected object (its mask is this frame's)."""

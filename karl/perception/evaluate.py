@@ -165,7 +165,9 @@ class PerceptionSim:
         """(H, W) bool: the object's pixels in the frame's segmentation (ground truth)."""
         return np.isin(frame.geom_ids, self.geom_ids)
 
-    def perception(self, mask: str = "sensor", cfg: PerceptionConfig | None = None, seed: int = 0) -> RenderedPerception:
+    def perception(
+        self, mask: str = "sensor", cfg: PerceptionConfig | None = None, seed: int = 0
+    ) -> RenderedPerception:
         """The rendered perception of this scene's object, its mask from ``mask`` (``sensor``/``gt``)."""
         return build_perception(
             self.obj, mask, camera=self.camera, data=self.data, object_geoms=self.geom_ids, cfg=cfg, seed=seed
@@ -173,9 +175,8 @@ class PerceptionSim:
 
     def sensor_masks(self, cfg: PerceptionConfig | None = None, seed: int = 0) -> DepthMaskTracker:
         """A sensor-data mask tracker for this scene (the robot rendered from :attr:`data`)."""
-        return DepthMaskTracker(
-            self.obj, RobotDepthRenderer(self.camera, self.data), cfg=cfg, noise=self.camera.cfg.depth_noise, seed=seed
-        )
+        robot = RobotDepthRenderer(self.camera, self.data)
+        return DepthMaskTracker(self.obj, robot, cfg=cfg, noise=self.camera.cfg.depth_noise, seed=seed)
 
     def close(self) -> None:
         self.camera.close()
@@ -412,6 +413,7 @@ def registration_trials(
         T_w = _random_view_pose(sim, rng, upright=i % 2 == 0)
         sim.set_state(T_w, sim.home + CAMERA_SWAY_AMPLITUDE * rng.uniform(-1, 1, 6))
         frame = sim.render(rng)
+        ok = valid_depth(frame.depth)
         truth = sim.gt_mask(frame)
         m = truth if segmenter is None else segmenter.segment(frame).mask
         T_gt = invert(frame.T_world_cam) @ T_w
@@ -424,7 +426,7 @@ def registration_trials(
             )
         r = reg.register(frame, m, prior)
         rec = {
-            "mask_iou": mask_iou(None if m is None else m & valid_depth(frame.depth), truth & valid_depth(frame.depth)),
+            "mask_iou": mask_iou(None if m is None else m & ok, truth & ok),
             "ms": r.ms,
             "ok": r.ok,
             "reason": r.reason,

@@ -262,5 +262,6 @@ def build_perception(
         return RenderedPerception(obj, {obj.name: object_geoms}, cfg=cfg)
     from karl.perception.depth_segmentation import DepthMaskTracker, RobotDepthRenderer
 
-    masks = DepthMaskTracker(obj, RobotDepthRenderer(camera, data), cfg=cfg, noise=camera.cfg.depth_noise, seed=seed)
+    robot = RobotDepthRenderer(camera, data)
+    masks = DepthMaskTracker(obj, robot, cfg=cfg, noise=camera.cfg.depth_noise, seed=seed)
     return RenderedPerception(obj, cfg=cfg, masks=masks)

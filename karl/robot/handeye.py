@@ -328,7 +328,10 @@ def calibrate(
     A, B, corners = [], [], []
     try:
         for k, T_base_cam in enumerate(view_poses(T_base_cam0, p_center[:3], v)):
-            q_goal, err = solve_ik(T_base_cam @ invert(T_flange_cam_nominal), start)
+            T_goal = T_base_cam @ invert(T_flange_cam_nominal)
+            q_goal, err = solve_ik(T_goal, start)
+            if err > 1e-5:  # a second start: where the arm is now (the previous view)
+                q_goal, err = solve_ik(T_goal, robot.joint_state().q)
             if err > 1e-5:
                 log.warning("view %d: no IK solution (residual %.2e), skipped", k, err)
                 continue
