@@ -10,7 +10,7 @@ import typer
 from karl.control.curriculum import load_curriculum
 from karl.control.sweep import SWEEP_FILE, parse_seeds, run_sweep
 from karl.control.train import parse_stage_range
-from karl_cli.common import check_output_dir, console, handle_errors, print_json
+from karl_cli.common import check_counts, check_output_dir, console, handle_errors, print_json
 
 
 @handle_errors
@@ -37,12 +37,7 @@ def sweep_command(
     seed_list = parse_seeds(seeds)
     cur = load_curriculum(curriculum)
     stages = parse_stage_range(stage, len(cur.stages)) if stage is not None else None
-    if steps is not None and steps <= 0 or envs is not None and envs <= 0:
-        raise KarlError(f"--steps and --envs must be positive (got {steps}, {envs})")
-    if checkpoint_every <= 0:
-        raise KarlError(f"--checkpoint-every must be positive (got {checkpoint_every})")
-    if num_cpus is not None and num_cpus <= 0:
-        raise KarlError(f"--num-cpus must be positive (got {num_cpus})")
+    check_counts(steps=steps, envs=envs, checkpoint_every=checkpoint_every, num_cpus=num_cpus)
     out = out or Path("runs") / "sweep" / curriculum
     check_output_dir(out)
 

@@ -1,7 +1,7 @@
 """Ship the real-task runs of scripts/train_real_task.sh into assets/policies/, with their records.
 
     .venv/bin/python scripts/ship_real_task.py [--episodes 500] [--seed 9000] [--runs runs/real]
-                                               [--only karl,earl] [--choose 0]
+                                               [--only karl,earl] [--choose 0] [--from-report DIR | --no-eval]
 
 For each curriculum with finished runs (``runs/real/<curriculum>_s<seed>/``, every stage's
 ``summary.json`` present) this script
@@ -11,7 +11,9 @@ For each curriculum with finished runs (``runs/real/<curriculum>_s<seed>/``, eve
 2. copies its last stage's policy to ``assets/policies/<curriculum>.pt`` through
    :func:`karl.control.ship.ship_policy` (weights checksum and provenance added);
 3. evaluates the shipped file on its final stage's distribution, physics-judged, over the built-in objects
-   and over the held-out shapes (``--episodes`` each, evaluation seed ``--seed``), and writes the record
+   and over the held-out shapes (``--episodes`` each, evaluation seed ``--seed``) — or takes those two rows
+   from the per-object table of a ``karl eval all`` report (``--from-report DIR``: ``objects.json``, the same
+   distribution, evaluated after shipping) — and writes the record
    ``assets/policies/<curriculum>.json``: the training commands, seeds, steps and wall time per stage, git
    commit and config hashes (provenance), and every evaluation number with its conditions;
 4. rewrites ``assets/policies/README.md`` from the records.
@@ -59,6 +61,42 @@ def median_seed(runs: dict[int, Path]) -> int:
     return final[(len(final) - 1) // 2][1]
 
 
+def evaluate(cur: str, target: Path, n_stages: int, args: argparse.Namespace) -> dict:
+    """The shipped file on its final stage's distribution, built-in objects and held-out shapes."""
+    evaluation = {}
+    for label, objects in (("built-in objects", "builtin"), ("held-out shapes", "heldout")):
+        t0 = time.perf_counter()
+        res = evaluate_stage(n_stages - 1, policy=target, curriculum=cur, episodes=args.episodes, seed=args.seed,
+                             n_envs=args.envs, judge="physics", objects=objects)
+        res["eval_wall_s"] = time.perf_counter() - t0
+        res["command"] = (f"karl eval stage {n_stages - 1} --curriculum {cur} --policy {target.name} "
+                          f"--object {objects} --episodes {args.episodes} --seed {args.seed} --judge physics")
+        evaluation[label] = res
+        print(f"{cur}, {label}: success {res['success_pct']:.1f} %", file=sys.stderr)
+    return evaluation
+
+
+def report_evaluation(report: Path, cur: str, target: Path) -> dict:
+    """The rows of ``report/objects.json`` for method ``cur``, checked to be of the shipped file."""
+    from karl.control.policy import read_policy_file
+
+    table = json.loads((report / "objects.json").read_text())
+    run = json.loads((report / "run.json").read_text())
+    sha = read_policy_file(target)["weights_sha256"]
+    evaluated = [p for p in run.get("policies", []) if Path(p["file"]).name == target.name]
+    if evaluated and evaluated[0].get("weights_sha256") not in (None, sha):
+        raise SystemExit(f"{report} evaluated another {target.name} than the one shipped now; rerun karl eval all")
+    out = {}
+    for cell in table["rows"]:
+        if cell["method"] == cur:
+            out[cell["row"]] = {**cell, "conditions": table["conditions"], "seed": table["seed"],
+                                "judge": table["judge"], "command": f"karl eval all --out {report} (objects table)",
+                                "episodes_per_row": table["episodes_per_row"]}
+    if not out:
+        raise SystemExit(f"{report}/objects.json has no rows for {cur}")
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--runs", type=Path, default=ROOT / "runs" / "real")
@@ -68,6 +106,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--envs", type=int, default=128)
     ap.add_argument("--only", default=",".join(CURRICULA))
     ap.add_argument("--choose", type=int, default=None, help="training seed to ship (default: the median)")
+    ap.add_argument("--from-report", type=Path, default=None, help="take the evaluation from DIR/objects.json")
+    ap.add_argument("--no-eval", action="store_true", help="ship and write the record without an evaluation")
     args = ap.parse_args(argv)
     records = {}
     for cur in [c.strip() for c in args.only.split(",") if c.strip()]:
@@ -80,15 +120,10 @@ def main(argv: list[str] | None = None) -> int:
         target = ship_policy(run, cur, args.dest)
         n_stages = len(stage_summaries(run))
         evaluation = {}
-        for label, objects in (("built-in objects", "builtin"), ("held-out shapes", "heldout")):
-            t0 = time.perf_counter()
-            res = evaluate_stage(n_stages - 1, policy=target, curriculum=cur, episodes=args.episodes, seed=args.seed,
-                                 n_envs=args.envs, judge="physics", objects=objects)
-            res["eval_wall_s"] = time.perf_counter() - t0
-            res["command"] = (f"karl eval stage {n_stages - 1} --curriculum {cur} --policy {target.name} "
-                              f"--object {objects} --episodes {args.episodes} --seed {args.seed} --judge physics")
-            evaluation[label] = res
-            print(f"{cur} seed {chosen}, {label}: success {res['success_pct']:.1f} %", file=sys.stderr)
+        if args.from_report is not None:
+            evaluation = report_evaluation(args.from_report, cur, target)
+        elif not args.no_eval:
+            evaluation = evaluate(cur, target, n_stages, args)
         record_path = args.dest / f"{cur}.json"
         record = json.loads(record_path.read_text())
         record["evaluation"] = evaluation
@@ -97,6 +132,12 @@ def main(argv: list[str] | None = None) -> int:
                                              "total_steps": sum(x["steps"] for x in stage_summaries(d)),
                                              "total_wall_s": sum(x["wall_s"] for x in stage_summaries(d))}
                                     for s, d in runs.items()}
+        stages = f"0..{n_stages - 1}"
+        record["commands"] = [
+            f"bash scripts/train_real_task.sh {chosen} {cur}",
+            f"# = karl train --stage {stages} --curriculum {cur} --seed {chosen} --out runs/real/{cur}_s{chosen} "
+            f"(re-run with --resume after every stop)",
+        ]
         record["shipped_seed"] = chosen
         record["shipped_because"] = ("the only finished training seed" if len(runs) == 1 else
                                      "median final-stage training success among the finished seeds"

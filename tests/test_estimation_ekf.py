@@ -22,7 +22,6 @@ from karl.estimation.ekf import _exp, _log, _qmul, _rot_jl_rows
 from karl.estimation.model import process_noise, rot_and_left_jacobian
 from karl.geometry import (
     make_T,
-    mat_to_quat,
     quat_conj,
     quat_mul,
     quat_to_rotvec,

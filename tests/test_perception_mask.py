@@ -5,22 +5,11 @@ import pytest
 
 from karl.errors import KarlError
 from karl.geometry import make_T
-from karl.objects import primitive_object
-from karl.perception.evaluate import PerceptionSim
 from karl.perception.mask import SegmentationDetector, SegmentationMaskTracker, mask_box
 from karl.perception.protocols import Detector, MaskTracker, Reason
 from karl.perception.rendered import NOT_STARTED, RenderedPerception
 
 RNG = np.random.default_rng(0)
-
-
-@pytest.fixture(scope="module")
-def sims():
-    box = primitive_object("box")
-    s, c = PerceptionSim(box), PerceptionSim(box, scene="complex")
-    yield s, c
-    s.close()
-    c.close()
 
 
 def _pose(p):

@@ -92,21 +92,58 @@ def test_curriculum_with_bad_stage_override_fails_at_load(tmp_path: Path):
         load_curriculum(path=bad)
 
 
-def test_ablation_variants_change_only_the_lost_pose_source_and_budgets(tmp_path: Path):
+def test_ablation_variants_change_only_what_is_lost_with_the_ekf_and_keep_the_budgets(tmp_path: Path):
     karl, no_ekf = load_curriculum("karl"), load_curriculum("karl_no_ekf")
     earl, earl_ekf = load_curriculum("earl"), load_curriculum("earl_ekf")
     assert no_ekf.ppo == karl.ppo and len(no_ekf.stages) == 6 and len(earl_ekf.stages) == 3
-    # No EKF: last seen pose, cold re-registration only, no guard; Old Cur.: EKF, seeded re-registration, guard
-    changed = {"karl_no_ekf": dict(lost_pose_source="last", max_seeded_attempts=0, grasp_guard=False),
-               "earl_ekf": dict(lost_pose_source="ekf", reacquire="reregister", grasp_guard=True)}
+    # No EKF: last seen pose, cold re-registration only, no guard, no recovery view (it is placed by the EKF's
+    # uncertainty); Old Cur.: EKF, seeded re-registration, guard, recovery view
+    changed = {"karl_no_ekf": dict(lost_pose_source="last", max_seeded_attempts=0, grasp_guard=False,
+                                   lost_target="grasp"),
+               "earl_ekf": dict(lost_pose_source="ekf", reacquire="reregister", grasp_guard=True, lost_target="view")}
     for a, b in ((karl, no_ekf), (earl, earl_ekf)):
         for sa, sb in zip(a.stages, b.stages):
             ea, eb = sa.env_config(), sb.env_config()
             assert all(getattr(eb, k) == v for k, v in changed[b.name].items())
             assert eb.replace(**{k: getattr(ea, k) for k in changed[b.name]}) == ea  # nothing else differs
             assert sb.reward == sa.reward and sb.promote_success == sa.promote_success
-    assert [s.steps for s in no_ekf.stages][-1] == 15_000_000 and earl_ekf.stages[-1].steps == 18_250_000
+    # every method has the same total budget (20 M env steps at most)
+    assert {sum(s.steps for s in c.stages) for c in (karl, no_ekf, earl, earl_ekf)} == {20_000_000}
     bad = tmp_path / "v.toml"
     bad.write_text('version = 1\nbase = "karl"\nsteps = { "9" = 10 }\n')
     with pytest.raises(ConfigError, match="does not have"):
         load_curriculum(path=bad)
+
+
+def test_stage_promotion_needs_the_full_window_the_rate_and_the_minimum_steps():
+    """StageCallback's rule: stop (promoted) once ``window`` episodes are in, their success rate reaches
+    ``promote_success`` and ``min_steps`` are done; stop (not promoted) at the budget; otherwise go on."""
+    import dataclasses
+
+    from karl.control.train import StageCallback
+
+    stage = dataclasses.replace(load_curriculum("karl").stage(0), window=10, promote_success=0.8, min_steps=1000)
+    cb = StageCallback(stage, budget=5000, save=lambda checkpoint: None, checkpoint_every=10**9, on_progress=None)
+
+    def episodes(*successes: bool, at: int) -> bool:
+        cb.num_timesteps = at
+        cb.locals = {"infos": [{"outcome": "success" if ok else "collision", "is_success": ok, "episode": {"l": 40},
+                                "reward_terms": dict.fromkeys(TERM_NAMES, 0.0)} for ok in successes]}
+        return cb._on_step()
+
+    assert episodes(*[True] * 9, at=1200)  # 9 of 10 episodes in the window: not yet
+    assert episodes(at=1300)  # a step without finished episodes changes nothing
+    assert not episodes(False, at=1400) and cb.promoted  # window full: 9/10 ≥ 0.8 after min_steps
+    assert cb.success_rate == pytest.approx(0.9)
+
+    cb = StageCallback(stage, budget=5000, save=lambda checkpoint: None, checkpoint_every=10**9, on_progress=None)
+    assert episodes(*[True] * 10, at=500)  # rate 1.0, but before min_steps
+    assert episodes(*[False] * 3, at=1100)  # after min_steps the rolling rate is 7/10 < 0.8
+    assert cb.success_rate == pytest.approx(0.7) and not cb.promoted
+    assert episodes(*[True] * 7, at=1150) and cb.success_rate == pytest.approx(0.7)  # the failures still in
+    assert not episodes(True, at=1200) and cb.promoted  # one failure rolled out: 8/10, the bound is inclusive
+
+    cb = StageCallback(stage, budget=5000, save=lambda checkpoint: None, checkpoint_every=10**9, on_progress=None)
+    assert episodes(*[False] * 20, at=4000)
+    assert not episodes(False, at=5000) and not cb.promoted  # the budget is spent: stop, not promoted
+    assert cb.counts == {"collision": 21} and cb.episodes == 21

@@ -82,7 +82,7 @@ def test_summary_is_mean_and_sample_std_of_the_final_stage():
     (["--seeds", "x"], "--seeds must be"),
     (["--stage", "9"], "outside this curriculum"),
     (["--curriculum", "gap"], "unknown curriculum 'gap'"),
-    (["--steps", "0"], "must be positive"),
+    (["--steps", "0"], "--steps must be ≥ 1 (got 0)"),
 ])
 def test_bad_sweep_input_is_one_clean_error_line(args, needle):
     r = runner.invoke(app, ["sweep", *args])

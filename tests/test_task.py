@@ -282,8 +282,9 @@ def test_a_failed_closure_reopens_and_a_retry_on_the_grasp_succeeds():
 
 def test_losing_the_view_ends_the_episode_as_a_tracking_failure_after_the_limit():
     """The arm swings away from a static object: the object leaves the view and, with no pose for more
-    than ``tracking_failure_after`` s, the episode terminates (not truncates) as a tracking failure."""
-    for after in (1.0, 2.0):
+    than ``tracking_failure_after`` s, the episode terminates (not truncates) as a tracking failure.  (Limits
+    off the 0.1 s grid: the lost time is a sum of steps, so a limit on the grid could end one step early.)"""
+    for after in (1.05, 2.05):
         cfg = load_env_config().replace(motions={"static": 1.0}, tracking_failure_after=after,
                                         terminate_on_collision=False, episode_time=8.0, object_start="near")
         sim = BatchedEnv(4, cfg, seed=0)
@@ -300,11 +301,14 @@ def test_losing_the_view_ends_the_episode_as_a_tracking_failure_after_the_limit(
             t_end[ends] = t
             if not np.isnan(t_end).any():
                 break
-        np.testing.assert_allclose(t_end - first_lost, after, atol=1e-9)
-    # without the limit the same swing runs to the time limit
-    cfg = cfg.replace(tracking_failure_after=-1.0, episode_time=3.0)
-    _, outcomes = _hold_still(cfg.replace(motions={"static": 1.0}), 2)
-    assert np.all(outcomes == OUTCOME_TIMEOUT)
+        # the first blind step counts one dt of lost time; the episode ends once it exceeds the limit
+        np.testing.assert_allclose(t_end - first_lost + cfg.dt, np.ceil(after / cfg.dt) * cfg.dt, atol=1e-9)
+    # without the limit the same swing runs to the time limit, blind for most of it
+    sim = BatchedEnv(4, cfg.replace(tracking_failure_after=-1.0, episode_time=4.0), seed=0)
+    for _ in range(sim.cfg.max_steps):
+        r = sim.step(a)
+        assert not r.terminated.any()
+    assert r.truncated.all() and np.all(sim.outcome == OUTCOME_TIMEOUT) and not sim.visible.any()
 
 
 def _blackout_run(source: str, n: int = 3):
@@ -319,7 +323,7 @@ def _blackout_run(source: str, n: int = 3):
     for k in range(cfg.max_steps):
         sim.step(a)
         log.append(((k + 1) * cfg.dt, sim.visible.copy(), sim.lost_time.copy(), sim.T_world_obj_est[:, :3, 3].copy(),
-                    sim.T_world_obj_true[:, :3, 3].copy()))
+                    sim.T_world_obj_true[:, :3, 3].copy(), sim.has_pose.copy()))
     return sim, log
 
 
@@ -333,26 +337,28 @@ def test_the_blackout_window_and_the_pose_source_while_out_of_view():
         start, end = sim.blackout[:, 0], sim.blackout[:, 1]
         assert np.all(end - start >= 0.6 - 1e-9) and np.all(end - start <= 1.2 + 1e-9)
         last_seen = None
-        for t, vis, lost, est, _ in log:
+        for t, vis, lost, est, _, fresh in log:
             inside = (t >= start - 1e-9) & (t < end - 1e-9)
-            np.testing.assert_array_equal(vis, ~inside)
+            np.testing.assert_array_equal(vis, ~inside)  # the mask: exactly outside the window
+            assert not (fresh & ~vis).any()  # no pose without the mask
             if last_seen is None:
-                last_seen = (t, est.copy())
-            seen_t = np.where(vis, t, last_seen[0])
-            np.testing.assert_allclose(lost, np.where(vis, 0.0, t - seen_t), atol=1e-9)
+                assert fresh.all()
+                last_seen = (np.full(len(start), t), est.copy())
+            seen_t = np.where(fresh, t, last_seen[0])
+            np.testing.assert_allclose(lost, t - seen_t, atol=1e-9)  # time since the last fresh pose
             if src == "last":
-                np.testing.assert_array_equal(est[~vis], last_seen[1][~vis])  # frozen at the last sighting
-            last_seen = (seen_t, np.where(vis[:, None], est, last_seen[1]))
+                np.testing.assert_array_equal(est[~fresh], last_seen[1][~fresh])  # frozen at the last sighting
+            last_seen = (seen_t, np.where(fresh[:, None], est, last_seen[1]))
         # the estimate's error on the last blind step of each env
         err = []
         for i in range(len(start)):
-            t_last = max(t for t, vis, *_ in log if not vis[i])
-            _, _, _, est, true = next(x for x in log if x[0] == t_last)
+            t_last = max(x[0] for x in log if not x[5][i])
+            _, _, _, est, true, _ = next(x for x in log if x[0] == t_last)
             err.append(np.linalg.norm(est[i] - true[i]))
         err_end[src] = np.array(err)
     np.testing.assert_array_equal(runs["ekf"][1][5][4], runs["last"][1][5][4])  # same episodes
     est_ekf = np.array([x[3] for x in runs["ekf"][1]])
-    blind = ~np.array([x[1] for x in runs["ekf"][1]])
+    blind = ~np.array([x[5] for x in runs["ekf"][1]])
     moved = np.linalg.norm(np.diff(est_ekf, axis=0), axis=2)[blind[1:] & blind[:-1]]
     assert np.all(moved > 1e-4)  # the EKF's prediction moves on while blind
     assert np.all(err_end["ekf"] < 0.5 * err_end["last"]), err_end
@@ -370,9 +376,11 @@ def test_reward_terms_inside_the_env_follow_the_documented_formulas():
     phi = lambda d: 1.0 - np.tanh(5.0 * d)  # noqa: E731
     psi = lambda d, th: phi(d) * (1.0 - np.tanh(2.0 * th))  # noqa: E731
     seen = {k: False for k in ("dist_over", "collision", "view", "move", "gripper_penalty")}
-    for k in range(40):
+    pbvs = PBVSController()
+    for k in range(60):
         d0, th0 = sim.dist.copy(), sim.rot_err.copy()
-        a = rng.uniform(-1, 1, (8, 7))
+        # random joint speeds first, then PBVS (plus noise) towards the grasp so the near-grasp terms fire
+        a = rng.uniform(-1, 1, (8, 7)) if k < 15 else pbvs.act(sim) + rng.normal(0, 0.2, (8, 7))
         a[:, 6] = 1.0 if k == 0 else -1.0  # one closure far from the object, on the first step
         was_closing = sim.phase == PHASE_CLOSING
         r = sim.step(a)

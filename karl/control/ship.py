@@ -54,45 +54,59 @@ def ship_policy(run_dir: Path, curriculum: str, dest: Path, evaluation: dict[str
 
 
 def write_readme(dest: Path, records: dict[str, dict[str, Any]], extra: str = "") -> Path:
-    """``assets/policies/README.md`` from the shipped records (commands, steps, wall time, rates)."""
+    """``assets/policies/README.md`` from the shipped records: per policy the task it was trained on, the
+    commands, steps and wall time per stage, the training seeds and why this one was shipped, the
+    provenance, and each evaluation number with the conditions it was measured under."""
     lines = [
         "# Shipped policies",
         "",
-        "Trained by this repository's code on this project's 2-core CPU machine (no GPU), seed 0.",
-        "Files are plain tensors (`torch.load(weights_only=True)`): the SB3 `ActorCriticPolicy` weights",
-        "and the VecNormalize observation statistics; see `karl/control/policy.py`.",
+        "Written by `scripts/ship_real_task.py` from the records beside each file (`<name>.json`); no number here",
+        "is typed by hand.  Every policy was trained by this repository's code on this project's 2-core CPU machine",
+        "(no GPU).  Files are plain tensors (`torch.load(weights_only=True)`) with a checksum of their weights and",
+        "the provenance of their training: the SB3 `ActorCriticPolicy` weights and the VecNormalize observation",
+        "statistics; see `karl/control/policy.py`.",
         "",
     ]
     for name, rec in records.items():
-        lines += [
-            f"## `{name}.pt`",
-            "",
-            "Commands:",
-            "",
-            *[f"    {c}" for c in rec.get("commands", [rec["command"]])],
-            "",
-            f"{rec['total_steps']:,} env steps, {rec['total_wall_s'] / 60:.1f} min wall clock in total.",
-            "",
-            "| stage | steps | wall (s) | promoted | rolling success (training, kinematic test) |",
-            "| --- | --- | --- | --- | --- |",
-        ]
-        for s in rec["stages"]:
+        prov = rec.get("provenance") or {}
+        task = rec.get("task") or ("first milestone's task (1 rad/s joints, one-step keypoint closure, one cylinder, "
+                                   "observation layout 1): not retrained on the real task yet")
+        lines += [f"## `{name}.pt`", "", f"Trained on: {task}.", ""]
+        commit = prov.get("git_commit")
+        if commit:
+            lines += [f"Provenance: recorded at {prov.get('recorded_at')}, commit `{commit[:12]}`"
+                      f"{' (working tree dirty)' if prov.get('git_dirty') else ''}, observation layout "
+                      f"{prov.get('obs_layout')}; weights SHA-256 `{str(rec.get('weights_sha256', ''))[:16]}…`.", ""]
+        lines += ["Commands:", "", *[f"    {c}" for c in rec.get("commands", [rec["command"]])], "",
+                  f"{rec['total_steps']:,} env steps, {rec['total_wall_s'] / 60:.1f} min wall clock in total.", ""]
+        seeds = rec.get("training_seeds") or {}
+        if seeds:
+            lines += [f"Training seeds finished: {', '.join(sorted(seeds))}; shipped: seed {rec.get('shipped_seed')} "
+                      f"({rec.get('shipped_because')}).", ""]
+        lines += ["| stage | steps | wall (s) | promoted | rolling success (training, kinematic judge) |",
+                  "| --- | --- | --- | --- | --- |"]
+        for st in rec["stages"]:
             lines.append(
-                f"| {s['stage']} | {s['steps']:,} | {s['wall_s']:.0f} | {'yes' if s['promoted'] else 'budget'} "
-                f"| {100 * s['success_rate']:.1f} % |"
+                f"| {st['stage']} | {st['steps']:,} | {st['wall_s']:.0f} | {'yes' if st['promoted'] else 'budget'} "
+                f"| {100 * st['success_rate']:.1f} % |"
             )
         ev = rec.get("evaluation") or {}
         if ev:
-            lines += ["", "Evaluation (`karl eval stage N --physics --episodes 1000 --seed 1`: every closure "
-                      "confirmed in MuJoCo physics; the policy keeps its own control rate and lost-object "
-                      "pose source):", ""]
-            lines += ["| distribution | success | timeout | collision | tracking failure | grasp failure | median time to grasp |",
-                      "| --- | --- | --- | --- | --- | --- | --- |"]
+            lines += ["", "Evaluation on the final stage's distribution (every closure judged in MuJoCo physics; the "
+                      "policy keeps its own control rate and lost-object pose source):", "",
+                      "| distribution | episodes | success [95 % CI] | timeout | collision | tracking failure "
+                      "| median time to grasp | conditions |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
             for label, e in ev.items():
+                ci = e.get("success_ci95") or [None, None]
+                ci_s = f" [{ci[0]:.1f}, {ci[1]:.1f}]" if ci[0] is not None else ""
+                c = e.get("conditions") or {}
+                med = e.get("median_time_to_grasp_s")
                 lines.append(
-                    f"| {label} | {e['success_pct']:.1f} % | {e['timeout_pct']:.1f} % | {e['collision_pct']:.1f} % "
-                    f"| {e['tracking_failure_pct']:.1f} % | {e['grasp_failure_pct']:.1f} % "
-                    f"| {e['median_time_to_grasp_s']:.2f} s |"
+                    f"| {label} | {e['episodes']} | {e['success_pct']:.1f} %{ci_s} | {e['timeout_pct']:.1f} % "
+                    f"| {e['collision_pct']:.1f} % | {e['tracking_failure_pct']:.1f} % "
+                    f"| {'–' if med is None else f'{med:.2f} s'} | {len(c.get('objects', []))} objects, "
+                    f"{c.get('limit_profile')}, {e.get('judge', c.get('judge'))} judge, {c.get('perception')}, "
+                    f"seed {e.get('seed')}; `{e.get('command', '')}` |"
                 )
         lines.append("")
     if extra:

@@ -118,15 +118,18 @@ def policy_records(tables: tuple[str, ...], seed_policies: dict[str, list[Path]]
     for method, paths in (seed_policies or {}).items():
         for p in paths:
             files.setdefault(str(p), []).append(f"{method} (seed spread)")
+    from karl.control.policy import CHECKSUM_KEY, read_policy_file
+
     out = []
     for path, methods in files.items():
         pol = KarlPolicy.load(Path(path))
+        sha = read_policy_file(Path(path)).get(CHECKSUM_KEY)
         meta = pol.meta
         prov = meta.get("provenance") or {}
         out.append({"file": path, "methods": methods, "obs_layout": pol.obs_layout,
                     "curriculum": meta.get("curriculum"), "stage": meta.get("stage"), "training_seed": meta.get("seed"),
                     "stage_steps": meta.get("steps"), "recorded_at": prov.get("recorded_at"),
-                    "git_commit": prov.get("git_commit"), "git_dirty": prov.get("git_dirty")})
+                    "git_commit": prov.get("git_commit"), "git_dirty": prov.get("git_dirty"), "weights_sha256": sha})
     return out
 
 

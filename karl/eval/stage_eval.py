@@ -57,7 +57,7 @@ def evaluate_stage(
     path = Path(policy) if policy else default_policy_path(curriculum)
     pol = KarlPolicy.load(path)
     cfg = method_settings(st.env_config(), pol.meta, pol.obs_layout).replace(judge=judge)
-    names = resolve_objects(objects) if objects else [cfg.object]
+    names = resolve_objects(objects or cfg.object)
     split = np.full(len(names), episodes // len(names))
     split[: episodes % len(names)] += 1
     parts, done = [], 0

@@ -261,6 +261,11 @@ class WristCamera:
         self._zfar = np.float32(model.vis.map.zfar * extent)
 
     # ------------------------------------------------------------------ rendering
+    @property
+    def shown_groups(self) -> np.ndarray:
+        """(6,) bool: the geom groups this camera renders."""
+        return np.asarray(self._opt.geomgroup, bool).copy()
+
     def T_world_cam(self, data: mujoco.MjData) -> np.ndarray:
         """Camera pose (OpenCV convention) for the current kinematics of ``data``."""
         return camera_pose_cv(data, self.camera)

@@ -12,13 +12,17 @@ in place of the renderer's segmentation (:mod:`karl.perception.mask`):
    (``z_world = table_height`` from the camera pose; :func:`fit_table_plane`), or taken as known.
    Points less than a noise-scaled clearance above it, or below it (floor, table sides), go.
 3. **Clusters.** The remaining pixels are joined with their 8-neighbours unless the depth jumps
-   (:func:`depth_clusters`); clusters below ``mask.min_pixels`` are dropped.
-4. **The object's cluster.** Each cluster is scored against the named object's model
+   (:func:`depth_clusters`); clusters of at least ``mask.min_pixels`` are the candidates.
+4. **The object's cluster.** Each candidate is scored against the named object's model
    (:func:`score_clusters`): its extent must fit inside the model's diameter and should reach the
    model's middle dimension; its colour (when the frame has RGB) should match the object's; and
    once the object was seen, its points must lie in the object's bounding sphere about the
-   predicted pose (temporal consistency).  Clusters consistent with the prediction are merged
-   (a finger in front of the object cuts it in two).
+   predicted pose (temporal consistency).  Without a prediction (the first frame, or a long loss)
+   a quick registration of the model must also explain the candidate (its silhouette agreeing
+   with the depth around it), which turns away fragments of the shelf and the wall.  Candidates
+   consistent with the prediction are merged (a finger in front of the object cuts it in two),
+   and smaller clusters touching the chosen one join it while the union still fits the model (a
+   cup's handle, cut off from its body by a depth jump).
 
 :class:`DepthMaskTracker` implements both :class:`~karl.perception.protocols.Detector` and
 :class:`~karl.perception.protocols.MaskTracker`.  Frames are in the OpenCV camera convention;
@@ -28,6 +32,7 @@ in place of the renderer's segmentation (:mod:`karl.perception.mask`):
 from __future__ import annotations
 
 import copy
+import dataclasses
 import time
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
@@ -38,12 +43,13 @@ import numpy as np
 from karl.geometry import transform_points
 from karl.objects.spec import ObjectSpec
 from karl.perception.camera import RgbdFrame, WristCamera, backproject, valid_depth
-from karl.perception.config import MaskConfig, SegmentationConfig, load_perception_config
+from karl.perception.config import MaskConfig, PerceptionConfig, SegmentationConfig, load_perception_config
 from karl.perception.icp import dilate
 from karl.perception.language import resolve_target
 from karl.perception.mask import mask_box
 from karl.perception.model_points import model_cloud
 from karl.perception.protocols import Detection, MaskResult, Reason
+from karl.perception.registration import IcpRegistrar
 from karl.sim.config import DepthNoiseConfig, load_camera_config
 
 #: Geom group that no camera shows (MuJoCo has groups 0–5; karl's cameras show 0–2).
@@ -73,8 +79,8 @@ class RobotDepthRenderer:
 
     The hand (every body welded to the camera's body, with the fingers under it) moves with the
     camera, so its depth image depends only on the finger joints: it is rendered once per finger
-    state and cached.  The other robot links are rendered only while one of their bounding spheres
-    is inside the camera's frustum.
+    state and cached.  The whole robot is rendered instead while another link may be in view
+    (:meth:`arm_in_view`).
 
     Args:
         camera: the wrist camera (its GL context and MuJoCo model are reused).
@@ -105,7 +111,7 @@ class RobotDepthRenderer:
             ]
             or [np.zeros(0, int)]
         ).astype(int)
-        shown = np.asarray(camera._opt.geomgroup, bool)[np.clip(model.geom_group, 0, 5)]
+        shown = camera.shown_groups[np.clip(model.geom_group, 0, 5)]
         self._arm_geoms = np.flatnonzero(is_robot & ~in_hand[model.geom_bodyid] & shown)
         self._verts = {  # mesh vertices, geom frame (V, 3), m
             int(g): model.mesh_vert[
@@ -182,7 +188,9 @@ class RobotDepthRenderer:
 
 
 def _qpos_width(jnt_type: int) -> int:
-    return {0: 7, 1: 4}.get(int(jnt_type), 1)  # free, ball, slide/hinge
+    """qpos entries of a joint of MuJoCo type ``jnt_type``."""
+    J = mujoco.mjtJoint
+    return {int(J.mjJNT_FREE): 7, int(J.mjJNT_BALL): 4}.get(int(jnt_type), 1)
 
 
 def robot_pixels(depth: np.ndarray, robot_depth: np.ndarray | None, cfg: SegmentationConfig) -> np.ndarray:
@@ -214,8 +222,12 @@ class Plane:
     n: np.ndarray
     d: float
     fitted: bool
-    """True when RANSAC found it; False when it is the known plane."""
+    """True when RANSAC found it; False when it is the known plane (or there is none)."""
     inliers: int = 0
+
+
+#: No table found (no camera pose and too little depth to fit one): every point lies above it.
+NO_PLANE = Plane(n=np.array([0.0, 0.0, -1.0]), d=float("inf"), fitted=False)
 
 
 def known_plane(T_world_cam: np.ndarray, table_height: float) -> Plane:
@@ -243,7 +255,8 @@ def fit_table_plane(
     and a fit tilted by more than ``plane_max_tilt_deg`` or offset by more than ``plane_window``
     from it is rejected: a box's top face cannot pass for the table.  Without enough support the
     known plane is returned.  Without a camera pose the best-supported plane of all points is
-    taken.  The inlier band is :func:`clearance` of each point's depth.
+    taken (:data:`NO_PLANE` when there is none).  The inlier band is :func:`clearance` of each
+    point's depth.
     """
     prior = known_plane(T_world_cam, cfg.table_height) if T_world_cam is not None else None
     if cfg.plane == "known":
@@ -255,9 +268,7 @@ def fit_table_plane(
     if prior is not None:
         P = P[np.abs(P @ prior.n + prior.d) < cfg.plane_window]
     if len(P) < max(3, cfg.plane_min_inliers):
-        if prior is None:
-            raise ValueError("too few depth points to fit a table plane and no camera pose")
-        return prior
+        return prior if prior is not None else NO_PLANE
     band = clearance(P[:, 2], noise, cfg)  # (N,)
     tri = P[rng.integers(0, len(P), (cfg.ransac_iterations, 3))]  # (I, 3, 3)
     n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
@@ -271,7 +282,7 @@ def fit_table_plane(
         keep = n @ prior.n >= np.cos(np.deg2rad(cfg.plane_max_tilt_deg))
         n, d = n[keep], d[keep]
     if len(n) == 0:
-        return prior if prior is not None else Plane(np.array([0.0, 0.0, -1.0]), 1.0, False)
+        return prior if prior is not None else NO_PLANE
     count = (np.abs(P @ n.T + d) < band[:, None]).sum(0)  # (I,)
     b = int(np.argmax(count))
     inl = P[np.abs(P @ n[b] + d[b]) < band]
@@ -376,9 +387,13 @@ class ClusterScore:
     extent: float
     """Largest extent along the cluster's principal axes, m."""
     size: float
+    """min(1, extent / the model's middle dimension)."""
     temporal: float
+    """Fraction of its points inside the object's bounding sphere about the prediction (1 without)."""
     colour: float
+    """Colour agreement in (0, 1] (1 without RGB)."""
     total: float
+    """size × temporal × colour (× model_fit when that ran)."""
     fits: bool
     """Passes the size gate and, when it applies, the temporal gate."""
     model_fit: float = float("nan")
@@ -456,7 +471,8 @@ class Segment:
         mask: (H, W) bool target mask, or None.
         reason: None with a mask, else a :class:`~karl.perception.protocols.Reason`.
         plane: the table plane used (camera frame).
-        scores: every cluster's score (diagnostics).
+        scores: every candidate cluster's score (diagnostics).
+        chosen: the score of the cluster the mask grew from, None without a mask.
         timing: per-stage wall time.
     """
 
@@ -464,6 +480,7 @@ class Segment:
     reason: str | None
     plane: Plane | None = None
     scores: list[ClusterScore] = field(default_factory=list)
+    chosen: ClusterScore | None = None
     timing: SegmentTiming = field(default_factory=SegmentTiming)
 
 
@@ -486,7 +503,7 @@ class DepthMaskTracker:
         obj: ObjectSpec,
         robot_depth: RobotDepth | None = None,
         known: Mapping[str, Iterable[str]] | Iterable[str] | None = None,
-        cfg=None,
+        cfg: PerceptionConfig | None = None,
         noise: DepthNoiseConfig | None = None,
         seed: int = 0,
     ) -> None:
@@ -567,7 +584,7 @@ class DepthMaskTracker:
         fit = [s for s in scores if s.fits and s.total >= self.cfg.min_score]
         if not gate:  # no prediction to keep to: the model itself must fit the cluster
             fit = self._model_fit(frame, labels, fit, Twc)
-        mask = None
+        mask, best = None, None
         if fit:
             best = max(fit, key=lambda s: s.total)
             mask = labels == best.label
@@ -577,7 +594,8 @@ class DepthMaskTracker:
             ring = dilate(mask, self.cfg.attach_px) & ~mask & (labels >= 0)
             mask = self._grow(mask, labels, depth, K, np.unique(labels[ring]))
         tm.score_ms = (time.perf_counter() - t3) * 1e3
-        return Segment(mask, None if mask is not None else Reason.NO_MATCHING_CLUSTER, plane, scores, tm)
+        reason = None if mask is not None else Reason.NO_MATCHING_CLUSTER
+        return Segment(mask, reason, plane, scores, best, tm)
 
     def _model_fit(
         self, frame: RgbdFrame, labels: np.ndarray, fit: list[ClusterScore], Twc: np.ndarray | None
@@ -589,10 +607,6 @@ class DepthMaskTracker:
         frames and skipped meanwhile (the shelf and the wall do not move), so a long search
         costs one check per background cluster and second.
         """
-        import dataclasses
-
-        from karl.perception.registration import IcpRegistrar
-
         c = self.cfg
         if self._fit_reg is None:
             reg = dataclasses.replace(
@@ -654,9 +668,8 @@ class DepthMaskTracker:
         self.last = seg
         if seg.mask is None:
             return Detection(name=name, mask=None, reason=seg.reason)
-        best = max((s for s in seg.scores if s.fits), key=lambda s: s.total)
         n = int(seg.mask.sum())
-        return Detection(name=name, mask=seg.mask, box=mask_box(seg.mask), n_pixels=n, score=best.total)
+        return Detection(name=name, mask=seg.mask, box=mask_box(seg.mask), n_pixels=n, score=seg.chosen.total)
 
     def init(self, frame: RgbdFrame, detection: Detection) -> MaskResult:
         """Start tracking the detected object (its mask is this frame's)."""
