@@ -18,7 +18,7 @@ from karl.perception.depth_segmentation import (
     robot_geoms,
     score_clusters,
 )
-from karl.perception.protocols import Detector, MaskTracker, Reason
+from karl.perception.protocols import Detector, MaskTracker
 from karl.perception.rendered import build_perception
 from karl.sim.config import load_camera_config
 
@@ -101,10 +101,12 @@ def test_sensor_mask_matches_the_segmentation_without_reading_it(sims):
     T_cam_obj = np.linalg.inv(f2.T_world_cam) @ _in_view(sim, q)
     m = masks.update(f2, prior_T_cam_obj=T_cam_obj)
     assert not m.lost and masks.robot_depth.renders == 1
-    # a prediction far from the object: the cluster is not the tracked one
+    # a prediction far from the object: the cluster is not the tracked one (until a long loss)
     far = T_cam_obj.copy()
     far[:3, 3] += [0.3, 0.0, 0.0]
-    assert masks.update(f2, prior_T_cam_obj=far).reason == Reason.NO_MATCHING_CLUSTER
+    assert masks.update(f2, prior_T_cam_obj=far).lost
+    masks.lost_frames = masks.cfg.redetect_frames  # missed long enough: model-checked redetection
+    assert not masks.update(f2, prior_T_cam_obj=far).lost
 
 
 def test_shelf_and_wall_are_not_taken_for_the_object(sims):

@@ -53,6 +53,16 @@ def ship_policy(run_dir: Path, curriculum: str, dest: Path, evaluation: dict[str
     return target
 
 
+def _conditions(e: dict[str, Any]) -> str:
+    """The conditions of one evaluation entry, as far as its record gives them."""
+    c = e.get("conditions") or {}
+    if not c:
+        return "first milestone's task and judge (docs/eval.md)"
+    objs = c.get("objects", [])
+    return (f"{len(objs)} objects, {c.get('limit_profile')}, {e.get('judge', c.get('judge'))} judge, "
+            f"{c.get('perception')}, seed {e.get('seed')}; `{e.get('command', '')}`")
+
+
 def write_readme(dest: Path, records: dict[str, dict[str, Any]], extra: str = "") -> Path:
     """``assets/policies/README.md`` from the shipped records: per policy the task it was trained on, the
     commands, steps and wall time per stage, the training seeds and why this one was shipped, the
@@ -102,11 +112,9 @@ def write_readme(dest: Path, records: dict[str, dict[str, Any]], extra: str = ""
                 c = e.get("conditions") or {}
                 med = e.get("median_time_to_grasp_s")
                 lines.append(
-                    f"| {label} | {e['episodes']} | {e['success_pct']:.1f} %{ci_s} | {e['timeout_pct']:.1f} % "
+                    f"| {label} | {e.get('episodes', '–')} | {e['success_pct']:.1f} %{ci_s} | {e['timeout_pct']:.1f} % "
                     f"| {e['collision_pct']:.1f} % | {e['tracking_failure_pct']:.1f} % "
-                    f"| {'–' if med is None else f'{med:.2f} s'} | {len(c.get('objects', []))} objects, "
-                    f"{c.get('limit_profile')}, {e.get('judge', c.get('judge'))} judge, {c.get('perception')}, "
-                    f"seed {e.get('seed')}; `{e.get('command', '')}` |"
+                    f"| {'–' if med is None else f'{med:.2f} s'} | {_conditions(e)} |"
                 )
         lines.append("")
     if extra:

@@ -3,8 +3,11 @@ registration and tracking from rendered RGB-D, and oracle perception for batched
 
 Stages (see ``docs/perception.md`` for what replaces which network of the paper):
 
-1. :func:`resolve_target` + :class:`SegmentationDetector` — text → object → mask (Grounding DINO);
-2. :class:`SegmentationMaskTracker` — mask frame to frame, loss detection (ToMP);
+1. :func:`resolve_target` + :class:`DepthMaskTracker` — text → object → mask from the depth and
+   the robot model (Grounding DINO); :class:`SegmentationDetector` does it from the renderer's
+   segmentation (ground truth, for comparison);
+2. :class:`DepthMaskTracker` (or :class:`SegmentationMaskTracker`) — mask frame to frame, loss
+   detection (ToMP);
 3. :class:`IcpRegistrar` — hypotheses + point-to-plane ICP + depth/mask scoring (FoundationPose);
 4. :class:`IcpPoseTracker` — frame-to-frame ICP (BundleTrack + R2D2);
 5. :func:`oracle_observe` — ground truth + measured noise, frustum/occlusion visibility;
@@ -29,6 +32,7 @@ from karl.perception.camera import (
     object_geom_ids,
 )
 from karl.perception.config import PerceptionConfig, load_perception_config
+from karl.perception.depth_segmentation import DepthMaskTracker, RobotDepthRenderer, mask_iou
 from karl.perception.language import (
     AmbiguousTargetError,
     UnknownTargetError,
@@ -63,11 +67,13 @@ from karl.perception.protocols import (
     Reason,
 )
 from karl.perception.registration import IcpRegistrar
-from karl.perception.rendered import PerceptionStep, RenderedPerception
+from karl.perception.rendered import MASK_SOURCES, PerceptionStep, RenderedPerception, build_perception
 from karl.perception.tracking import IcpPoseTracker
 
 __all__ = [
+    "MASK_SOURCES",
     "AmbiguousTargetError",
+    "DepthMaskTracker",
     "Detection",
     "Detector",
     "IcpPoseTracker",
@@ -86,6 +92,7 @@ __all__ = [
     "RenderError",
     "RenderedPerception",
     "RgbdFrame",
+    "RobotDepthRenderer",
     "SegmentationDetector",
     "SegmentationMaskTracker",
     "UnknownTargetError",
@@ -95,10 +102,12 @@ __all__ = [
     "apply_depth_noise",
     "backproject",
     "backproject_world",
+    "build_perception",
     "camera_pose_cv",
     "frustum_visibility",
     "known_objects",
     "load_perception_config",
+    "mask_iou",
     "model_cloud",
     "object_geom_ids",
     "object_symmetry",

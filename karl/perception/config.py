@@ -173,6 +173,9 @@ class SegmentationConfig:
     """Points sampled from the frame for RANSAC (deterministic stride)."""
     plane_min_inliers: int
     """Fewer RANSAC inliers than this: the known plane is used, points."""
+    plane_refit_frames: int
+    """RANSAC runs every this many frames; in between, the last fitted plane (static in the
+    world) is carried into the camera frame by the camera pose (1: every frame)."""
     clearance_min: float
     """A point is table (or below it) when its height above the plane is below
     max(clearance_min, clearance_sigmas × σ(z)), m; σ(z) from ``camera.toml [depth_noise]``."""
@@ -201,8 +204,8 @@ class SegmentationConfig:
     min_track_overlap: float
     """Fraction of a cluster's points inside that sphere below which it is not the tracked object."""
     redetect_frames: int
-    """After this many consecutive frames without a mask the temporal gate is dropped (detect
-    afresh by size and colour)."""
+    """After this many consecutive frames without a mask, clusters away from the prediction are
+    considered too, each checked by a quick registration of the model."""
     fit_hypotheses: int
     """Detection without a prior: rotations of the quick registration that checks each candidate
     cluster against the model (plus the upright ones of ``registration.cold_upright_yaws``)."""
@@ -225,9 +228,11 @@ class SegmentationConfig:
     def validate(self) -> None:
         if self.plane not in PLANE_SOURCES:
             raise ConfigError(f"segmentation.plane must be one of {PLANE_SOURCES} (got {self.plane!r})")
-        if self.ransac_iterations < 1 or self.ransac_points < 3 or self.robot_dilate_px < 0:
+        counts = (self.ransac_iterations, self.plane_refit_frames)
+        if min(counts) < 1 or self.ransac_points < 3 or self.robot_dilate_px < 0:
             raise ConfigError(
-                "segmentation: need ransac_iterations ≥ 1, ransac_points ≥ 3, robot_dilate_px ≥ 0"
+                "segmentation: need ransac_iterations ≥ 1, ransac_points ≥ 3, robot_dilate_px ≥ 0, "
+                "plane_refit_frames ≥ 1"
             )
         if not 0 <= self.min_track_overlap <= 1 or self.jump_min <= 0 or self.colour_sigma <= 0:
             raise ConfigError(

@@ -17,12 +17,13 @@ in place of the renderer's segmentation (:mod:`karl.perception.mask`):
    (:func:`score_clusters`): its extent must fit inside the model's diameter and should reach the
    model's middle dimension; its colour (when the frame has RGB) should match the object's; and
    once the object was seen, its points must lie in the object's bounding sphere about the
-   predicted pose (temporal consistency).  Without a prediction (the first frame, or a long loss)
-   a quick registration of the model must also explain the candidate (its silhouette agreeing
-   with the depth around it), which turns away fragments of the shelf and the wall.  Candidates
-   consistent with the prediction are merged (a finger in front of the object cuts it in two),
-   and smaller clusters touching the chosen one join it while the union still fits the model (a
-   cup's handle, cut off from its body by a depth jump).
+   predicted pose (temporal consistency; while tracking, only that sphere's image is searched).
+   A candidate away from the prediction (after ``redetect_frames`` frames without the object),
+   or any candidate without one (the first frame), must also be explained by a quick
+   registration of the model, its silhouette agreeing with the depth around it: this turns away
+   fragments of the shelf and the wall.  Candidates near the prediction are merged (a finger in
+   front of the object cuts it in two), and smaller clusters touching the chosen one join it
+   while the union still fits the model (a cup's handle, cut off from its body by a depth jump).
 
 :class:`DepthMaskTracker` implements both :class:`~karl.perception.protocols.Detector` and
 :class:`~karl.perception.protocols.MaskTracker`.  Frames are in the OpenCV camera convention;
@@ -54,9 +55,14 @@ from karl.sim.config import DepthNoiseConfig, load_camera_config
 
 #: Geom group that no camera shows (MuJoCo has groups 0–5; karl's cameras show 0–2).
 _HIDDEN_GROUP = 5
+#: The robot's collision geoms (karl scenes) and a group the camera shows.
+_COLLISION_GROUP, _SHOWN_GROUP = 3, 2
 
 #: A robot link counts as in view when a mesh vertex projects within this of the image, px.
 ARM_VIEW_MARGIN_PX = 8.0
+
+#: A model fit with at least this fraction of the model inside the image saw the whole cluster.
+_WHOLE_IN_VIEW = 0.99
 
 #: Corners of the unit cube about the origin (8, 3).
 _CUBE = np.array([[x, y, z] for x in (-1.0, 1.0) for y in (-1.0, 1.0) for z in (-1.0, 1.0)])
@@ -79,8 +85,9 @@ class RobotDepthRenderer:
 
     The hand (every body welded to the camera's body, with the fingers under it) moves with the
     camera, so its depth image depends only on the finger joints: it is rendered once per finger
-    state and cached.  The whole robot is rendered instead while another link may be in view
-    (:meth:`arm_in_view`).
+    state and cached.  The rest of the arm is rendered, and its depth combined with the hand's,
+    only while one of its links may be in view (:meth:`arm_in_view`); the arm links are drawn with
+    their collision meshes where they have one.
 
     Args:
         camera: the wrist camera (its GL context and MuJoCo model are reused).
@@ -93,8 +100,6 @@ class RobotDepthRenderer:
         model = camera.model
         self.camera, self.data = camera, data
         is_robot = robot_geoms(model, root_body)
-        self._model = copy.copy(model)  # same meshes; only the geom groups differ
-        self._model.geom_group[~is_robot] = _HIDDEN_GROUP
         cam_body = int(model.cam_bodyid[camera.camera])
         weld = int(model.body_weldid[cam_body])
         in_hand = np.zeros(model.nbody, bool)
@@ -112,7 +117,17 @@ class RobotDepthRenderer:
             or [np.zeros(0, int)]
         ).astype(int)
         shown = camera.shown_groups[np.clip(model.geom_group, 0, 5)]
-        self._arm_geoms = np.flatnonzero(is_robot & ~in_hand[model.geom_bodyid] & shown)
+        arm = is_robot & ~in_hand[model.geom_bodyid]
+        # the whole robot, its arm links drawn with their collision meshes where they have one:
+        # ~1–2k faces instead of 9–40k, convex and a little larger than the visual surface (the
+        # safe side for removal).  The hand, next to the object, keeps its visual meshes.
+        mesh = model.geom_type == mujoco.mjtGeom.mjGEOM_MESH
+        coll = arm & mesh & ~shown & (model.geom_group == _COLLISION_GROUP)
+        simple = np.isin(model.geom_bodyid, model.geom_bodyid[coll])
+        self._model = copy.copy(model)  # same meshes; only the geom groups differ
+        self._model.geom_group[~is_robot | (arm & shown & simple)] = _HIDDEN_GROUP
+        self._model.geom_group[coll] = _SHOWN_GROUP
+        self._arm_geoms = np.flatnonzero(arm & shown)
         self._verts = {  # mesh vertices, geom frame (V, 3), m
             int(g): model.mesh_vert[
                 model.mesh_vertadr[model.geom_dataid[g]] : model.mesh_vertadr[model.geom_dataid[g]]
@@ -132,7 +147,9 @@ class RobotDepthRenderer:
         )
         self._sides = sides / np.linalg.norm(sides, axis=1, keepdims=True)
         self._hand_model = copy.copy(self._model)
-        self._hand_model.geom_group[is_robot & ~in_hand[model.geom_bodyid]] = _HIDDEN_GROUP
+        self._hand_model.geom_group[arm] = _HIDDEN_GROUP
+        self._arm_model = copy.copy(self._model)
+        self._arm_model.geom_group[is_robot & ~arm] = _HIDDEN_GROUP
         self._cache: dict[bytes, np.ndarray] = {}
         self.renders = 0
         """Render passes done (cache misses and arm-in-view frames)."""
@@ -174,17 +191,19 @@ class RobotDepthRenderer:
     def __call__(self, frame: RgbdFrame) -> np.ndarray:
         """(H, W) float32 depth of the robot alone, m (0 where the robot is not seen)."""
         Twc = frame.T_world_cam if frame.T_world_cam is not None else self.camera.T_world_cam(self.data)
-        if self.arm_in_view(np.asarray(Twc, float)):
-            self.renders += 1
-            return self.camera.render_depth(self.data, self._model)
         key = np.round(self.data.qpos[self._hand_qpos], 5).tobytes()
-        hit = self._cache.get(key)
-        if hit is None:
+        hand = self._cache.get(key)
+        if hand is None:
             if len(self._cache) > 64:
                 self._cache.clear()
             self.renders += 1
-            hit = self._cache[key] = self.camera.render_depth(self.data, self._hand_model)
-        return hit
+            hand = self._cache[key] = self.camera.render_depth(self.data, self._hand_model)
+        if not self.arm_in_view(np.asarray(Twc, float)):
+            return hand
+        self.renders += 1
+        arm = self.camera.render_depth(self.data, self._arm_model)
+        both = (hand > 0) & (arm > 0)
+        return np.where(both, np.minimum(hand, arm), hand + arm)  # the nearer surface; 0 = none
 
 
 def _qpos_width(jnt_type: int) -> int:
@@ -393,9 +412,11 @@ class ClusterScore:
     colour: float
     """Colour agreement in (0, 1] (1 without RGB)."""
     total: float
-    """size × temporal × colour (× model_fit when that ran)."""
+    """size × temporal × colour; size × colour × model_fit where the model fit decided."""
     fits: bool
-    """Passes the size gate and, when it applies, the temporal gate."""
+    """Passes the size gate."""
+    near: bool = True
+    """At least ``min_track_overlap`` of its points lie in that sphere (True without a prediction)."""
     model_fit: float = float("nan")
     """How well a quick registration of the object's model explains the cluster: depth/mask
     consistency² × the part of the fitted model inside the image (0 when ICP's inlier fraction is
@@ -440,7 +461,6 @@ def score_clusters(
         temporal = 1.0
         if c_pred is not None:
             temporal = float(np.mean(np.linalg.norm(Pk - c_pred, axis=1) <= shape.radius + margin))
-            fits &= temporal >= cfg.min_track_overlap
         colour = 1.0
         if rgb is not None and cfg.colour_weight > 0:
             px = pix[lab == k]
@@ -448,7 +468,8 @@ def score_clusters(
             dist = np.linalg.norm(col / max(col.sum(), 1e-9) - shape.chroma)
             colour = float(np.exp(-0.5 * (dist / cfg.colour_sigma) ** 2) ** cfg.colour_weight)
         total = size * temporal * colour
-        out.append(ClusterScore(k, len(Pk), extent, size, temporal, colour, total, bool(fits)))
+        near = temporal >= cfg.min_track_overlap
+        out.append(ClusterScore(k, len(Pk), extent, size, temporal, colour, total, bool(fits), bool(near)))
     return out
 
 
@@ -520,6 +541,7 @@ class DepthMaskTracker:
         self._fit_reg = None  # quick registrar of the model-fit check, built on first use
         self._rejected: list[tuple[np.ndarray, int]] = []  # (world centroid, frame) of failed fits
         self._frame = 0
+        self._plane_world: tuple[np.ndarray, float, int] | None = None  # (n_w, e_w, frame) last fit
         self.name: str | None = None
         self.lost_frames = 0
         self.last_box: tuple[int, int, int, int] | None = None
@@ -529,9 +551,11 @@ class DepthMaskTracker:
     def segment(self, frame: RgbdFrame, prior_T_cam_obj: np.ndarray | None = None) -> Segment:
         """The target's mask in ``frame`` (no ground truth used).
 
-        ``prior_T_cam_obj`` (4, 4): the predicted pose in this frame's camera frame; with it,
-        clusters outside the object's bounding sphere about the prediction are rejected (until
-        ``redetect_frames`` frames went by without a mask) and those inside are merged.
+        ``prior_T_cam_obj`` (4, 4): the predicted pose in this frame's camera frame.  With it, the
+        clusters inside the object's bounding sphere about the prediction (grown while the object
+        is missed) are the object, merged when an occluder cut it apart; clusters away from it are
+        considered only after ``redetect_frames`` frames without a mask, and only when a quick
+        registration of the model explains them, as every cluster is without a prediction.
         """
         tm = SegmentTiming()
         self._frame += 1
@@ -549,63 +573,84 @@ class DepthMaskTracker:
         grid = np.zeros_like(ok)
         grid[::stride, ::stride] = True
         Twc = None if frame.T_world_cam is None else np.asarray(frame.T_world_cam, float)
-        P_grid = backproject(depth, K, grid & ok & ~rob)
-        plane = fit_table_plane(P_grid, Twc, self.cfg, self.noise, self.rng)
+        plane = self._table(depth, K, grid & ok & ~rob, Twc)
+        c = self.cfg
+        margin = min(c.track_margin + c.track_margin_growth * self.lost_frames, c.track_margin_max)
+        prior = None if prior_T_cam_obj is None else np.asarray(prior_T_cam_obj, float)
+        win: tuple[slice, slice] = (slice(0, Hh), slice(0, W))
+        if prior is not None and self.lost_frames < c.redetect_frames:
+            # only clusters near the prediction can be chosen: look only at its image
+            c_pred = prior[:3, :3] @ self.shape.centre + prior[:3, 3]
+            win = sphere_window(c_pred, self.shape.radius + margin, K, (Hh, W))
+        d_w, K_w = depth[win], window_intrinsics(K, win)
         # height above the plane of every pixel: h = z (n · ray(u, v)) + d,
         # ray = ((u − cx)/fx, (v − cy)/fy, 1)
-        rx = (np.arange(W) - K[0, 2]) / K[0, 0]
-        ry = (np.arange(Hh) - K[1, 2]) / K[1, 1]
+        rx = (np.arange(d_w.shape[1]) - K_w[0, 2]) / K_w[0, 0]
+        ry = (np.arange(d_w.shape[0]) - K_w[1, 2]) / K_w[1, 1]
         n_ray = (plane.n[0] * rx[None, :] + plane.n[1] * ry[:, None] + plane.n[2]).astype(np.float32)
-        fg = ok & ~rob & (depth * n_ray + np.float32(plane.d) > clearance(depth, self.noise, self.cfg))
+        fg = ok[win] & ~rob[win] & (d_w * n_ray + np.float32(plane.d) > clearance(d_w, self.noise, c))
         t2 = time.perf_counter()
         tm.plane_ms = (t2 - t1) * 1e3
-        labels, sizes = depth_clusters(depth, fg, self.cfg)
+        labels, sizes = depth_clusters(d_w, fg, c)
         n_big = int((sizes >= self.mask_cfg.min_pixels).sum())  # candidates: labels 0 .. n_big − 1
         t3 = time.perf_counter()
         tm.cluster_ms = (t3 - t2) * 1e3
         if n_big == 0:
             reason = Reason.TOO_FEW_PIXELS if fg.any() else Reason.NOT_IN_VIEW
             return Segment(None, reason, plane, timing=tm)
-        P, pix = backproject(depth, K, (labels >= 0) & (labels < n_big), return_pixels=True)
-        gate = prior_T_cam_obj is not None and self.lost_frames < self.cfg.redetect_frames
-        c = self.cfg
-        margin = min(c.track_margin + c.track_margin_growth * self.lost_frames, c.track_margin_max)
+        P, pix = backproject(d_w, K_w, (labels >= 0) & (labels < n_big), return_pixels=True)
+        rgb = None if frame.rgb is None else frame.rgb[win]
         scores = score_clusters(
-            labels,
-            n_big,
-            P,
-            pix,
-            self.shape,
-            self.cfg,
-            rgb=frame.rgb,
-            prior_T_cam_obj=np.asarray(prior_T_cam_obj, float) if gate else None,
-            margin=margin,
+            labels, n_big, P, pix, self.shape, c, rgb=rgb, prior_T_cam_obj=prior, margin=margin
         )
-        fit = [s for s in scores if s.fits and s.total >= self.cfg.min_score]
-        if not gate:  # no prediction to keep to: the model itself must fit the cluster
-            fit = self._model_fit(frame, labels, fit, Twc)
+        cands = [s for s in scores if s.fits and s.size * s.colour >= c.min_score]
+        # near the prediction: the tracked object; away from it (or without one) the model itself
+        # must explain the cluster, and only once the object was missed for redetect_frames (so
+        # the window is the whole image whenever the model fit runs)
+        near = [s for s in cands if s.near] if prior is not None else []
+        pool = near
+        if not near and (prior is None or self.lost_frames >= c.redetect_frames):
+            pool = self._model_fit(frame, labels, [s for s in cands if prior is None or not s.near], Twc)
         mask, best = None, None
-        if fit:
-            best = max(fit, key=lambda s: s.total)
-            mask = labels == best.label
-            if gate:  # pieces of the object cut apart by an occluder (a finger in front of it)
-                mask = self._grow(mask, labels, depth, K, [s.label for s in fit if s.label != best.label])
+        if pool:
+            best = max(pool, key=lambda s: s.total)
+            m = labels == best.label
+            if near:  # pieces of the object cut apart by an occluder (a finger in front of it)
+                m = self._grow(m, labels, d_w, K_w, [s.label for s in near if s.label != best.label])
             # fragments touching it behind a depth jump (a cup's handle in front of its body)
-            ring = dilate(mask, self.cfg.attach_px) & ~mask & (labels >= 0)
-            mask = self._grow(mask, labels, depth, K, np.unique(labels[ring]))
+            ring = dilate(m, c.attach_px) & ~m & (labels >= 0)
+            mask = np.zeros((Hh, W), bool)
+            mask[win] = self._grow(m, labels, d_w, K_w, np.unique(labels[ring]))
         tm.score_ms = (time.perf_counter() - t3) * 1e3
         reason = None if mask is not None else Reason.NO_MATCHING_CLUSTER
         return Segment(mask, reason, plane, scores, best, tm)
+
+    def _table(self, depth: np.ndarray, K: np.ndarray, sample: np.ndarray, Twc: np.ndarray | None) -> Plane:
+        """The table plane in this frame's camera frame: fitted (:func:`fit_table_plane`) on the
+        ``sample`` pixels every ``plane_refit_frames`` frames; in between, the last fitted plane
+        (static in the world) carried into this camera frame by ``Twc`` (4, 4)."""
+        c = self.cfg
+        last = self._plane_world
+        if Twc is not None and last is not None and self._frame - last[2] < c.plane_refit_frames:
+            n_w, e_w = last[0], last[1]  # world plane: n_w · p_world + e_w = 0
+            n_c = Twc[:3, :3].T @ n_w
+            return Plane(n_c, float(n_w @ Twc[:3, 3] + e_w), True, 0)
+        plane = fit_table_plane(backproject(depth, K, sample), Twc, c, self.noise, self.rng)
+        if Twc is not None and plane.fitted:
+            n_w = Twc[:3, :3] @ plane.n
+            self._plane_world = (n_w, plane.d - float(n_w @ Twc[:3, 3]), self._frame)
+        return plane
 
     def _model_fit(
         self, frame: RgbdFrame, labels: np.ndarray, fit: list[ClusterScore], Twc: np.ndarray | None
     ) -> list[ClusterScore]:
         """The clusters of ``fit`` a quick registration of the model explains
-        (:attr:`ClusterScore.model_fit` ≥ ``fit_min_score``), their ``total`` multiplied by it.
+        (:attr:`ClusterScore.model_fit` ≥ ``fit_min_score``), their ``total`` = size × colour ×
+        model fit.
 
-        A cluster that fails is remembered by its world-frame centroid for ``fit_memory_frames``
-        frames and skipped meanwhile (the shelf and the wall do not move), so a long search
-        costs one check per background cluster and second.
+        A cluster that fails while wholly in view is remembered by its world-frame centroid for
+        ``fit_memory_frames`` frames and skipped meanwhile (the shelf and the wall do not move),
+        so a long search costs one check per background cluster now and then.
         """
         c = self.cfg
         if self._fit_reg is None:
@@ -639,9 +684,10 @@ class DepthMaskTracker:
             ok_icp = icp_fit >= self.pcfg.registration.min_score
             sc.model_fit = float(cons**2 * inside) if ok_icp else 0.0
             if sc.model_fit >= c.fit_min_score:
-                sc.total *= sc.model_fit
+                sc.total = sc.size * sc.colour * sc.model_fit
                 out.append(sc)
-            elif p_world is not None:
+            elif p_world is not None and inside >= _WHOLE_IN_VIEW:
+                # (a cluster the border cuts may be the object coming into view: check it again)
                 self._rejected.append((p_world, self._frame))
         return out
 
@@ -649,9 +695,15 @@ class DepthMaskTracker:
         self, mask: np.ndarray, labels: np.ndarray, depth: np.ndarray, K: np.ndarray, extra: Iterable[int]
     ) -> np.ndarray:
         """``mask`` with each cluster of ``extra`` (largest first) added while the union's extent
-        stays within the object's (1 + size_tolerance) × diameter."""
+        stays within the object's (1 + size_tolerance) × diameter (all at once when they fit)."""
+        extra = sorted(int(x) for x in extra)
+        if not extra:
+            return mask
         limit = (1.0 + self.cfg.size_tolerance) * self.shape.diameter
-        for lab in sorted(int(x) for x in extra):
+        grown = mask | np.isin(labels, extra)
+        if _extent(backproject(depth, K, grown)) <= limit:
+            return grown
+        for lab in extra:
             grown = mask | (labels == lab)
             if _extent(backproject(depth, K, grown)) <= limit:
                 mask = grown
@@ -693,6 +745,30 @@ class DepthMaskTracker:
         self.last_box = mask_box(seg.mask)
         n = int(seg.mask.sum())
         return MaskResult(seg.mask, n_pixels=n, n_mask=n)
+
+
+def sphere_window(
+    c_cam: np.ndarray, radius: float, K: np.ndarray, shape: tuple[int, int]
+) -> tuple[slice, slice]:
+    """(rows, columns) of the pixel box that holds the image of the sphere of ``radius`` (m)
+    about the camera-frame point ``c_cam`` (3,); the whole image when the sphere reaches the
+    camera plane."""
+    if c_cam[2] - radius <= 1e-3:
+        return slice(0, shape[0]), slice(0, shape[1])
+    corners = c_cam + radius * _CUBE  # (8, 3): the projection of a box is spanned by its corners
+    u = K[0, 0] * corners[:, 0] / corners[:, 2] + K[0, 2]
+    v = K[1, 1] * corners[:, 1] / corners[:, 2] + K[1, 2]
+    u0, u1 = (int(np.clip(x, 0, shape[1])) for x in (np.floor(u.min()), np.ceil(u.max()) + 1))
+    v0, v1 = (int(np.clip(x, 0, shape[0])) for x in (np.floor(v.min()), np.ceil(v.max()) + 1))
+    return slice(v0, max(v1, v0)), slice(u0, max(u1, u0))
+
+
+def window_intrinsics(K: np.ndarray, win: tuple[slice, slice]) -> np.ndarray:
+    """Intrinsics (3, 3) of the image window ``win`` (rows, columns) of a camera with ``K``."""
+    Kw = np.array(K, float, copy=True)
+    Kw[0, 2] -= win[1].start or 0
+    Kw[1, 2] -= win[0].start or 0
+    return Kw
 
 
 def _extent(P: np.ndarray) -> float:

@@ -29,14 +29,15 @@ from typing import Any, Callable, Protocol, Sequence
 import numpy as np
 
 from karl.errors import KarlError
+from karl.perception.rendered import MASK_SOURCES
 from karl.task.env import OUTCOME_NAMES, BatchedEnv
 from karl.task.config import load_env_config
 
 ROBOTS = ("ur5e",)
 CONTROLLERS = ("auto", "policy", "pbvs")
 PERCEPTION = ("rendered", "oracle")
-#: Mask sources of the rendered perception (``karl.perception.rendered.MASK_SOURCES``).
-MASKS = ("sensor", "gt")
+#: Mask sources of the rendered perception: sensor data (the default) or the segmentation.
+MASKS = MASK_SOURCES
 
 
 class EpisodeObserver(Protocol):
