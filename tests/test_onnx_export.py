@@ -64,8 +64,9 @@ def test_the_file_carries_its_metadata(exported):
     summary, out = exported
     meta = OnnxPolicy.load(out).metadata
     assert meta["karl.format"] == METADATA_FORMAT and meta["karl.source_policy"] == "karl.pt"
-    assert meta["karl.obs_dim"] == "49" and meta["karl.obs_layout"] == "1" and meta["karl.act_dim"] == "7"
-    assert sum(w for _, w in json.loads(meta["karl.obs_terms"])) == 49
+    # the shipped KARL policy reads observation layout 2 (51 values: layout 1's 49 + EKF radius + time lost)
+    assert meta["karl.obs_dim"] == "51" and meta["karl.obs_layout"] == "2" and meta["karl.act_dim"] == "7"
+    assert sum(w for _, w in json.loads(meta["karl.obs_terms"])) == 51
     assert json.loads(meta["karl.control_hz"]) == 20.0 and len(json.loads(meta["karl.joint_speed_rad_s"])) == 6
     assert json.loads(meta["karl.policy_meta"])["curriculum"] == "karl"
     assert len(meta["karl.weights_sha256"]) == 64 and summary["metadata"] == meta
@@ -75,7 +76,7 @@ def test_running_the_export_needs_neither_torch_nor_sb3(exported):
     _, out = exported
     code = ("import sys, numpy as np\n"
             "from karl.control.onnx_policy import OnnxPolicy\n"
-            f"a = OnnxPolicy.load({str(out)!r}).act(np.zeros((3, 49), np.float32))\n"
+            f"a = OnnxPolicy.load({str(out)!r}).act(np.zeros((3, 51), np.float32))\n"
             "assert a.shape == (3, 7) and np.abs(a).max() <= 1\n"
             "print(sorted(m for m in ('torch', 'stable_baselines3', 'mujoco') if m in sys.modules))\n")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)

@@ -73,13 +73,13 @@ def test_a_file_without_checksum_loads_with_one_warning_and_resaving_adds_it(tmp
     data = read_policy_file(new)
     assert data[CHECKSUM_KEY] == prov.weights_checksum(data)
     p = data["meta"]["provenance"]
-    assert p["recorded_at"] == "resave" and p["obs_layout"] == 1 and set(p["configs"].values()) == {None}
-    x = np.random.default_rng(0).normal(size=(6, 49)).astype(np.float32)
+    assert p["recorded_at"] == "resave" and p["obs_layout"] == 2 and set(p["configs"].values()) == {None}
+    x = np.random.default_rng(0).normal(size=(6, 51)).astype(np.float32)
     np.testing.assert_array_equal(KarlPolicy.load(new).act(x), pol.act(x))  # same weights
 
 
 def test_config_drift_warns_in_one_line_naming_the_files(tmp_path, caplog):
-    good = prov.collect_provenance("karl", 1)
+    good = prov.collect_provenance("karl", 2)
     assert good["configs"].keys() == {"curriculum_karl.toml", "env.toml", "robot.toml"}
     save_policy_file(tmp_path / "same.pt", _payload(provenance=good))
     drifted = {**good, "configs": {**good["configs"], "env.toml": "0" * 64}}
@@ -124,7 +124,7 @@ def test_shipping_a_run_from_before_provenance_adds_checksum_and_ship_time_prove
     assert record["provenance"] == p and record["weights_sha256"] == data[CHECKSUM_KEY]
     assert record["command"].startswith("karl train --stage 0..1")
     # a run trained with provenance keeps its own record
-    trained = prov.collect_provenance("karl", 1)
+    trained = prov.collect_provenance("karl", 2)
     run2 = tmp_path / "run2"
     save_policy_file(tmp_path / "c.pt", _payload(provenance=trained))
     _stage(run2, 0, tmp_path / "c.pt")
