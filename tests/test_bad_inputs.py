@@ -280,7 +280,7 @@ def _no_curriculum(d):
 def _other_layout(d):
     from karl.control.provenance import obs_terms
 
-    d["meta"] = {**d["meta"], "provenance": {**d["meta"]["provenance"], "obs_layout": 2, "obs_terms": obs_terms(2)}}
+    d["meta"] = {**d["meta"], "provenance": {**d["meta"]["provenance"], "obs_layout": 1, "obs_terms": obs_terms(1)}}
 
 
 def _redefined_layout(d):
@@ -293,8 +293,8 @@ def _redefined_layout(d):
     (_no_curriculum, False, "field 'meta.curriculum' is missing"),
     (_nan_weight, True, "policy_state.action_net.weight holds non-finite values"),
     (_nan_weight, False, "policy_state.action_net.weight holds non-finite values"),
-    (_other_layout, True, "observation layout 2 but the weights read layout 1"),
-    (_redefined_layout, True, "observation layout 1 was"),
+    (_other_layout, True, "observation layout 1 but the weights read layout 2"),
+    (_redefined_layout, True, "observation layout 2 was"),
 ], ids=["no-net_arch", "no-meta", "no-curriculum", "nan-resaved", "nan-raw", "layout", "redefined-layout"])
 def test_broken_policy_files_name_what_is_wrong(tmp_path, change, checksum, needle):
     refused(_eval_with(_policy(tmp_path, change, checksum=checksum)), needle)
