@@ -36,6 +36,7 @@ def run_live_command(
     safety_config: Path | None,
     camera_config: Path | None,
     json_out: bool,
+    mask: str = "sensor",
 ) -> None:
     """``karl run`` with ``--backend``: the live control loop through the robot and camera protocols."""
     from karl.robot.session import run_live
@@ -76,6 +77,7 @@ def run_live_command(
             limit_profile=limit_profile,
             safety_config=safety_config,
             camera_config=camera_config,
+            mask=mask,
             on_step=lambda k, n: prog.update(task, completed=k, total=n),
         )
     if json_out:

@@ -71,7 +71,7 @@ def run_command(
             request=object_name, backend=backend or "sim", camera=camera, host=host, dry_run=dry_run, record=record,
             controller=controller, policy=policy, motion=motion, scene=scene, workspace=workspace, seed=seed,
             max_time=max_time, limit_profile=limit_profile, safety_config=safety_config, camera_config=camera_config,
-            json_out=json_out,
+            json_out=json_out, mask=mask,
         )
         return
     check_output_dir(out)

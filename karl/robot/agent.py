@@ -85,18 +85,79 @@ class AgentStep:
         return self.phase == "done"
 
 
-def make_perception(obj: ObjectSpec, segmentation_targets: Mapping[str, np.ndarray] | None):
-    """The perception pipeline for a camera: the segmentation-based one when the frames carry the
-    renderer's geom ids (the simulated camera, ``segmentation_targets`` = name → geom ids), else a
-    :class:`KarlError`: a real camera needs perception without ground truth (issue 13, item 6)."""
-    if segmentation_targets is not None:
-        from karl.perception.rendered import RenderedPerception
+#: Mask sources of a live session's perception: ``sensor`` (from the depth: table plane, robot model,
+#: clusters, model fit; what a real camera uses) or ``gt`` (the renderer's segmentation: simulated
+#: cameras only, for comparison).
+LIVE_MASKS = ("sensor", "gt")
 
-        return RenderedPerception(obj, {k: np.asarray(v, np.int32) for k, v in segmentation_targets.items()})
-    raise KarlError(
-        "this camera's frames carry no segmentation, and perception without ground truth "
-        "(issue 13, item 6) is not wired into karl.robot.agent.make_perception yet"
-    )
+
+class LivePerception:
+    """Perception of a live camera: the rendered pipeline (language → mask → registration → tracking)
+    plus, for the sensor mask, the robot model it removes from each frame, posed by the measured joint
+    state (:meth:`observe_robot`, called by :class:`LiveAgent` before every frame)."""
+
+    def __init__(self, inner, view=None) -> None:
+        self.inner, self.view = inner, view
+
+    @property
+    def mask(self) -> str:
+        return "gt" if self.view is None else "sensor"
+
+    def observe_robot(self, q: np.ndarray, opening: float) -> None:
+        """The robot's joint angles (6,) rad and gripper opening (m) at the next frame."""
+        if self.view is not None:
+            self.view.set_state(q, opening)
+
+    def start(self, frame: RgbdFrame, text: str):
+        return self.inner.start(frame, text)
+
+    def step(self, frame: RgbdFrame, prior_T_world_obj: np.ndarray | None = None):
+        return self.inner.step(frame, prior_T_world_obj=prior_T_world_obj)
+
+    def close(self) -> None:
+        if self.view is not None:
+            self.view.close()
+
+
+def make_perception(
+    obj: ObjectSpec,
+    camera: Mapping,
+    *,
+    mask: str = "sensor",
+    seed: int = 0,
+) -> LivePerception:
+    """The perception of a live session from its camera description (a session header's ``camera``:
+    ``intrinsics``, ``T_flange_cam``, and ``segmentation_targets`` for a simulated camera).
+
+    ``mask``: ``sensor`` (default; the mask from the depth, with the robot rendered from its MuJoCo model
+    at the measured joint state by :class:`~karl.robot.robot_view.RobotModelView` with the camera's
+    intrinsics and calibrated mount) or ``gt`` (the renderer's segmentation, which only a simulated camera
+    has).  ``seed`` seeds the sensor segmenter's RANSAC.
+    """
+    from karl.errors import UnknownNameError
+    from karl.perception.rendered import RenderedPerception
+    from karl.robot.camera import CameraIntrinsics
+
+    if mask not in LIVE_MASKS:
+        raise UnknownNameError("mask source", mask, LIVE_MASKS)
+    targets = camera.get("segmentation_targets")
+    if mask == "gt":
+        if targets is None:
+            raise KarlError(
+                "--mask gt needs the renderer's segmentation, which only the simulated camera has: "
+                "use --mask sensor with a real camera"
+            )
+        return LivePerception(RenderedPerception(obj, {k: np.asarray(v, np.int32) for k, v in targets.items()}))
+    from karl.perception.depth_segmentation import DepthMaskTracker
+    from karl.robot.robot_view import RobotModelView
+    from karl.sim.config import load_camera_config
+
+    i = camera["intrinsics"]
+    intr = CameraIntrinsics(int(i["width"]), int(i["height"]), np.asarray(i["K"], float), float(i["near"]),
+                            float(i["far"]), str(i.get("model", "")))
+    view = RobotModelView(obj, intr, np.asarray(camera["T_flange_cam"], float))
+    masks = DepthMaskTracker(obj, view, noise=load_camera_config().depth_noise, seed=seed)
+    return LivePerception(RenderedPerception(obj, masks=masks), view)
 
 
 class LiveAgent:
@@ -185,6 +246,9 @@ class LiveAgent:
             self.q, self.base_pos, self.T_tool0_tcp, self.T_flange_cam, self.kp_tool0
         )
         frame = dataclasses.replace(frame, T_world_cam=frames[2][0])
+        observe = getattr(self.perception, "observe_robot", None)
+        if observe is not None:  # the sensor mask renders the robot where it is now
+            observe(self.q[0], float(gripper_width))
         if not self.started:
             det = self.perception.start(frame, self.request)
             if not det.ok:

@@ -119,6 +119,7 @@ def replay_session(path: str | Path, *, on_step: Callable[[int, int], None] | No
                 on_step(k + 1, n)
     finally:
         safe.close()
+        agent.perception.close()
     return {
         "session": str(s.path),
         "steps": n,

@@ -168,11 +168,13 @@ def build_agent(meta: dict[str, Any], act=None) -> LiveAgent:
         if name != ctl["name"]:
             raise KarlError(f"the session ran controller {ctl['name']!r}, here it resolves to {name!r}")
     cfg = from_dict(EnvConfig, meta["env"], "session env")
-    targets = meta["camera"].get("segmentation_targets")
+    # sessions recorded before the sensor mask was the live default used the segmentation
+    default_mask = "gt" if meta["camera"].get("segmentation_targets") is not None else "sensor"
+    mask = meta.get("perception", {}).get("mask", default_mask)
     return LiveAgent(
         obj,
         meta["request"],
-        make_perception(obj, targets),
+        make_perception(obj, meta["camera"], mask=mask),
         act,
         cfg,
         np.asarray(meta["camera"]["T_flange_cam"], float),
@@ -196,10 +198,12 @@ def session_meta(
     camera: Camera,
     robot: SafeRobot | None = None,
     extra: dict[str, Any] | None = None,
+    mask: str = "sensor",
 ) -> dict[str, Any]:
     """The JSON header of a session: everything :func:`build_agent` and replay need, plus the configs.
 
-    ``controller`` = (requested name, resolved name); ``robot`` None leaves out the robot and safety parts.
+    ``controller`` = (requested name, resolved name); ``robot`` None leaves out the robot and safety parts;
+    ``mask``: the perception's mask source (:data:`karl.robot.agent.LIVE_MASKS`).
     """
     import datetime
 
@@ -231,6 +235,7 @@ def session_meta(
         "controller": ctl,
         "env": dataclasses.asdict(cfg),
         "camera": cam,
+        "perception": {"mask": mask},
         "agent": {"phases": list(PHASES), "statuses": list(STATUSES)},
     }
     if robot is not None:
@@ -258,6 +263,7 @@ def run_live(
     safety_config: Path | None = None,
     camera_config: Path | None = None,
     sim_image: tuple[int, int] | None = None,
+    mask: str = "sensor",
     on_step: Callable[[int, int], None] | None = None,
 ) -> dict[str, Any]:
     """One live session: open the backends, build the agent, run the loop, close everything.
@@ -266,7 +272,9 @@ def run_live(
     ``motion`` in ``workspace``, keyed by ``seed``) or ``rtde``/``realsense`` (``host``: the UR's address).
     ``dry_run``: decide and log, never move.  ``record``: write a session file (also when the session
     fails: then its summary holds the error).  ``limit_profile`` overrides the safety config's.
-    ``sim_image``: (width, height) of the simulated camera.
+    ``sim_image``: (width, height) of the simulated camera.  ``mask``: ``sensor`` (perception without
+    ground truth: the default, and the only one a real camera has) or ``gt`` (the simulated camera's
+    segmentation, for comparison).
     """
     from karl.grasping import load_target
     from karl.perception.language import known_objects, resolve_target
@@ -277,6 +285,14 @@ def run_live(
 
     if (backend == "sim") != (camera == "sim"):
         raise KarlError("the simulated robot and camera go together: --backend sim with --camera sim")
+    from karl.robot.agent import LIVE_MASKS
+
+    if mask not in LIVE_MASKS:
+        from karl.errors import UnknownNameError
+
+        raise UnknownNameError("mask source", mask, LIVE_MASKS)
+    if mask == "gt" and camera != "sim":
+        raise KarlError("--mask gt needs the simulated camera's segmentation: use --mask sensor with a real camera")
     check_extras(backend, camera)
     safety = load_safety_config(Path(safety_config) if safety_config else None)
     if limit_profile is not None:
@@ -304,7 +320,7 @@ def run_live(
         if sim_image is not None:
             cam_opts = {"width": sim_image[0], "height": sim_image[1]}
     robot = open_robot(backend, period_s=cfg.dt, host=host, world=world, safety=safety, dry_run=dry_run)
-    cam = recorder = None
+    cam = recorder = agent = None
     summary: dict[str, Any] = {"outcome": "error"}
     try:
         cam = open_camera(camera, world=world, camera_config=camera_config, **cam_opts)
@@ -322,6 +338,7 @@ def run_live(
                 if world is not None
                 else None,
             },
+            mask=mask,
         )
         agent = build_agent(meta, act)
         if record is not None:
@@ -345,6 +362,8 @@ def run_live(
         robot.close()
         if cam is not None:
             cam.close()
+        if agent is not None and hasattr(agent.perception, "close"):
+            agent.perception.close()
         if recorder is not None:
             summary["record"] = str(recorder.close(summary))
     return summary
