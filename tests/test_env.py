@@ -92,6 +92,31 @@ def test_collision_terminates_without_timelimit_flag():
     assert done[0]
     assert infos[0]["outcome"] == "collision"
     assert infos[0]["TimeLimit.truncated"] is False
+    assert infos[0]["collision_kind"] == "arm_object"  # the lowered forearm meets the object beside it first
+
+
+def test_collision_kind_tells_the_palm_on_the_object_from_a_finger_grasp():
+    """The object well ahead of the gripper is no collision; the object 6 cm behind the TCP, against
+    the palm, is a hand–object collision; an arm link on the table is arm–static."""
+    from karl.sim.collisions import COLLISION_KINDS, classify_collision
+
+    env = KarlVecEnv(1, seed=0)
+    env.reset()
+    sim = env.sim
+    T_world_tcp = sim.T_world_tcp()[0]
+    qpos = np.tile(sim.info.home_qpos, (1, 1))
+    sim._write_states(qpos)
+    oa = sim.info.object_qpos_adr
+
+    def kind_at(p_world: np.ndarray) -> str:
+        q = qpos[0].copy()
+        q[oa : oa + 3] = p_world
+        return COLLISION_KINDS[classify_collision(sim.model, sim.data, q, sim._is_pad, sim._is_obj,
+                                                  sim.info.geom_is_robot, sim._is_hand)]
+
+    approach = T_world_tcp[:3, 2]
+    assert kind_at(T_world_tcp[:3, 3] + 0.3 * approach) == "none"  # well ahead of the gripper
+    assert kind_at(T_world_tcp[:3, 3] - 0.06 * approach) == "hand_object"
 
 
 def test_grasp_at_the_selected_grasp_pose_succeeds_kinematically():

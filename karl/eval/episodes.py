@@ -20,13 +20,13 @@ import numpy as np
 from karl.eval.stats import percentiles, wilson_interval
 from karl.task.config import EnvConfig
 from karl.task.env import BatchedEnv
-from karl.task.outcomes import OUTCOME_NAMES, OUTCOME_RUNNING, OUTCOME_SUCCESS
+from karl.task.outcomes import OUTCOME_COLLISION, OUTCOME_NAMES, OUTCOME_RUNNING, OUTCOME_SUCCESS
 from karl.task.rewards import RewardWeights
 
 Controller = Callable[[BatchedEnv, np.ndarray], np.ndarray]
 
 #: Per-episode records kept by :func:`run_episodes` (arrays ordered by episode number).
-RECORDS = ("outcome", "time_to_grasp", "ever_lost", "peak_tcp_speed", "premature", "closures")
+RECORDS = ("outcome", "time_to_grasp", "ever_lost", "peak_tcp_speed", "premature", "closures", "collision_kind")
 
 
 @dataclass
@@ -42,6 +42,8 @@ class EvalResult:
     premature: np.ndarray = field(default_factory=lambda: np.zeros(0, int))  # premature grasps per episode
     closures: np.ndarray = field(default_factory=lambda: np.zeros(0, int))  # closures started per episode
     conditions: dict[str, Any] = field(default_factory=dict)
+    #: what each collision touched (index into ``karl.sim.collisions.COLLISION_KINDS``, 0 = no collision)
+    collision_kind: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
 
     @property
     def rates(self) -> dict[str, float]:
@@ -62,7 +64,7 @@ class EvalResult:
         cat = lambda name: np.concatenate([getattr(p, name) for p in parts])  # noqa: E731
         return EvalResult(sum(p.episodes for p in parts), sum(p.wall_s for p in parts), cat("outcome_codes"),
                           cat("times_to_grasp"), cat("ever_lost"), cat("peak_tcp_speed"), cat("premature"),
-                          cat("closures"), dict(parts[0].conditions) if parts else {})
+                          cat("closures"), dict(parts[0].conditions) if parts else {}, cat("collision_kind"))
 
 
 def outcome_rates(codes: np.ndarray) -> dict[str, float]:
@@ -70,6 +72,20 @@ def outcome_rates(codes: np.ndarray) -> dict[str, float]:
     n = max(int(codes.size), 1)
     return {name: 100.0 * float(np.sum(codes == code)) / n for code, name in OUTCOME_NAMES.items()
             if code != OUTCOME_RUNNING}
+
+
+def collision_breakdown(res: EvalResult) -> dict[str, float]:
+    """Percent of all episodes that ended in a collision, per what the collision touched
+    (:data:`karl.sim.collisions.COLLISION_KINDS`; kinds that did not occur are left out)."""
+    from karl.sim.collisions import COLLISION_KINDS
+
+    n = int(res.outcome_codes.size)
+    hit = res.outcome_codes == OUTCOME_COLLISION
+    if n == 0 or res.collision_kind.size != n:
+        return {}
+    kinds = res.collision_kind[hit]
+    return {COLLISION_KINDS[k]: 100.0 * float(np.sum(kinds == k)) / n for k in range(1, len(COLLISION_KINDS))
+            if np.any(kinds == k)}
 
 
 def summarise(res: EvalResult) -> dict[str, Any]:
@@ -94,6 +110,7 @@ def summarise(res: EvalResult) -> dict[str, Any]:
     out["closures_per_episode"] = float(np.mean(res.closures)) if n else None
     p50, p95, pmax = percentiles(res.peak_tcp_speed, (50, 95, 100)) if n else (None, None, None)
     out["peak_tcp_speed_m_s"] = {"p50": p50, "p95": p95, "max": pmax}
+    out["collisions_by_kind_pct"] = collision_breakdown(res)
     out["wall_s"] = res.wall_s
     return out
 
@@ -147,7 +164,7 @@ def run_episodes(
     return EvalResult(
         episodes, time.perf_counter() - t0, rec["outcome"].astype(int), rec["time_to_grasp"],
         rec["ever_lost"].astype(bool), rec["peak_tcp_speed"], rec["premature"].astype(int),
-        rec["closures"].astype(int), conditions(cfg, sim.obj.name),
+        rec["closures"].astype(int), conditions(cfg, sim.obj.name), rec["collision_kind"].astype(int),
     )
 
 

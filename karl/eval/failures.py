@@ -106,7 +106,9 @@ def replay_episode(
             if r.terminated[0] or r.truncated[0]:
                 outcome = OUTCOME_NAMES[int(sim.outcome[0])]
                 if bool(sim.collision[0]):
-                    events.append({"t": t, "event": "collision"})
+                    from karl.sim.collisions import COLLISION_KINDS
+
+                    events.append({"t": t, "event": "collision", "touched": COLLISION_KINDS[int(sim.collision_kind[0])]})
                 events.append({"t": t, "event": "outcome", "outcome": outcome})
                 break
         else:  # pragma: no cover - the time limit ends every episode

@@ -29,6 +29,58 @@ import numpy as np
 
 from karl.objects.spec import ObjectSpec
 
+#: What a collision touched, by the first disallowed contact in this order of precedence: the hand
+#: (palm, camera, wrist flange side of the gripper; fingers except on the object) on the object, an arm
+#: link on the object, the hand on the table or an obstacle, an arm link on the table or an obstacle,
+#: the robot on itself.  ``none`` = no collision.
+COLLISION_KINDS = ("none", "hand_object", "arm_object", "hand_static", "arm_static", "self")
+
+
+def hand_geoms(model: mujoco.MjModel, root_body: str = "gripper_base") -> np.ndarray:
+    """(ngeom,) bool: geoms of ``root_body`` and every body below it (the 2F-85 and its camera)."""
+    root = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, root_body)
+    if root < 0:
+        raise ValueError(f"no body {root_body!r} in the model")
+    below = np.zeros(model.nbody, bool)
+    for b in range(model.nbody):
+        p = b
+        while p > 0 and p != root:
+            p = model.body_parentid[p]
+        below[b] = p == root
+    return below[model.geom_bodyid]
+
+
+def classify_collision(
+    model: mujoco.MjModel,
+    data: mujoco.MjData,
+    qpos: np.ndarray,
+    is_finger: np.ndarray,
+    is_obj: np.ndarray,
+    is_robot: np.ndarray,
+    is_hand: np.ndarray,
+) -> int:
+    """Index into :data:`COLLISION_KINDS` of one kinematic state ``qpos`` (nq,): what its disallowed
+    contacts touch (the most specific kind of the list present), 0 when there is none.  The same
+    contact test as :func:`collide_batch`."""
+    data.qpos[:] = qpos
+    mujoco.mj_kinematics(model, data)
+    mujoco.mj_collision(model, data)
+    kinds = set()
+    for c in range(data.ncon):
+        g1, g2 = int(data.contact.geom1[c]), int(data.contact.geom2[c])
+        if (is_finger[g1] and is_obj[g2]) or (is_finger[g2] and is_obj[g1]):
+            continue
+        if is_robot[g1] and is_robot[g2]:
+            kinds.add(5)
+            continue
+        r, other = (g1, g2) if is_robot[g1] else (g2, g1)
+        if not is_robot[r]:
+            continue  # object on the table: not the robot's
+        hand = bool(is_hand[r])
+        kinds.add((1 if hand else 2) if is_obj[other] else (3 if hand else 4))
+    return min(kinds) if kinds else 0
+
+
 #: Envs per work-sharing chunk (≈ 0.2 ms of MuJoCo work with the UR5e scene).
 CHUNK = 32
 

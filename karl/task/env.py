@@ -201,6 +201,8 @@ class BatchedEnv:
         self.visible = np.ones(n, bool)  # mask present this step
         self.has_pose = np.ones(n, bool)  # a fresh perception pose this step
         self.collision = np.zeros(n, bool)
+        #: What the collision that ended the episode touched (index into ``COLLISION_KINDS``; 0 = none).
+        self.collision_kind = np.zeros(n, np.int8)
         self.outcome = np.zeros(n, int)
         self.success = np.zeros(n, bool)
         self.time_to_grasp = np.full(n, np.nan)
@@ -292,6 +294,9 @@ class BatchedEnv:
         info = self.info
         self._is_pad = info.geom_is_pad
         self._is_obj = info.geom_is_object
+        from karl.sim.collisions import hand_geoms
+
+        self._is_hand = hand_geoms(self.model)
         self._has_obstacles = info.obstacle_geoms.size > 0
         # A collision worker process overlaps MuJoCo with the numpy work (not with obstacles:
         # their occlusion rays are cast inside this process's MuJoCo pass).
@@ -352,6 +357,7 @@ class BatchedEnv:
         self.steps[idx] = 0
         self.lost_time[idx] = 0.0
         self.outcome[idx] = OUTCOME_RUNNING
+        self.collision_kind[idx] = 0
         self.success[idx] = False
         self.time_to_grasp[idx] = np.nan
         self.ever_lost[idx] = False
@@ -459,6 +465,16 @@ class BatchedEnv:
         qpos[:, oa : oa + 3] = self.T_world_obj_true[:, :3, 3]
         qpos[:, oa + 3 : oa + 7] = mat_to_quat_batch(self.T_world_obj_true)
 
+    def _classify_collisions(self, idx: np.ndarray) -> None:
+        """``collision_kind`` of envs ``idx`` (:data:`karl.sim.collisions.COLLISION_KINDS`): what they hit."""
+        from karl.sim.collisions import classify_collision
+
+        qpos = np.tile(self.info.home_qpos, (self.n, 1))
+        self._write_states(qpos)
+        for i in idx.tolist():
+            self.collision_kind[i] = classify_collision(self.model, self.data, qpos[i], self._is_pad, self._is_obj,
+                                                        self.info.geom_is_robot, self._is_hand)
+
     def _mujoco_pass(self, occlusion: tuple | None = None) -> np.ndarray:
         """Collisions of this step, in-process (and the occlusion rays, see :func:`collide_batch`)."""
         self._write_states(self._qpos)
@@ -502,6 +518,9 @@ class BatchedEnv:
             self.collision = self._worker.wait()
         # the scripted lift carries the object in the hand: its contacts are the judge's business
         self.collision &= ~lifted
+        first = self.collision & (self.collision_kind == 0)
+        if first.any():  # once per episode: the first collision
+            self._classify_collisions(np.flatnonzero(first))
         reward, terms = self._reward(close_now, closure_failed, held, mask, dist_prev, rot_prev)  # 9
         term, trunc = self._terminate(held, t)                         # 10
         self._write_obs()

@@ -21,6 +21,7 @@ import gymnasium as gym
 import numpy as np
 
 from karl.errors import KarlError
+from karl.sim.collisions import COLLISION_KINDS
 from karl.task.rewards import RewardWeights
 from karl.objects.spec import ObjectSpec
 from karl.task.env import OUTCOME_NAMES, OUTCOME_SUCCESS, BatchedEnv
@@ -68,6 +69,7 @@ class KarlEnv(gym.Env):
             "is_success": bool(s.outcome[0] == OUTCOME_SUCCESS),
             "visible": bool(s.visible[0]),
             "collision": bool(s.collision[0]),
+            "collision_kind": COLLISION_KINDS[int(s.collision_kind[0])],
             "dist": float(s.dist[0]),
             "phase": int(s.phase[0]),
             "tcp_speed": float(s.tcp_speed[0]),

@@ -24,6 +24,7 @@ import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices
 
+from karl.sim.collisions import COLLISION_KINDS
 from karl.task.observation import OBS_BOUND, OBS_LAYOUT, obs_dim
 from karl.task.rewards import TERM_NAMES, RewardWeights
 from karl.objects.spec import ObjectSpec
@@ -95,6 +96,7 @@ class KarlVecEnv(VecEnv):
             peak = sim.peak_tcp_speed[done_idx].tolist()
             premature = sim.premature[done_idx].tolist()
             closures = sim.closures[done_idx].tolist()
+            touched = sim.collision_kind[done_idx].tolist()
             terms = sim.episode_term_sums[:, done_idx].T.tolist()
             for k, i in enumerate(done_idx.tolist()):
                 infos[i] = {
@@ -108,6 +110,7 @@ class KarlVecEnv(VecEnv):
                     "peak_tcp_speed": peak[k],
                     "premature_grasps": premature[k],
                     "closures": closures[k],
+                    "collision_kind": COLLISION_KINDS[touched[k]],
                     "reward_terms": dict(zip(TERM_NAMES, terms[k])),
                 }
             self._ep_return[done_idx] = 0
