@@ -87,3 +87,19 @@ def test_failed_episode_replays_alone_with_same_outcome(tmp_path: Path) -> None:
     assert any(e["event"] == "blackout" for e in log["events"])  # the loss row forces one
     assert (tmp_path / "ep.mp4").stat().st_size > 1000
     assert failed_episodes(np.array([1, 2, 1, 3, 4]), 2) == [(1, "timeout"), (3, "collision")]
+
+
+def test_collision_breakdown_counts_what_each_collision_touched() -> None:
+    from karl.eval.episodes import EvalResult, collision_breakdown
+    from karl.eval.report import collisions_markdown
+    from karl.task.outcomes import OUTCOME_COLLISION, OUTCOME_SUCCESS
+
+    codes = np.array([OUTCOME_SUCCESS] * 6 + [OUTCOME_COLLISION] * 4)
+    kinds = np.array([0] * 6 + [1, 1, 1, 4])  # three palm-object, one arm-table
+    res = EvalResult(10, 0.0, codes, np.zeros(10), np.zeros(10, bool), np.zeros(10), np.zeros(10, int),
+                     np.zeros(10, int), {}, kinds)
+    b = collision_breakdown(res)
+    assert b == {"hand_object": 30.0, "arm_static": 10.0}
+    md = collisions_markdown([{"row": "15 cm/s", "label": "KARL", "collisions_by_kind_pct": b}])
+    assert "| hand object | arm static |" in md[3] and md[-1] == "| 15 cm/s | KARL | 30.0 | 10.0 |"
+    assert collisions_markdown([{"row": "x", "label": "EARL"}]) == []  # tables from before the breakdown

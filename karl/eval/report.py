@@ -316,7 +316,27 @@ def table_markdown(res: dict[str, Any]) -> list[str]:
             vals = [c["per_object"][n].get("success_pct") for n in names]
             lines.append(f"| {c['row']} | {c['label']} | " + " | ".join("–" if v is None else f"{v:.1f}" for v in vals)
                          + " |")
+    lines += collisions_markdown(res["rows"])
     return lines + [""]
+
+
+def collisions_markdown(cells: list[dict[str, Any]]) -> list[str]:
+    """What the collisions of each cell touched (% of the cell's episodes per kind), for the cells that
+    had collisions and were run with the breakdown (tables from before it have none)."""
+    from karl.sim.collisions import COLLISION_KINDS
+
+    rows = [c for c in cells if c.get("collisions_by_kind_pct")]
+    if not rows:
+        return []
+    kinds = [k for k in COLLISION_KINDS[1:] if any(k in c["collisions_by_kind_pct"] for c in rows)]
+    lines = ["", "What the collisions touched (% of the cell's episodes; hand = gripper body, palm and camera, "
+             "fingers only off the object; arm = the UR5e's links; static = table and obstacles):", "",
+             "| row | method | " + " | ".join(k.replace("_", " ") for k in kinds) + " |",
+             "| --- | --- | " + " | ".join("---" for _ in kinds) + " |"]
+    for c in rows:
+        v = c["collisions_by_kind_pct"]
+        lines.append(f"| {c['row']} | {c['label']} | " + " | ".join(f"{v.get(k, 0.0):.1f}" for k in kinds) + " |")
+    return lines
 
 
 def seeds_markdown(res: dict[str, Any]) -> list[str]:
