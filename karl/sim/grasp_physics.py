@@ -5,15 +5,22 @@ keeps acting and the object keeps moving, then the TCP lifts 10 cm and holds 1 s
 succeeds when both finger pads touch the object, the opening lies within the stroke, the object
 rose ≥ 7 cm and the state is finite.  This module is the physics side of that test:
 
-* :class:`GraspPhysics` owns one physics ``MjModel`` of the scene (full UR5e + parallel-jaw
-  2F-85, :func:`karl.sim.scene.build_scene` with ``mode="physics"``) for one object;
+* :class:`GraspPhysics` owns one physics ``MjModel`` of the scene (:func:`karl.sim.scene.build_scene`
+  with ``mode="physics"``) for one object, in one of two worlds (``world``): ``"arm"``, the full UR5e +
+  parallel-jaw 2F-85, or ``"hand"``, the 2F-85 alone (same fingers, servos, pads, object, table and
+  obstacles; no arm links or arm actuators), its base put on the commanded joints' flange pose;
 * :meth:`GraspPhysics.begin` starts a :class:`GraspSession` (its own ``MjData``; many can be
   live at once, one per env) from the arm state and the *true* object state;
 * :meth:`GraspSession.advance` steps physics for one control period:
 
-  - **arm**: the joint position servos track a linear interpolation from the current target
-    to ``q_next`` over the period, with velocity feed-forward (``ctrl = q_ref + (kv/kp)·q̇_ref``
-    cancels the servo's ``kv·q̇`` lag), so the physics arm moves as commanded (never frozen);
+  - **arm** (``world="arm"``): the joint position servos track a linear interpolation from the
+    current target to ``q_next`` over the period, with velocity feed-forward (``ctrl = q_ref +
+    (kv/kp)·q̇_ref`` cancels the servo's ``kv·q̇`` lag), so the physics arm moves as commanded (never
+    frozen);
+  - **hand** (``world="hand"``): the same joint interpolation, but no servos: every substep starts
+    with the gripper base (a heavy free body) on the flange pose ``T_world_base · FK(q_k)`` of the
+    interpolated joints, moving at the twist to the next one, so it follows the command exactly
+    (:class:`_HandDrive`; ``GraspState.q`` is then the commanded joints);
   - **gripper**: both finger servos' targets move at the 2F-85's opening speed
     (``gripper.speed``, m/s of opening change) towards closed when ``close`` else open;
   - **object**: until the fingers have touched it, it is carried kinematically along its
@@ -54,6 +61,7 @@ import numpy as np
 
 from karl.errors import UnknownNameError
 from karl.geometry import quat_to_mat
+from karl.geometry.jit import mat_to_quat_batch
 from karl.objects.spec import ObjectSpec
 from karl.sim.config import RobotConfig, SceneConfig, load_robot_config
 from karl.sim.kinematics import dh_fk
@@ -89,7 +97,7 @@ class GraspState:
         object_height: m, z of the object frame's origin.
         start_penetration: m, the deepest a finger (pad or finger back) was inside the object
             when the session began (0 when no finger touched it).
-        q: (6,) rad, the physics arm's joint angles.
+        q: (6,) rad, the physics arm's joint angles (the hand world: the commanded ones).
         T_world_tcp: (4, 4) pose of the physics TCP.
     """
 
@@ -208,6 +216,8 @@ def lift_duration(height: float, speed: float, accel: float) -> float:
 
 #: When a carried object is released to physics (see :class:`GraspPhysics`).
 RELEASE_RULES = ("both_pads", "first_touch")
+#: What moves the gripper in physics (see :class:`GraspPhysics`).
+WORLDS = ("arm", "hand")
 
 _EMPTY_I = np.zeros(0, int)
 _EMPTY_F = np.zeros(0)
@@ -221,6 +231,116 @@ def _as_slice(idx: np.ndarray) -> slice | np.ndarray:
     return idx
 
 
+#: One per-substep write of a drive: ``array[selector] = values[k]`` before substep ``k``.
+_Write = tuple[np.ndarray, "slice | np.ndarray", np.ndarray]
+
+
+def _vee(M: np.ndarray) -> np.ndarray:
+    """(..., 3) axial vector of the skew part of (..., 3, 3) matrices (the rotation vector of a small rotation)."""
+    return 0.5 * np.stack([M[..., 2, 1] - M[..., 1, 2], M[..., 0, 2] - M[..., 2, 0],
+                           M[..., 1, 0] - M[..., 0, 1]], -1)
+
+
+class _ArmDrive:
+    """The arm world's drive: the UR5e's joint position servos track the commanded joints.
+
+    Servo targets move linearly from the current target to ``q_next`` over the period, with velocity
+    feed-forward (``ctrl = q_ref + (kv/kp)·q̇_ref`` cancels the servo's ``kv·q̇`` lag).
+    """
+
+    def __init__(self, model: mujoco.MjModel, info) -> None:
+        act = np.array([mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, f"{j}_pos")
+                        for j in ARM_JOINTS])
+        self._act, self._ctrl = act, _as_slice(act)
+        self._qpos, self._dof = info.arm_qpos_adr, info.arm_dof_adr
+        # position servo: force = kp (ctrl − q) − kv q̇  →  feed-forward ctrl = q_ref + (kv/kp) q̇_ref
+        self._ff = -model.actuator_biasprm[act, 2] / model.actuator_gainprm[act, 0]
+
+    def start(self, d: mujoco.MjData, q: np.ndarray, qvel: np.ndarray) -> None:
+        """Arm at ``q`` (6,) rad moving at ``qvel`` (6,) rad/s, servos on it."""
+        d.qpos[self._qpos] = q
+        d.qvel[self._dof] = qvel
+        d.ctrl[self._act] = q + self._ff * qvel
+
+    def writes(self, d: mujoco.MjData, q0: np.ndarray, q1: np.ndarray, n: int, dt: float) -> list[_Write]:
+        """The servo targets (n, 6) rad of ``n`` substeps of ``dt`` s from target ``q0`` to ``q1``."""
+        dq = q1 - q0
+        return [(d.ctrl, self._ctrl, q0 + np.outer(np.arange(1, n + 1) / n, dq) + self._ff * dq / (n * dt))]
+
+    def joints(self, d: mujoco.MjData, q_cmd: np.ndarray) -> np.ndarray:
+        """(6,) rad, the physics arm's joint angles."""
+        return d.qpos[self._qpos].copy()
+
+
+#: The hand world's free joint on ``gripper_base``.
+HAND_JOINT = "hand_free"
+#: Factor on the hand world's gripper-base mass and inertia.  Its pose is put back on the flange pose at
+#: every substep, so whatever the contacts move it by within one substep is slip: at the gripper's own
+#: 0.9 kg and 0.002 kg·m² a held soda can's weight turned the hand by ~0.7 mrad per substep and the can
+#: slid out of the pads at ~3 cm/s.  Heavy, the hand is as stiff as a position-controlled body can be.
+HAND_INERTIA_SCALE = 1e4
+
+
+def _free_hand(spec: mujoco.MjSpec) -> None:
+    """Give the hand mount's gripper base a free joint (its pose is set every substep) and make it heavy
+    (:data:`HAND_INERTIA_SCALE`; its gravity is compensated as the arm's is)."""
+    base = spec.body("gripper_base")
+    base.add_freejoint(name=HAND_JOINT)
+    base.mass *= HAND_INERTIA_SCALE
+    base.inertia = np.asarray(base.inertia) * HAND_INERTIA_SCALE
+
+
+class _HandDrive:
+    """The hand world's drive: the gripper base, a free body, is put on the flange pose of the commanded
+    joints at every substep.
+
+    The joints are interpolated as the arm world's servo targets are (linearly from the current target to
+    ``q_next`` over the period); substep ``k`` of ``n`` starts at the flange pose ``T_world_base · FK(q_k)``
+    of ``q_k = q0 + (k/n)(q1 − q0)`` (:func:`~karl.sim.kinematics.dh_fk`, base translated to
+    ``robot.toml arm.base_pos``) moving at the twist that reaches ``FK(q_{k+1})`` by its end.  The body
+    carries that velocity into the contacts (a mocap body would meet them at rest, so friction could not
+    lift the object).  Contact forces act on the hand within a substep only; the next one puts it back.
+    """
+
+    def __init__(self, model: mujoco.MjModel, robot_cfg: RobotConfig) -> None:
+        j = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, HAND_JOINT)
+        a, v = int(model.jnt_qposadr[j]), int(model.jnt_dofadr[j])
+        self._qpos, self._qvel = slice(a, a + 7), slice(v, v + 6)
+        self._base = np.asarray(robot_cfg.arm.base_pos, float)
+
+    def flange_poses(self, q: np.ndarray) -> np.ndarray:
+        """(N, 4, 4) world flange (``tool0``) poses for joint angles ``q`` (N, 6) rad."""
+        T = dh_fk(q)
+        T[:, :3, 3] += self._base
+        return T
+
+    def _hand_writes(self, d: mujoco.MjData, T: np.ndarray, dt: float) -> list[_Write]:
+        """Free-joint state (qpos 7, qvel 6) at the start of each step that moves the hand through the
+        world flange poses ``T`` (N + 1, 4, 4), ``dt`` s apart: position m, quaternion wxyz, linear velocity
+        m/s (world), angular velocity rad/s (body frame, as MuJoCo's free joint takes it)."""
+        R = T[:, :3, :3]
+        v = (T[1:, :3, 3] - T[:-1, :3, 3]) / dt
+        w_body = _vee(np.swapaxes(R[:-1], 1, 2) @ R[1:]) / dt  # R_kᵀ R_{k+1}
+        qpos = np.concatenate([T[:-1, :3, 3], mat_to_quat_batch(T[:-1])], axis=1)
+        return [(d.qpos, self._qpos, qpos), (d.qvel, self._qvel, np.concatenate([v, w_body], axis=1))]
+
+    def start(self, d: mujoco.MjData, q: np.ndarray, qvel: np.ndarray) -> None:
+        """Hand on the flange pose of ``q`` (6,) rad, moving as the flange does at ``qvel`` (6,) rad/s."""
+        h = 1e-4  # s, difference step of the velocity
+        for arr, sel, vals in self._hand_writes(d, self.flange_poses(np.stack([q, q + h * qvel])), h):
+            arr[sel] = vals[0]
+
+    def writes(self, d: mujoco.MjData, q0: np.ndarray, q1: np.ndarray, n: int, dt: float) -> list[_Write]:
+        """The hand's free-joint state at the start of each of ``n`` substeps of ``dt`` s, the joints moving
+        linearly from ``q0`` to ``q1`` (rad)."""
+        q = q0 + np.outer(np.arange(n + 1) / n, q1 - q0)
+        return self._hand_writes(d, self.flange_poses(q), dt)
+
+    def joints(self, d: mujoco.MjData, q_cmd: np.ndarray) -> np.ndarray:
+        """(6,) rad: the commanded joint angles (the hand follows them exactly)."""
+        return np.array(q_cmd, float)
+
+
 class GraspPhysics:
     """One physics model of the scene for one object; hands out :class:`GraspSession` s.
 
@@ -230,6 +350,10 @@ class GraspPhysics:
         robot_cfg: robot config; the built-in one when None.
         release: when a carried object is released to physics: ``"both_pads"`` (both pads touch
             it) or ``"first_touch"`` (any finger geom touches it).
+        world: what moves the gripper: ``"arm"`` (the full UR5e, its joint servos tracking the
+            commanded joints) or ``"hand"`` (the gripper alone, put on the commanded joints' flange pose
+            every substep: no arm links, no arm dynamics; see :class:`_HandDrive`).  Fingers, pads,
+            object, table and obstacles are the same in both.
     """
 
     def __init__(
@@ -239,14 +363,20 @@ class GraspPhysics:
         *,
         robot_cfg: RobotConfig | None = None,
         release: str = "both_pads",
+        world: str = "arm",
     ) -> None:
         if release not in RELEASE_RULES:
             raise UnknownNameError("release rule", release, RELEASE_RULES)
+        if world not in WORLDS:
+            raise UnknownNameError("grasp physics world", world, WORLDS)
         self.release = release
+        self.world = world
         self.cfg = robot_cfg or load_robot_config()
         self.obj = obj
+        hand = world == "hand"
         self.model, self.info = build_scene(
-            obj, SceneConfig(object=obj.name, scene=scene, visual=False), mode="physics", robot_cfg=self.cfg
+            obj, SceneConfig(object=obj.name, scene=scene, visual=False), mode="physics", robot_cfg=self.cfg,
+            mount=world, decorate=_free_hand if hand else None,
         )
         m, info, geo = self.model, self.info, self.info.gripper
         # A blown-up state stays visible (non-finite, warning counted) instead of MuJoCo silently
@@ -264,11 +394,8 @@ class GraspPhysics:
         fj = np.array([mujoco.mj_name2id(m, J.mjOBJ_JOINT, j) for j in FINGER_JOINTS])
         m.jnt_range[fj, 0] = self.slide_open
         m.actuator_ctrlrange[info.gripper_actuators, 0] = self.slide_open
-        self._arm_act = np.array([mujoco.mj_name2id(m, J.mjOBJ_ACTUATOR, f"{j}_pos") for j in ARM_JOINTS])
-        self._arm_ctrl = _as_slice(self._arm_act)
+        self._drive = _HandDrive(m, self.cfg) if hand else _ArmDrive(m, info)
         self._grip_ctrl = _as_slice(info.gripper_actuators)
-        # position servo: force = kp (ctrl − q) − kv q̇  →  feed-forward ctrl = q_ref + (kv/kp) q̇_ref
-        self._ff = -m.actuator_biasprm[self._arm_act, 2] / m.actuator_gainprm[self._arm_act, 0]
         self._gripper_base = mujoco.mj_name2id(m, J.mjOBJ_BODY, "gripper_base")
         self._pad_half = float(geo.pad_half[1])  # pad half thickness along the closing axis
         self._geom_is_finger = info.geom_is_pad.copy()  # pads + finger backs
@@ -322,12 +449,10 @@ class GraspSession:
         self._warn0 = self._warnings()
         q = np.asarray(q, float).reshape(6)
         d.qpos[:] = info.home_qpos
-        d.qpos[info.arm_qpos_adr] = q
-        d.qvel[info.arm_dof_adr] = np.asarray(qvel, float).reshape(6)
+        ph._drive.start(d, q, np.asarray(qvel, float).reshape(6))
         d.qpos[info.finger_qpos_adr] = ph.slide_open
         self._slide_cmd = ph.slide_open
         d.ctrl[info.gripper_actuators] = ph.slide_open
-        d.ctrl[ph._arm_act] = q + ph._ff * d.qvel[info.arm_dof_adr]
         self._q_target = q.copy()
         self._p_obj = np.asarray(p_world_obj, float).reshape(3).copy()
         self._q_obj = np.asarray(q_world_obj, float).reshape(4) / np.linalg.norm(q_world_obj)
@@ -354,8 +479,8 @@ class GraspSession:
         """Step physics for one control period of ``duration`` s.
 
         Args:
-            q_next: (6,) rad, the arm's joint target at the end of the period (the servo targets move
-                linearly from the current target to it).
+            q_next: (6,) rad, the arm's joint target at the end of the period (the servo targets, or the
+                hand world's joints, move linearly from the current target to it).
             duration: s, rounded to whole physics steps (at least one).
             close: drive the fingers closed at the 2F-85's speed (else open).
             p_obj_scripted, q_obj_scripted: the object's scripted pose (m; wxyz) at the end of the
@@ -370,8 +495,6 @@ class GraspSession:
         n = max(1, int(round(duration / dt)))
         T = n * dt
         q_next = np.asarray(q_next, float).reshape(6)
-        dq = q_next - self._q_target
-        ff = ph._ff * dq / T
         oa, od = info.object_qpos_adr, info.object_dof_adr
         carry = not self.released
         if carry:
@@ -394,20 +517,19 @@ class GraspSession:
             w_body = r_local / T if w is None else quat_to_mat(q0).T @ w  # free joint: body-frame ω
             dp = p1 - p0
             qk = np.empty(4)
-        # servo targets for every substep: arm ramp (n, 6) with feed-forward, finger ramp (n,)
-        arm_ref = self._q_target + np.outer(np.arange(1, n + 1) / n, dq) + ff
+        # what each substep writes first: the robot's motion (the drive's), the finger servos' ramp (n,)
         sign = 1.0 if close else -1.0
         slide = self._slide_cmd + sign * ph.slide_rate * dt * np.arange(1, n + 1)
         slide = np.clip(slide, ph.slide_open, ph.slide_closed)
         self._slide_cmd = float(slide[-1])
-        arm_sel, grip_sel, ctrl = ph._arm_ctrl, ph._grip_ctrl, d.ctrl
+        writes = [*ph._drive.writes(d, self._q_target, q_next, n, dt), (d.ctrl, ph._grip_ctrl, slide)]
         obj_pos, obj_quat = d.qpos[oa : oa + 3], d.qpos[oa + 3 : oa + 7]
         obj_vel = d.qvel[od : od + 6]
         if carry:
             vel6 = np.concatenate([v_lin, w_body])
         for k in range(n):
-            ctrl[arm_sel] = arm_ref[k]
-            ctrl[grip_sel] = slide[k]
+            for arr, sel, vals in writes:
+                arr[sel] = vals[k]
             if carry:
                 f = k / n
                 obj_pos[:] = p0 + f * dp
@@ -457,7 +579,7 @@ class GraspSession:
             warning=bool(np.any(self._warnings() > self._warn0)),
             object_height=float(d.qpos[oa + 2]),
             start_penetration=float(self.start_penetration),
-            q=d.qpos[info.arm_qpos_adr].copy(),
+            q=ph._drive.joints(d, self._q_target),
             T_world_tcp=T_tcp,
         )
 
@@ -510,6 +632,7 @@ class GraspSession:
 __all__ = [
     "HOLD_REASONS",
     "RELEASE_RULES",
+    "WORLDS",
     "GraspPhysics",
     "GraspSession",
     "GraspState",

@@ -49,7 +49,8 @@ class GraspCheckResult:
 
 
 class PhysicsGraspCheck:
-    """Reusable physics scene for closure checks of one object (a thin script over :class:`GraspPhysics`)."""
+    """Reusable physics scene for closure checks of one object (a thin script over :class:`GraspPhysics`;
+    ``world`` is its ``"arm"`` or ``"hand"`` world)."""
 
     def __init__(
         self,
@@ -61,8 +62,9 @@ class PhysicsGraspCheck:
         lift_height: float | None = None,
         lift_speed: float = 0.25,
         hold_time: float | None = None,
+        world: str = "arm",
     ) -> None:
-        self.physics = GraspPhysics(obj, scene)
+        self.physics = GraspPhysics(obj, scene, world=world)
         self.model, self.info, self.cfg = self.physics.model, self.physics.info, self.physics.cfg
         gj = self.cfg.grasp_judge
         self.close_time = self.physics.closing_time if close_time is None else close_time

@@ -227,6 +227,14 @@ def add_ur5e(
     return tool_body, T_body_tool0
 
 
+def drop_dangling_excludes(spec: mujoco.MjSpec) -> None:
+    """Delete the contact excludes of ``spec`` that name a body it does not have (the gripper's
+    excludes against arm links, when the gripper is mounted without the arm)."""
+    for ex in list(spec.excludes):
+        if spec.body(ex.bodyname1) is None or spec.body(ex.bodyname2) is None:
+            spec.delete(ex)
+
+
 def add_gripper(
     spec: mujoco.MjSpec,
     tool_body: mujoco.MjsBody,

@@ -8,6 +8,14 @@ Two model variants share one builder:
 * ``mode="kinematic"``: visuals optional, object–table contacts disabled (the object is
   carried by its motion generator), used for training and batched evaluation.
 * ``mode="physics"``: all contacts on, gravity, actuators; used for grasp closure/lift.
+
+Two robot mounts (``mount``):
+
+* ``"arm"``: the UR5e on ``robot_base`` (at ``robot.toml arm.base_pos``) with the gripper on its
+  flange, and the arm's joint position servos (which physics mode drives);
+* ``"hand"``: the gripper alone, its base body ``gripper_base`` a direct child of the world at the
+  origin (its frame is the flange frame ``tool0``), for a caller that moves it (the hand world of
+  :mod:`karl.sim.grasp_physics`).  No arm links, arm joints or arm actuators.
 """
 
 from __future__ import annotations
@@ -30,10 +38,13 @@ from karl.sim.robot import (
     GripperGeometry,
     add_gripper,
     add_ur5e,
+    drop_dangling_excludes,
 )
 from karl.sim.urdf import VISUAL_GROUP, set_primitive
 
 MODES = ("kinematic", "physics")
+#: What carries the gripper (see the module docstring).
+MOUNTS = ("arm", "hand")
 
 #: Table top thickness (m); the top surface is the plane z = 0.
 TABLE_THICKNESS = 0.04
@@ -44,8 +55,8 @@ class SceneInfo:
     """Ids and geometry of a compiled scene (all frames world unless stated)."""
 
     mode: str
-    arm_qpos_adr: np.ndarray  # (6,) qpos addresses of the UR5e joints
-    arm_dof_adr: np.ndarray  # (6,) dof addresses
+    arm_qpos_adr: np.ndarray  # (6,) qpos addresses of the UR5e joints ((0,) with the hand mount)
+    arm_dof_adr: np.ndarray  # (6,) dof addresses ((0,) with the hand mount)
     finger_qpos_adr: np.ndarray  # (2,) slide joints (0 = open)
     object_qpos_adr: int  # start of the object's free joint (pos 3 + quat 4)
     object_dof_adr: int
@@ -134,10 +145,14 @@ def build_spec(
     mode: str = "kinematic",
     robot_cfg: RobotConfig | None = None,
     camera_cfg: CameraConfig | None = None,
+    mount: str = "arm",
 ) -> tuple[mujoco.MjSpec, GripperGeometry]:
-    """Assemble (but do not compile) the scene's ``MjSpec``."""
+    """Assemble (but do not compile) the scene's ``MjSpec``; ``mount`` is ``"arm"`` or ``"hand"``
+    (module docstring)."""
     if mode not in MODES:
         raise UnknownNameError("simulation mode", mode, MODES)
+    if mount not in MOUNTS:
+        raise UnknownNameError("robot mount", mount, MOUNTS)
     scene = scene or SceneConfig()
     robot_cfg = robot_cfg or load_robot_config()
     camera_cfg = camera_cfg or load_camera_config()
@@ -173,23 +188,33 @@ def build_spec(
     _add_lookat_camera(world, "overview", eye=np.array([1.1, -1.25, 0.9]), target=np.array([0.45, 0.0, 0.15]), fovy=50)
     if scene.scene == "complex":
         _add_obstacles(world, static_aff)
-    base = world.add_body(name="robot_base", pos=robot_cfg.arm.base_pos)
-    tool_body, T_body_tool0 = add_ur5e(spec, base, robot_cfg, visual=scene.visual)
+    if mount == "arm":
+        base = world.add_body(name="robot_base", pos=robot_cfg.arm.base_pos)
+        tool_body, T_body_tool0 = add_ur5e(spec, base, robot_cfg, visual=scene.visual)
+    else:
+        tool_body, T_body_tool0 = world, np.eye(4)
     geo = add_gripper(spec, tool_body, T_body_tool0, robot_cfg, camera_cfg, visual=scene.visual)
+    if mount == "hand":
+        drop_dangling_excludes(spec)  # the gripper's excludes against arm links
     _add_object(spec, world, obj, physics=physics, visual=scene.visual)
-    # Arm actuators for physics mode: joint position servos whose targets the caller moves at
-    # the commanded joint speeds (the UR5e controller's servoj).  Position servos stay stiff
-    # under load; velocity servos with implicit damping sagged once their torque saturated.
-    for j in ARM_JOINTS:
-        a = spec.add_actuator(name=f"{j}_pos", target=j, trntype=mujoco.mjtTrn.mjTRN_JOINT)
-        a.set_to_position(kp=5000.0 if j in ARM_JOINTS[:3] else 1000.0, kv=200.0 if j in ARM_JOINTS[:3] else 40.0)
-        a.forcerange = (-150.0, 150.0) if j in ARM_JOINTS[:3] else (-28.0, 28.0)
-        a.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
+    if mount == "arm":
+        _add_arm_servos(spec)
     # The UR5e's joints are gravity-compensated by its controller; emulate with a gravcomp flag.
     for b in spec.bodies:
         if b.name not in ("world", "object"):
             b.gravcomp = 1.0
     return spec, geo
+
+
+def _add_arm_servos(spec: mujoco.MjSpec) -> None:
+    """Arm actuators: joint position servos whose targets the caller moves at the commanded joint
+    speeds (the UR5e controller's servoj).  Position servos stay stiff under load; velocity servos
+    with implicit damping sagged once their torque saturated."""
+    for j in ARM_JOINTS:
+        a = spec.add_actuator(name=f"{j}_pos", target=j, trntype=mujoco.mjtTrn.mjTRN_JOINT)
+        a.set_to_position(kp=5000.0 if j in ARM_JOINTS[:3] else 1000.0, kv=200.0 if j in ARM_JOINTS[:3] else 40.0)
+        a.forcerange = (-150.0, 150.0) if j in ARM_JOINTS[:3] else (-28.0, 28.0)
+        a.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
 
 
 def build_scene(
@@ -200,6 +225,7 @@ def build_scene(
     robot_cfg: RobotConfig | None = None,
     camera_cfg: CameraConfig | None = None,
     decorate: Callable[[mujoco.MjSpec], None] | None = None,
+    mount: str = "arm",
 ) -> tuple[mujoco.MjModel, SceneInfo]:
     """Build and compile the eye-on-hand scene.
 
@@ -208,19 +234,23 @@ def build_scene(
         scene: scene contents (obstacles, visuals).
         mode: ``"kinematic"`` (training) or ``"physics"`` (closure and lift).
         decorate: called with the assembled spec before it is compiled, to add static, non-colliding
-            extras (e.g. the hand-eye calibration board of :mod:`karl.robot.handeye`).
+            extras (e.g. the hand-eye calibration board of :mod:`karl.robot.handeye`), or to give the
+            hand mount's ``gripper_base`` a joint.
+        mount: ``"arm"`` (UR5e + gripper) or ``"hand"`` (the gripper alone; the arm's entries of
+            :class:`SceneInfo` are then empty).
     Returns:
         The model and the ids of everything the simulator touches.
     """
-    spec, geo = build_spec(obj, scene, mode=mode, robot_cfg=robot_cfg, camera_cfg=camera_cfg)
+    spec, geo = build_spec(obj, scene, mode=mode, robot_cfg=robot_cfg, camera_cfg=camera_cfg, mount=mount)
     if decorate is not None:
         decorate(spec)
     model = spec.compile()
     robot_cfg = robot_cfg or load_robot_config()
-    info = _scene_info(model, geo, obj, mode)
+    info = _scene_info(model, geo, obj, mode, "robot_base" if mount == "arm" else "gripper_base")
     # Home configuration.  (model.qpos0 stays untouched: MuJoCo measures hinge angles from it.)
     info.home_qpos = model.qpos0.copy()
-    info.home_qpos[info.arm_qpos_adr] = robot_cfg.arm.home
+    if info.arm_qpos_adr.size:
+        info.home_qpos[info.arm_qpos_adr] = robot_cfg.arm.home
     return model, info
 
 
@@ -228,14 +258,18 @@ def _ids(model: mujoco.MjModel, kind: mujoco.mjtObj, names) -> np.ndarray:
     return np.array([mujoco.mj_name2id(model, kind, n) for n in names], dtype=int)
 
 
-def _scene_info(model: mujoco.MjModel, geo: GripperGeometry, obj: ObjectSpec, mode: str) -> SceneInfo:
+def _scene_info(model: mujoco.MjModel, geo: GripperGeometry, obj: ObjectSpec, mode: str,
+                robot_root: str = "robot_base") -> SceneInfo:
+    """Ids of a compiled scene; the robot is the subtree of body ``robot_root`` (no arm joints in it:
+    empty arm addresses)."""
     J = mujoco.mjtObj
     arm_j = _ids(model, J.mjOBJ_JOINT, ARM_JOINTS)
+    arm_j = arm_j[arm_j >= 0]
     fin_j = _ids(model, J.mjOBJ_JOINT, FINGER_JOINTS)
     obj_j = mujoco.mj_name2id(model, J.mjOBJ_JOINT, "object_free")
     obj_b = mujoco.mj_name2id(model, J.mjOBJ_BODY, "object")
     robot_bodies = set()
-    root = mujoco.mj_name2id(model, J.mjOBJ_BODY, "robot_base")
+    root = mujoco.mj_name2id(model, J.mjOBJ_BODY, robot_root)
     for b in range(model.nbody):
         p = b
         while p > 0:

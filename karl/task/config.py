@@ -16,6 +16,8 @@ START_MODES = ("home", "center", "random")
 OBJECT_STARTS = ("boundary", "near")
 LOST_SOURCES = ("ekf", "last")
 JUDGES = ("kinematic", "physics")
+#: Physics worlds of the physics judge (:data:`karl.sim.grasp_physics.WORLDS`).
+JUDGE_WORLDS = ("arm", "hand")
 #: Rules of the kinematic judge (:data:`karl.task.grasp_event.CLOSE_RULES`).
 CLOSE_RULES = ("contact", "keypoints")
 REACQUIRE = ("reregister", "none")
@@ -53,6 +55,9 @@ class EnvConfig:
     close_min_patch: float = 0.003
     close_contact_slack: float = 0.003
     judge: str = "kinematic"
+    #: The physics judge's world: "arm" (full UR5e on its servos) or "hand" (the gripper alone on the
+    #: commanded flange pose), :class:`~karl.sim.grasp_physics.GraspPhysics`.
+    judge_world: str = "arm"
     settle_time: float = 0.2
     lift_height: float = 0.10
     hold_time: float = 1.0
@@ -101,6 +106,8 @@ class EnvConfig:
             raise ConfigError("max_grasp_attempts must be ≥ 0 (0: unlimited inside the time limit)")
         if self.judge not in JUDGES:
             raise UnknownNameError("grasp judge", self.judge, JUDGES)
+        if self.judge_world not in JUDGE_WORLDS:
+            raise UnknownNameError("physics judge world", self.judge_world, JUDGE_WORLDS)
         if self.close_rule not in CLOSE_RULES:
             raise UnknownNameError("kinematic judge rule", self.close_rule, CLOSE_RULES)
         for name in ("close_max_penetration", "close_min_patch", "close_contact_slack"):

@@ -233,7 +233,7 @@ class BatchedEnv:
         self._kin_verdict = np.zeros(n, bool)
         self.phys_judge: PhysicsJudge | None = None
         if self.cfg.judge == "physics":
-            self.phys_judge = PhysicsJudge(self.obj, self.cfg.scene)
+            self.phys_judge = PhysicsJudge(self.obj, self.cfg.scene, world=self.cfg.judge_world)
             self.closing_time = self.phys_judge.closing_time
         sampler = None
         if self.cfg.reacquire == "reregister":

@@ -473,12 +473,16 @@ class KinematicJudge:
         self.contact_opening[e[decided]] = o[decided]
 
 class PhysicsJudge:
-    """One MuJoCo physics session per closing env, stepped with the env (module docstring)."""
+    """One MuJoCo physics session per closing env, stepped with the env (module docstring).
 
-    def __init__(self, obj, scene: str) -> None:
+    ``world`` picks the physics world (:class:`~karl.sim.grasp_physics.GraspPhysics`): ``"arm"`` (the
+    full UR5e on its joint servos) or ``"hand"`` (the gripper alone on the commanded flange pose).
+    """
+
+    def __init__(self, obj, scene: str, world: str = "arm") -> None:
         from karl.sim.grasp_physics import GraspPhysics
 
-        self.world = GraspPhysics(obj, scene)
+        self.world = GraspPhysics(obj, scene, world=world)
         self.sessions: dict[int, object] = {}
         self.z_start: dict[int, float] = {}
         self.reasons: dict[int, str] = {}
@@ -492,9 +496,7 @@ class PhysicsJudge:
         self.z_start[i] = float(p_obj[2])
 
     def advance(self, i: int, q_next, dt: float, close: bool, p_obj, q_obj, v_obj, w_obj):
-        s = self.sessions[i]
-        s.advance(q_next, dt, close, p_obj, q_obj, v_obj, w_obj)
-        return s.state()
+        return self.sessions[i].advance(q_next, dt, close, p_obj, q_obj, v_obj, w_obj)  # its state()
 
     def state(self, i: int):
         return self.sessions[i].state()
