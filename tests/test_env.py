@@ -237,7 +237,7 @@ def test_complex_scene_occlusion_rays_match_per_env_reference():
         env.step(rng.uniform(-1, 1, (24, 7)).astype(np.float32))
         kp = transform_points(sim.true_T_world_obj(), sim.kp_obj)
         occ = np.zeros(kp.shape[:2], bool)
-        coll = sim._mujoco_pass((sim.info.camera, kp, sim.info.object_body, occ))
+        coll = sim._mujoco_pass(occ)
         datas = [mujoco.MjData(sim.model) for _ in range(24)]
         for d, qp in zip(datas, sim._qpos):
             d.qpos[:] = qp

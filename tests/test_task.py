@@ -191,8 +191,8 @@ def test_a_batch_over_an_object_set_steps_every_object():
 
     env = KarlVecEnv(13, load_env_config().replace(object="builtin", episode_time=1.0), seed=0)
     names = resolve_objects("builtin")
-    assert env.sim.names == names and len(env.sim.envs) == 6
-    assert sorted({e.obj.name for e in env.sim.envs}) == sorted(names)
+    assert env.sim.names == names and len(env.sim.groups) == 6
+    assert sorted({g.obj.name for g in env.sim.groups}) == sorted(names)
     obs = env.reset()
     assert obs.shape == (13, 51)
     a = np.zeros((13, 7), np.float32)
@@ -201,7 +201,7 @@ def test_a_batch_over_an_object_set_steps_every_object():
     assert done.all() and all(i["outcome"] == "timeout" for i in infos)  # 1 s limit, gripper never closed
     assert obs.shape == (13, 51) and np.isfinite(obs).all()
     # each object keys its episodes with its own row: no two objects share an episode stream
-    assert len({int(e.keys[0]) for e in env.sim.envs}) == 6
+    assert len({int(env.sim.keys[g.rows.start]) for g in env.sim.groups}) == 6
 
 
 def _judge_closure(drift, rule="contact", dt=0.05):

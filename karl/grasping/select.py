@@ -166,9 +166,13 @@ def select_grasps(
 
 
 @njit
-def _select_kernel(T_world_obj, T_world_tcp, T_og, cur, scores, score_weight, rot_weight, hysteresis,
-                   max_up_sin, min_tcp_z, min_palm_z, tcp_offset, base, reach_radius):
+def _select_kernel(T_world_obj, T_world_tcp, T_og, start, count, cur, scores, score_weight, rot_weight,
+                   hysteresis, max_up_sin, min_tcp_z, min_palm_z, tcp_offset, base, reach_radius):
     """:func:`select_grasps` without ``reach_fn``, one env at a time.
+
+    Env ``n`` chooses from its own pool: rows ``start[n] : start[n] + count[n]`` of ``T_og`` (pools of
+    several objects concatenated; one pool for every env is ``start = 0``, ``count = G``); ``cur``, the
+    result and the hysteresis use indices into that pool, ``scores`` is indexed like ``T_og``.
 
     Distances are invariant under the rigid object transform, so they are computed with the TCP
     expressed in the object frame (``R_ot = R_woᵀ R_wt``, ``p_ot = R_woᵀ (p_wt − t_wo)``); the
@@ -179,7 +183,7 @@ def _select_kernel(T_world_obj, T_world_tcp, T_og, cur, scores, score_weight, ro
     (Written with scalar indexing throughout: array views inside the grasp loop cost more than
     the arithmetic.)
     """
-    N, G = T_world_obj.shape[0], T_og.shape[0]
+    N = T_world_obj.shape[0]
     idx_out = np.full(N, -1)
     flip_out = np.zeros(N, np.bool_)
     R = np.empty((3, 3))  # R_ot
@@ -200,24 +204,26 @@ def _select_kernel(T_world_obj, T_world_tcp, T_og, cur, scores, score_weight, ro
         c = cur[n]
         best, d_best, f_best = -1, np.inf, False
         d_cur, f_cur = np.inf, False
-        for g in range(G):
+        s0 = start[n]
+        for g in range(count[n]):
+            h = s0 + g  # row of grasp g of this env's pool
             # reachable: approach not from below, TCP and palm above the table, TCP within reach
-            zz = w20 * T_og[g, 0, 2] + w21 * T_og[g, 1, 2] + w22 * T_og[g, 2, 2]
-            pz = w20 * T_og[g, 0, 3] + w21 * T_og[g, 1, 3] + w22 * T_og[g, 2, 3] + w23
+            zz = w20 * T_og[h, 0, 2] + w21 * T_og[h, 1, 2] + w22 * T_og[h, 2, 2]
+            pz = w20 * T_og[h, 0, 3] + w21 * T_og[h, 1, 3] + w22 * T_og[h, 2, 3] + w23
             if not (zz <= max_up_sin and pz >= min_tcp_z and pz - tcp_offset * zz >= min_palm_z):
                 continue
-            px = w00 * T_og[g, 0, 3] + w01 * T_og[g, 1, 3] + w02 * T_og[g, 2, 3] + w03
-            py = w10 * T_og[g, 0, 3] + w11 * T_og[g, 1, 3] + w12 * T_og[g, 2, 3] + w13
+            px = w00 * T_og[h, 0, 3] + w01 * T_og[h, 1, 3] + w02 * T_og[h, 2, 3] + w03
+            py = w10 * T_og[h, 0, 3] + w11 * T_og[h, 1, 3] + w12 * T_og[h, 2, 3] + w13
             if (px - b0) ** 2 + (py - b1) ** 2 + (pz - b2) ** 2 > r2:
                 continue
             # D = |p_ot − p_og| + w · min(angle, flipped angle) − score term
-            dx, dy, dz = p0 - T_og[g, 0, 3], p1 - T_og[g, 1, 3], p2 - T_og[g, 2, 3]
-            c0 = R[0, 0] * T_og[g, 0, 0] + R[1, 0] * T_og[g, 1, 0] + R[2, 0] * T_og[g, 2, 0]
-            c1 = R[0, 1] * T_og[g, 0, 1] + R[1, 1] * T_og[g, 1, 1] + R[2, 1] * T_og[g, 2, 1]
-            c2 = R[0, 2] * T_og[g, 0, 2] + R[1, 2] * T_og[g, 1, 2] + R[2, 2] * T_og[g, 2, 2]
+            dx, dy, dz = p0 - T_og[h, 0, 3], p1 - T_og[h, 1, 3], p2 - T_og[h, 2, 3]
+            c0 = R[0, 0] * T_og[h, 0, 0] + R[1, 0] * T_og[h, 1, 0] + R[2, 0] * T_og[h, 2, 0]
+            c1 = R[0, 1] * T_og[h, 0, 1] + R[1, 1] * T_og[h, 1, 1] + R[2, 1] * T_og[h, 2, 1]
+            c2 = R[0, 2] * T_og[h, 0, 2] + R[1, 2] * T_og[h, 1, 2] + R[2, 2] * T_og[h, 2, 2]
             tr, tr_flip = c0 + c1 + c2, c2 - c0 - c1  # traces of R_otᵀ R_og and of its flip
             ang = math.acos(min(max((max(tr, tr_flip) - 1.0) / 2.0, -1.0), 1.0))
-            d = math.sqrt(dx * dx + dy * dy + dz * dz) + rot_weight * ang - score_weight * scores[g]
+            d = math.sqrt(dx * dx + dy * dy + dz * dz) + rot_weight * ang - score_weight * scores[h]
             if g == c:
                 d_cur, f_cur = d, tr_flip > tr
             if d < d_best:
@@ -238,6 +244,10 @@ class BatchedGraspSelector:
 
     ``selector(T_world_obj (N, 4, 4), T_world_tcp (N, 4, 4), current_idx (N,))`` returns
     ``(idx (N,), T_obj_target (N, 4, 4))``; the simulator calls it every control step.
+
+    :meth:`per_slot` builds one over several pools (one per object of a mixed batch): env slot ``s``
+    chooses from pool ``slot_pool[s]``; pass the slots of the rows with ``rows=``.  Grasp indices are
+    always indices into the env's own pool.
     """
 
     def __init__(self, T_obj_grasp: np.ndarray, cfg: GraspSelectionConfig | None = None,
@@ -255,20 +265,52 @@ class BatchedGraspSelector:
         )
         self._base = np.asarray(cfg.robot_base, float)
         self._reach = float(cfg.reach_radius)
+        #: Per env slot (:meth:`per_slot`): first row of its pool in :attr:`T_obj_grasp` and its size.
+        self.slot_start: np.ndarray | None = None
+        self.slot_count: np.ndarray | None = None
 
-    def select(self, T_world_obj: np.ndarray, T_world_tcp: np.ndarray, current_idx: np.ndarray):
-        """``(idx (N,), flip (N,))`` (see :func:`_select_kernel`)."""
+    @classmethod
+    def per_slot(cls, pools: list[np.ndarray], slot_pool: np.ndarray,
+                 cfg: GraspSelectionConfig | None = None) -> "BatchedGraspSelector":
+        """A selector over several pools (G_k, 4, 4) (object frames), concatenated: slot ``s`` uses
+        ``pools[slot_pool[s]]``.  No scores (the env selects on distance only)."""
+        counts = np.array([len(p) for p in pools], np.int64)
+        sel = cls(np.concatenate([np.asarray(p, float).reshape(-1, 4, 4) for p in pools]), cfg)
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+        slot_pool = np.asarray(slot_pool, np.int64)
+        sel.slot_start, sel.slot_count = starts[slot_pool], counts[slot_pool]
+        return sel
+
+    def _pools_of(self, rows, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """(start (n,), count (n,)) int64 of the pools of slots ``rows`` (one pool: all of it)."""
+        if self.slot_start is None:
+            return np.zeros(n, np.int64), np.full(n, len(self.T_obj_grasp), np.int64)
+        return np.ascontiguousarray(self.slot_start[rows]), np.ascontiguousarray(self.slot_count[rows])
+
+    def select(self, T_world_obj: np.ndarray, T_world_tcp: np.ndarray, current_idx: np.ndarray,
+               rows: np.ndarray | slice = slice(None)):
+        """``(idx (N,), flip (N,))`` (see :func:`_select_kernel`) for env slots ``rows``."""
+        return self._run(T_world_obj, T_world_tcp, current_idx, *self._pools_of(rows, len(T_world_obj)))
+
+    def _run(self, T_world_obj, T_world_tcp, current_idx, start: np.ndarray, count: np.ndarray):
         return _select_kernel(
             np.ascontiguousarray(T_world_obj, float), np.ascontiguousarray(T_world_tcp, float), self.T_obj_grasp,
-            np.ascontiguousarray(current_idx, np.int64), self._scores, *self._consts, self._base, self._reach,
+            start, count, np.ascontiguousarray(current_idx, np.int64), self._scores, *self._consts,
+            self._base, self._reach,
         )
 
-    def __call__(self, T_world_obj: np.ndarray, T_world_tcp: np.ndarray, current_idx: np.ndarray):
+    def __call__(self, T_world_obj: np.ndarray, T_world_tcp: np.ndarray, current_idx: np.ndarray,
+                 rows: np.ndarray | slice = slice(None)):
         N = len(T_world_obj)
         if len(self.T_obj_grasp) == 0:
             return np.full(N, -1), np.broadcast_to(np.eye(4), (N, 4, 4)).copy()
-        idx, flip = self.select(T_world_obj, T_world_tcp, current_idx)
-        return idx, _flipped(self.T_obj_grasp, idx, flip)
+        start, count = self._pools_of(rows, N)
+        idx, flip = self._run(T_world_obj, T_world_tcp, current_idx, start, count)
+        if self.slot_start is None:
+            return idx, _flipped(self.T_obj_grasp, idx, flip)
+        T = self.T_obj_grasp[start + np.clip(idx, 0, count - 1)]
+        T[flip, :3, :2] *= -1.0  # FLIP_Z negates the x and y axes
+        return idx, T
 
 
 def _flipped(T_obj_grasp: np.ndarray, idx: np.ndarray, flip: np.ndarray) -> np.ndarray:

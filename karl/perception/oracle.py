@@ -195,6 +195,7 @@ def oracle_observe(
     noise: np.ndarray | None = None,
     cfg: OracleConfig | None = None,
     camera_cfg: CameraConfig | None = None,
+    keypoint_count: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Batched oracle measurement.
 
@@ -202,7 +203,10 @@ def oracle_observe(
         T_world_obj: (N, 4, 4) true object poses.
         T_world_cam: (N, 4, 4) camera poses, OpenCV convention.
         rng: noise source (ignored when ``noise`` is given).
-        keypoints_obj: (K, 3) object keypoints for visibility (object origin only if None).
+        keypoints_obj: (K, 3) object keypoints for visibility (object origin only if None), object
+            frame, m; or (N, K, 3), each env's own (a batch over several objects).
+        keypoint_count: with (N, K, 3) keypoints, (N,) how many of env ``n``'s K rows are its
+            keypoints (the rest is padding); all K if None.
         occluded: (N, K) bool from :func:`occluded_keypoints` (no occlusion test if None).
         noise: (N, 6) pre-drawn camera-frame noise (e.g. :meth:`OracleNoise.sample`); white if None.
         cfg, camera_cfg: oracle calibration and camera (built-in configs by default).
@@ -217,29 +221,41 @@ def oracle_observe(
     cfg = cfg or load_perception_config().oracle
     cc = camera_cfg or load_camera_config()
     N = len(T_world_obj)
-    kp = np.zeros((1, 3)) if keypoints_obj is None else np.asarray(keypoints_obj, float)
+    kp, nk = _keypoint_table(keypoints_obj, keypoint_count, N)
     if occluded is None:
-        occ = np.zeros((N, len(kp)), bool)
+        occ = np.zeros((N, kp.shape[1]), bool)
     else:
         occ = np.asarray(occluded, bool)
-        if occ.shape != (N, len(kp)):
-            raise ValueError(f"occluded must be {(N, len(kp))}, got {occ.shape}")
+        if occ.shape != (N, kp.shape[1]):
+            raise ValueError(f"occluded must be {(N, kp.shape[1])}, got {occ.shape}")
     if noise is None:
         noise = sample_noise(rng, N, cfg)
     K = cc.K
     return _observe_kernel(
-        T_world_obj, T_world_cam, kp, occ, np.asarray(noise, float), np.asarray(cfg.pos_bias_cam, float),
+        T_world_obj, T_world_cam, kp, nk, occ, np.asarray(noise, float), np.asarray(cfg.pos_bias_cam, float),
         K[0, 0], K[1, 1], K[0, 2], K[1, 2], cc.near, cc.far, cc.width, cc.height, cc.min_visible_fraction,
     )
 
 
+def _keypoint_table(keypoints_obj: np.ndarray | None, count: np.ndarray | None,
+                    n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per-env keypoints (n, K, 3) (object frame, m; one set broadcast to every env) and counts (n,) int64."""
+    kp = np.zeros((1, 3)) if keypoints_obj is None else np.asarray(keypoints_obj, float)
+    if kp.ndim == 2:
+        return np.broadcast_to(kp, (n, *kp.shape)), np.full(n, len(kp), np.int64)
+    if kp.ndim != 3 or kp.shape[0] != n or kp.shape[2] != 3:
+        raise ValueError(f"keypoints_obj must be (K, 3) or ({n}, K, 3), got {kp.shape}")
+    nk = np.full(n, kp.shape[1], np.int64) if count is None else np.asarray(count, np.int64).reshape(n)
+    return kp, nk
+
+
 @njit
-def _observe_kernel(T_world_obj, T_world_cam, kp, occ, noise, bias, fx, fy, cx, cy, near, far, width, height,
-                    min_fraction):
-    """Per env: ``T_cam_obj = T_world_cam⁻¹ T_world_obj``; keypoint visibility as
+def _observe_kernel(T_world_obj, T_world_cam, kp, n_kp, occ, noise, bias, fx, fy, cx, cy, near, far, width,
+                    height, min_fraction):
+    """Per env: ``T_cam_obj = T_world_cam⁻¹ T_world_obj``; visibility of its keypoints ``kp[e, :n_kp[e]]`` as
     :func:`frustum_visibility` minus ``occ``; ``T_world_obj_meas = T_world_cam [Exp(δθ) R | t + δp + bias]``
     (the model of :func:`perturb_cam`)."""
-    N, nk = T_world_obj.shape[0], kp.shape[0]
+    N = T_world_obj.shape[0]
     T_meas = np.zeros((N, 4, 4))
     visible = np.zeros(N, np.bool_)
     Tco = np.empty((3, 4))
@@ -255,10 +271,11 @@ def _observe_kernel(T_world_obj, T_world_cam, kp, occ, noise, bias, fx, fy, cx, 
                     t += Tc[k, i] * (To[k, j] - (Tc[k, 3] if j == 3 else 0.0))
                 Tco[i, j] = t
         seen = 0
+        nk = n_kp[e]
         for m in range(nk):
-            x = Tco[0, 0] * kp[m, 0] + Tco[0, 1] * kp[m, 1] + Tco[0, 2] * kp[m, 2] + Tco[0, 3]
-            y = Tco[1, 0] * kp[m, 0] + Tco[1, 1] * kp[m, 1] + Tco[1, 2] * kp[m, 2] + Tco[1, 3]
-            z = Tco[2, 0] * kp[m, 0] + Tco[2, 1] * kp[m, 1] + Tco[2, 2] * kp[m, 2] + Tco[2, 3]
+            x = Tco[0, 0] * kp[e, m, 0] + Tco[0, 1] * kp[e, m, 1] + Tco[0, 2] * kp[e, m, 2] + Tco[0, 3]
+            y = Tco[1, 0] * kp[e, m, 0] + Tco[1, 1] * kp[e, m, 1] + Tco[1, 2] * kp[e, m, 2] + Tco[1, 3]
+            z = Tco[2, 0] * kp[e, m, 0] + Tco[2, 1] * kp[e, m, 1] + Tco[2, 2] * kp[e, m, 2] + Tco[2, 3]
             zs = z if z > 1e-9 else 1e-9
             u = fx * x / zs + cx
             v = fy * y / zs + cy

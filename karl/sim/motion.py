@@ -61,17 +61,36 @@ _S_ROTATION = np.uint64(int(kr.Stream.MOTION_ROTATION))
 _S_SPIKE = np.uint64(int(kr.Stream.MOTION_SPIKE))
 
 
-class ObjectMotion:
-    """Scripted motion of N objects.  Arrays are (N, ...) and updated in place."""
+def motion_box(workspace: Workspace, rest_height: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(lower (3,), upper (3,))`` m, world frame: the box an object of ``rest_height`` (m, its origin
+    above the table when upright) moves in: the workspace with its floor raised by the rest height."""
+    lower = np.asarray(workspace.lower, float).copy()
+    upper = np.asarray(workspace.upper, float).copy()
+    lower[2] = max(lower[2], 0.0) + rest_height
+    upper[2] = max(upper[2], lower[2] + 1e-3)
+    return lower, upper
 
-    def __init__(self, n: int, workspace: Workspace, rest_height: float) -> None:
+
+class ObjectMotion:
+    """Scripted motion of N objects.  Arrays are (N, ...) and updated in place.
+
+    ``rest_height`` (m) is one number for all envs or one per env (N,) (a batch over several
+    objects).  Every env moves in its own box :attr:`lower_env` / :attr:`upper_env` (N, 3)
+    (:func:`motion_box`); :attr:`lower` / :attr:`upper` (3,) are the box shared by all envs, None
+    when the envs' boxes differ.
+    """
+
+    def __init__(self, n: int, workspace: Workspace, rest_height: float | np.ndarray) -> None:
         self.n = n
         self.workspace = workspace
-        self.lower = np.asarray(workspace.lower, float).copy()
-        self.upper = np.asarray(workspace.upper, float).copy()
-        self.lower[2] = max(self.lower[2], 0.0) + rest_height
-        self.upper[2] = max(self.upper[2], self.lower[2] + 1e-3)
-        self.rest_height = rest_height
+        h = np.broadcast_to(np.asarray(rest_height, float), (n,))
+        boxes = {float(x): motion_box(workspace, float(x)) for x in np.unique(h).tolist()}
+        self.lower_env = np.array([boxes[float(x)][0] for x in h.tolist()]).reshape(n, 3)
+        self.upper_env = np.array([boxes[float(x)][1] for x in h.tolist()]).reshape(n, 3)
+        shared = len(boxes) == 1
+        self.lower: np.ndarray | None = next(iter(boxes.values()))[0] if shared else None
+        self.upper: np.ndarray | None = next(iter(boxes.values()))[1] if shared else None
+        self.rest_height = float(h[0]) if shared and np.ndim(rest_height) == 0 else h.copy()
         self.p_world_obj = np.zeros((n, 3))
         self.q_world_obj = np.tile([1.0, 0.0, 0.0, 0.0], (n, 1))
         self.v_world = np.zeros((n, 3))  # current (possibly spiking) velocity
@@ -136,13 +155,13 @@ class ObjectMotion:
         U = kr.uniform(keys, 0, kr.Stream.MOTION_RESET, 7)
         Z = kr.normal(keys, 0, kr.Stream.MOTION_RESET, 3)
         planar = table[:, 0] > 0
-        lo, hi = self.lower, self.upper
+        lo, hi = self.lower_env[idx], self.upper_env[idx]
         p = lo + U[:, 0:3] * (hi - lo)
-        p[planar, 2] = lo[2]
+        p[planar, 2] = lo[planar, 2]
         axis = np.minimum((U[:, 3] * np.where(planar, 2, 3)).astype(int), 2)  # planar: x or y face
         side = (U[:, 4] < 0.5).astype(int)  # 0: lower face, 1: upper face
         rows = np.arange(k)
-        p[rows, axis] = np.where(side == 0, lo[axis], hi[axis])
+        p[rows, axis] = np.where(side == 0, lo[rows, axis], hi[rows, axis])
         d = Z.copy()
         d[planar, 2] = 0.0
         d[rows, axis] = np.abs(d[rows, axis]) * np.where(side == 0, 1.0, -1.0)
@@ -172,15 +191,25 @@ class ObjectMotion:
         _keyed_events(idx.astype(np.int64), self.key, self.t, self.planar, self.speed, self.dir_period,
                       self.next_dir, self.rot_max, self.rot_period, self.next_rot, self.w_world, self.spike_cfg,
                       self.spike_on, self.spike_at, self.spike_k, self.v_base, self.v_world, self.p_world_obj,
-                      self.lower, self.upper, True)
+                      self.lower_env, self.upper_env, True)
         codes = np.array([mf.family_code(c.family) for c in cfgs], np.int8)[which]
         self.family[idx] = codes
         other = codes != mf.BOUNCE
         if other.any():
-            for j in np.unique(which[other]).tolist():
-                sel = which == j
-                self.path[idx[sel]] = mf.draw(cfgs[j], keys[sel], self.lower, self.upper, self._trajectory_index(cfgs[j]))
+            self._draw_paths(idx, cfgs, which, keys, other)
             self._place_families(idx[other])
+
+    def _draw_paths(self, idx: np.ndarray, cfgs: list[MotionConfig], which: np.ndarray, keys: np.ndarray,
+                    other: np.ndarray) -> None:
+        """Per-episode path numbers of the envs ``idx[other]`` of the closed-form families, drawn per
+        pattern and motion box (:func:`karl.sim.motion_families.draw` takes one box)."""
+        box = np.concatenate([self.lower_env[idx], self.upper_env[idx]], axis=1)  # (k, 6)
+        for j in np.unique(which[other]).tolist():
+            pat = which == j
+            for b in np.unique(box[pat], axis=0):
+                sel = pat & (box == b).all(axis=1)
+                traj = self._trajectory_index(cfgs[j])
+                self.path[idx[sel]] = mf.draw(cfgs[j], keys[sel], b[:3], b[3:], traj)
 
     def _pattern_table(self, cfgs: list[MotionConfig]) -> np.ndarray:
         """(M, 11) per-pattern numbers: planar, speed lo/hi, rotation (rad), rotation period,
@@ -208,11 +237,11 @@ class ObjectMotion:
             _keyed_events(keyed.astype(np.int64), self.key, self.t, self.planar, self.speed, self.dir_period,
                           self.next_dir, self.rot_max, self.rot_period, self.next_rot, self.w_world, self.spike_cfg,
                           self.spike_on, self.spike_at, self.spike_k, self.v_base, self.v_world, self.p_world_obj,
-                          self.lower, self.upper, False)
+                          self.lower_env, self.upper_env, False)
         # translate with reflection at the workspace box, rotate q ← exp(w dt) ⊗ q (w world frame)
         self.p_world_obj, self.v_world, self.v_base, self.q_world_obj = _integrate(
             self.p_world_obj, self.v_world, self.v_base, self.spike_on, self.w_world, self.q_world_obj,
-            self.lower, self.upper, float(dt), bounce,
+            self.lower_env, self.upper_env, float(dt), bounce,
         )
         self.t[moving] += dt
         if other.any():
@@ -237,7 +266,7 @@ class ObjectMotion:
             p, q = mf.pose(code, par, t, self.trajectories)
             v, w = mf.velocities(code, par, t, self.trajectories)
             if code in mf.CLOSED_FORM:
-                p = np.clip(p, self.lower, self.upper)
+                p = np.clip(p, self.lower_env[r], self.upper_env[r])
             self.p_world_obj[r], self.q_world_obj[r] = p, q
             self.v_world[r], self.v_base[r], self.w_world[r] = v, v, w
 
@@ -259,13 +288,15 @@ def _keyed_events(rows, key, t, planar, speed, dir_period, next_dir, rot_max, ro
       ``(key, MOTION_SPIKE, k + 1)``).  One switch per step, so a spike lasts at least one step.
 
     ``at_reset``: time 0 of a fresh episode: rotation segment 0 and the gap before spike 0 only.
+    ``lower``, ``upper`` (N, 3): each env's motion box.
     """
     u = np.empty(6)
     z = np.empty(3)
-    cx, cy, cz = 0.5 * (lower[0] + upper[0]), 0.5 * (lower[1] + upper[1]), 0.5 * (lower[2] + upper[2])
     s_dir, s_rot, s_spike = _S_DIRECTION, _S_ROTATION, _S_SPIKE
     for r in range(rows.shape[0]):
         e = rows[r]
+        cx, cy = 0.5 * (lower[e, 0] + upper[e, 0]), 0.5 * (lower[e, 1] + upper[e, 1])
+        cz = 0.5 * (lower[e, 2] + upper[e, 2])
         te = t[e] + EVENT_TIME_EPS
         k0 = key[e]
         # direction changes (random pattern): the last one due wins (several only if dt > period)
@@ -321,8 +352,8 @@ def _keyed_events(rows, key, t, planar, speed, dir_period, next_dir, rot_max, ro
 @njit
 def _integrate(p, v_world, v_base, spike_on, w, q, lower, upper, dt, moving):
     """One motion step per env (new arrays): ``v`` = spike velocity if ``spike_on`` else the regular
-    one; ``p ← p + v dt`` reflected at the box ``[lower, upper]`` (the normal velocity component
-    flips, for the regular velocity too unless spiking); ``q ← normalize(exp(w dt) ⊗ q)``.  Envs
+    one; ``p ← p + v dt`` reflected at the env's box ``[lower[e], upper[e]]`` (N, 3) (the normal velocity
+    component flips, for the regular velocity too unless spiking); ``q ← normalize(exp(w dt) ⊗ q)``.  Envs
     with ``moving[e]`` False are copied unchanged."""
     n = p.shape[0]
     p2, vw2, vb2, q2 = p.copy(), v_world.copy(), v_base.copy(), q.copy()
@@ -333,7 +364,7 @@ def _integrate(p, v_world, v_base, spike_on, w, q, lower, upper, dt, moving):
         for i in range(3):
             v = v_world[e, i] if spike_on[e] else v_base[e, i]
             x = p[e, i] + v * dt
-            lo, hi = lower[i], upper[i]
+            lo, hi = lower[e, i], upper[e, i]
             hit = x < lo or x > hi
             if x < lo:
                 x = 2 * lo - x

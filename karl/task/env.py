@@ -1,6 +1,9 @@
-"""The batched eye-on-hand task: N envs stepped together on one MuJoCo model (kinematic world).
+"""The batched eye-on-hand task: N envs stepped together in the kinematic world, over one object or several.
 
-:class:`BatchedEnv` holds all per-env state as (N, ...) numpy arrays; it has no auto-reset.
+:class:`BatchedEnv` holds all per-env state as (N, ...) numpy arrays; it has no auto-reset.  Over
+several objects each env slot carries its object's tables (grasp pool, keypoints, symmetry, rest
+height, registration table) and the per-env MuJoCo work runs once per object on its own model
+(:class:`ObjectGroup`), so the whole batch is one step.
 :class:`~karl.task.vec_env.KarlVecEnv` (SB3) and :class:`~karl.task.gym_env.KarlEnv` (gymnasium)
 are thin views on it.  One control step (``dt = 1 / control_hz``) is the paper's loop
 (Algorithm 1), one named stage after another (:meth:`BatchedEnv.step`):
@@ -32,7 +35,7 @@ outcomes) come from its own stream keyed by ``(seed, row, episode index)``
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import mujoco
@@ -55,7 +58,7 @@ from karl.sim.scene import build_scene
 from karl.task.config import EnvConfig
 from karl.task.grasp_event import (
     PHASE_CLOSING, PHASE_HOLD, PHASE_LIFT, PHASE_OPEN, PHASE_REOPENING, PHASE_SETTLE, KinematicJudge,
-    PhysicsJudge, kinematic_lift_time,
+    PhysicsJudge, SlotPhysicsJudges, kinematic_lift_time,
 )
 from karl.task.kernels import SYMMETRY_CODES, closure_errors, grasp_errors
 from karl.task.observation import build_observation, obs_dim
@@ -116,8 +119,64 @@ class StepResult:
     terms: dict[str, np.ndarray]  # weighted reward terms (N,)
 
 
+@dataclass
+class ObjectGroup:
+    """One object of a batch: its contiguous block of env slots and its kinematic MuJoCo scene.
+
+    The per-env MuJoCo work (collisions, occlusion rays) runs once per group on the group's own
+    model, one env after the other on the scratch ``data``.
+    """
+
+    index: int  # the object's number in the batch (``BatchedEnv.objects``)
+    obj: ObjectSpec
+    rows: slice  # the group's env slots
+    model: mujoco.MjModel
+    info: object  # karl.sim.scene.SceneInfo
+    data: mujoco.MjData  # scratch for the MuJoCo pass
+    qpos: np.ndarray  # (n_k, nq) scratch kinematic states of the group's envs
+    is_hand: np.ndarray  # (ngeom,) bool, :func:`karl.sim.collisions.hand_geoms`
+    kp_obj: np.ndarray  # (K_k, 3) object keypoints, object frame, m
+
+    @property
+    def is_pad(self) -> np.ndarray:
+        return self.info.geom_is_pad
+
+    @property
+    def is_obj(self) -> np.ndarray:
+        return self.info.geom_is_object
+
+
+def _same_layout(scenes: list[tuple]) -> bool:
+    """Whether the kinematic scenes ``[(model, info)]`` share one qpos layout: the same size, arm and object
+    addresses, and home values outside the object's free joint (which every step overwrites)."""
+    info0 = scenes[0][1]
+    free = np.zeros(len(info0.home_qpos), bool)
+    free[info0.object_qpos_adr : info0.object_qpos_adr + 7] = True
+    for _, info in scenes[1:]:
+        if (info.home_qpos.shape != info0.home_qpos.shape or info.object_qpos_adr != info0.object_qpos_adr
+                or not np.array_equal(info.arm_qpos_adr, info0.arm_qpos_adr)
+                or not np.array_equal(info.home_qpos[~free], info0.home_qpos[~free])):
+            return False
+    return True
+
+
+def slot_counts(num_envs: int, num_objects: int) -> np.ndarray:
+    """(K,) env slots per object: ``num_envs`` split as evenly as possible, the first objects take the
+    remainder (the blocks are contiguous, object 0 first)."""
+    counts = np.full(num_objects, num_envs // num_objects)
+    counts[: num_envs % num_objects] += 1
+    return counts
+
+
 class BatchedEnv:
-    """N kinematic-world eye-on-hand envs sharing one ``MjModel``.
+    """N kinematic-world eye-on-hand envs stepped together, over one object or several.
+
+    Over several objects (``objects``) every env slot carries its object's tables (grasp pool,
+    keypoints, symmetry, rest height, MuJoCo scene, contact model, registration table): the slots are
+    split as evenly as possible into contiguous blocks, object 0 first (:func:`slot_counts`), and
+    object ``k`` keys its episodes with row ``1000 · row + k`` and its own episode counter, so a batch
+    over a set of objects runs exactly the episodes of one single-object env per object
+    (:class:`karl.task.multi.MultiObjectEnv`), in one step.
 
     Args:
         num_envs: number of envs (≥ 1).
@@ -126,6 +185,7 @@ class BatchedEnv:
         seed: the run's seed; with ``row`` it keys every episode's random stream.
         obj: the target object (default: resolved from ``cfg.object``).
         row: experiment row (or any integer) that separates the episode streams of one seed.
+        objects: several target objects instead of ``obj`` (at most ``num_envs``: extra ones are dropped).
     """
 
     def __init__(
@@ -136,6 +196,8 @@ class BatchedEnv:
         seed: int | None = 0,
         obj: ObjectSpec | None = None,
         row: int = 0,
+        *,
+        objects: Sequence[ObjectSpec] | None = None,
     ) -> None:
         if not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
             raise KarlError(f"number of envs must be a positive integer (got {num_envs!r})")
@@ -146,20 +208,15 @@ class BatchedEnv:
         self.robot_cfg = load_robot_config()
         self.cam_cfg = load_camera_config()
         self.profile = self.robot_cfg.limits(self.cfg.limit_profile)
-        self.obj = obj or _resolve_object(self.cfg.object)
-        if len(self.obj.T_obj_grasp) == 0:
-            raise KarlError(f"object {self.obj.name!r} has no grasp pool: generate one with `karl grasps`")
+        self._init_objects(obj, objects)
         self.workspace = get_workspace(self.cfg.workspace)
         self.reward_table = RewardTable(reward_weights or DEFAULT_WEIGHTS)
         self._configure_motions()
         self.obs_dim = obs_dim(self.cfg.obs_layout)
 
-        self.model, self.info = build_scene(
-            self.obj, SceneConfig(object=self.obj.name, scene=self.cfg.scene, visual=False), mode="kinematic"
-        )
-        self.data = mujoco.MjData(self.model)  # scratch for the MuJoCo pass, one env at a time
-        self._qpos = np.tile(self.info.home_qpos, (n, 1))
+        self._init_groups()
         self._init_frames()
+        self._init_slot_tables()
         self._init_collision_tables()
         self._limiter = JointLimiter(self.profile, self.T_tool0_tcp[:3, 3])
 
@@ -188,7 +245,7 @@ class BatchedEnv:
         self.steps = np.zeros(n, int)
         self.lost_time = np.zeros(n)  # s since the last fresh perception pose
         self.blackout = np.zeros((n, 2))  # start, end (s)
-        self.motion = ObjectMotion(n, self.workspace, self.obj.rest_height)
+        self.motion = ObjectMotion(n, self.workspace, self._rest_heights())
         self.motion_id = np.zeros(n, int)
         self.grasp_idx = np.full(n, -1)
         self.T_obj_target = np.tile(np.eye(4), (n, 1, 1))
@@ -231,35 +288,53 @@ class BatchedEnv:
         #: per finished closure, so the two judges can be compared on the same closures.
         self.closure_log: list[tuple[str, int, bool, bool, str]] = []
         self._kin_verdict = np.zeros(n, bool)
-        self.phys_judge: PhysicsJudge | None = None
+        self.phys_judge: PhysicsJudge | SlotPhysicsJudges | None = None
         if self.cfg.judge == "physics":
-            self.phys_judge = PhysicsJudge(self.obj, self.cfg.scene, world=self.cfg.judge_world)
+            self.phys_judge = self._physics_judge()
             self.closing_time = self.phys_judge.closing_time
-        sampler = None
-        if self.cfg.reacquire == "reregister":
-            from karl.perception.registration_model import load_registration_model
-
-            reg = load_registration_model()
-            obj_index = int(reg.object_index([self.obj.name])[0])
-            sampler = lambda seeded, pe, re, u: reg.sample(  # noqa: E731
-                np.full(u.shape[0], obj_index, np.int32), np.ascontiguousarray(seeded, np.bool_),
-                np.ascontiguousarray(pe, np.float64), np.ascontiguousarray(re, np.float64),
-                np.ascontiguousarray(u, np.float64))
         self.reacq = Reacquisition(n, mode=self.cfg.reacquire, bridge_s=self.cfg.tracker_bridge_s,
-                                   max_seeded=self.cfg.max_seeded_attempts, sampler=sampler)
+                                   max_seeded=self.cfg.max_seeded_attempts,
+                                   sampler=self._registration_sampler())
         # The step's small batched products are fastest on one BLAS thread, and the second core
         # belongs to the collision worker: an idle OpenBLAS thread spinning on it would slow both.
         self._blas_limit = threadpool_limits(1, user_api="blas")
         self.reset(np.arange(n))
 
     # ------------------------------------------------------------------ set-up
+    def _init_objects(self, obj: ObjectSpec | None, objects: Sequence[ObjectSpec] | None) -> None:
+        """The batch's objects, each slot's object (:attr:`object_id`), the slot blocks (:attr:`bounds`)."""
+        if objects is not None and obj is not None:
+            raise KarlError("pass either obj or objects, not both")
+        #: True for a batch over a set of objects: object k keys its episodes with row 1000 · row + k.
+        self.object_set = objects is not None
+        objs = list(objects)[: self.n] if objects is not None else [obj or _resolve_object(self.cfg.object)]
+        if not objs:
+            raise KarlError("objects: need at least one object")
+        for o in objs:
+            if len(o.T_obj_grasp) == 0:
+                raise KarlError(f"object {o.name!r} has no grasp pool: generate one with `karl grasps`")
+        self.objects: list[ObjectSpec] = objs
+        self.names = [o.name for o in objs]
+        counts = slot_counts(self.n, len(objs))
+        #: (K + 1,) slot blocks: object k owns slots ``bounds[k] : bounds[k + 1]``.
+        self.bounds = np.concatenate([[0], np.cumsum(counts)])
+        #: (N,) each env slot's object (index into :attr:`objects`).
+        self.object_id = np.repeat(np.arange(len(objs)), counts)
+
+    def _rest_heights(self) -> float | np.ndarray:
+        """Rest height (m) of the object: one number, or (N,) per slot for several objects."""
+        if len(self.objects) == 1:
+            return self.objects[0].rest_height
+        return np.array([o.rest_height for o in self.objects], float)[self.object_id]
+
     def _configure_motions(self) -> None:
         """Motion patterns and their probabilities from ``cfg.motions``, or the trajectory file
         ``cfg.trajectory`` for every episode."""
         if self.cfg.trajectory:
             from karl.sim.trajectory_file import check_clearance, load_trajectory, trajectory_motion
 
-            check_clearance(load_trajectory(self.cfg.trajectory), self.obj.rest_height, self.obj.name)
+            for o in self.objects:
+                check_clearance(load_trajectory(self.cfg.trajectory), o.rest_height, o.name)
             self._motion_cdf = np.ones(1)
             self._motions = [trajectory_motion(self.cfg.trajectory)]
             return
@@ -268,53 +343,195 @@ class BatchedEnv:
         self._motion_cdf = np.cumsum(probs / probs.sum())
         self._motions = [get_motion(m) for m in names]
 
+    def _init_groups(self) -> None:
+        """One :class:`ObjectGroup` per object: its kinematic scene and scratch MuJoCo data."""
+        from karl.sim.collisions import hand_geoms
+
+        scenes = [build_scene(o, SceneConfig(object=o.name, scene=self.cfg.scene, visual=False),
+                              mode="kinematic") for o in self.objects]
+        #: (N, nq) scratch states of all slots when every scene lays out qpos alike (written in one go;
+        #: the groups' ``qpos`` are row blocks of it), else None (written group by group).
+        self._qpos_all = np.tile(scenes[0][1].home_qpos, (self.n, 1)) if _same_layout(scenes) else None
+        self._groups: list[ObjectGroup] = []
+        for k, (o, (model, info)) in enumerate(zip(self.objects, scenes)):
+            rows = slice(int(self.bounds[k]), int(self.bounds[k + 1]))
+            qpos = (self._qpos_all[rows] if self._qpos_all is not None
+                    else np.tile(info.home_qpos, (rows.stop - rows.start, 1)))
+            self._groups.append(ObjectGroup(k, o, rows, model, info, mujoco.MjData(model), qpos,
+                                            hand_geoms(model), np.asarray(o.keypoints_obj, float)))
+
     def _init_frames(self) -> None:
-        """Fixed offsets from the flange (``tool0``) read off the model at home."""
-        m, d = self.model, mujoco.MjData(self.model)
-        d.qpos[:] = self.info.home_qpos
+        """Fixed offsets from the flange (``tool0``) read off the model at home (the robot's: the same in
+        every object's scene)."""
+        frames = [self._robot_frames(g) for g in self._groups]
+        for f in frames[1:]:
+            if not all(np.array_equal(a, b) for a, b in zip(frames[0], f)):
+                raise KarlError("the objects' scenes place the robot differently; one batch needs one robot")
+        self.T_tool0_tcp, self.T_tool0_cam, self.kp_tool0 = frames[0]
+        self.kp_tcp = transform_points(invert(self.T_tool0_tcp), self.kp_tool0)  # (4, 3)
+
+    @staticmethod
+    def _robot_frames(g: ObjectGroup) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(T_tool0_tcp, T_tool0_cam (OpenCV axes), gripper keypoints (4, 3) in tool0)`` of a scene."""
+        m, d, info = g.model, mujoco.MjData(g.model), g.info
+        d.qpos[:] = info.home_qpos
         mujoco.mj_forward(m, d)  # (mj_kinematics alone does not place cameras)
         sid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "tool0")
         T_world_tool0 = make_T(d.site_xpos[sid], d.site_xmat[sid].reshape(3, 3))
         T_tool0_world = invert(T_world_tool0)
-        T_world_tcp = make_T(d.site_xpos[self.info.tcp_site], d.site_xmat[self.info.tcp_site].reshape(3, 3))
-        self.T_tool0_tcp = T_tool0_world @ T_world_tcp
-        cam = self.info.camera
+        T_world_tcp = make_T(d.site_xpos[info.tcp_site], d.site_xmat[info.tcp_site].reshape(3, 3))
+        cam = info.camera
         T_world_camgl = make_T(d.cam_xpos[cam], d.cam_xmat[cam].reshape(3, 3))
         # OpenCV camera convention (x right, y down, z forward) from MuJoCo's (x right, y up, −z forward).
-        self.T_tool0_cam = T_tool0_world @ T_world_camgl @ np.diag([1.0, -1.0, -1.0, 1.0])
-        kp_world = d.site_xpos[self.info.keypoint_sites]
-        self.kp_tool0 = transform_points(T_tool0_world, kp_world)  # (4, 3)
-        self.kp_tcp = transform_points(invert(self.T_tool0_tcp), self.kp_tool0)  # (4, 3)
-        self.T_obj_grasp = np.asarray(self.obj.T_obj_grasp, float)  # (G, 4, 4) grasp pool
-        self._selector = BatchedGraspSelector(self.T_obj_grasp, ENV_GRASP_SELECTION)
-        self.kp_obj = np.asarray(self.obj.keypoints_obj, float)
-        self._symmetry = SYMMETRY_CODES[self.obj.symmetric]
+        T_tool0_cam = T_tool0_world @ T_world_camgl @ np.diag([1.0, -1.0, -1.0, 1.0])
+        kp_world = d.site_xpos[info.keypoint_sites]
+        return T_tool0_world @ T_world_tcp, T_tool0_cam, transform_points(T_tool0_world, kp_world)
+
+    def _init_slot_tables(self) -> None:
+        """Per-slot object tables: grasp pools (one selector over all), keypoints (N, K, 3) padded to the
+        largest set with a count, symmetry codes."""
+        objs, oid = self.objects, self.object_id
+        self._selector = BatchedGraspSelector.per_slot([np.asarray(o.T_obj_grasp, float) for o in objs], oid,
+                                                       ENV_GRASP_SELECTION)
+        self._first_grasp = np.stack([np.asarray(o.T_obj_grasp[0], float) for o in objs])  # (K, 4, 4)
+        k_max = max(len(g.kp_obj) for g in self._groups)
+        kp = np.zeros((len(objs), k_max, 3))
+        for g in self._groups:
+            kp[g.index, : len(g.kp_obj)] = g.kp_obj
+        #: (N, K, 3) each slot's object keypoints (object frame, m; rows past its count are padding)
+        #: and (N,) their counts.
+        self._kp_slot = kp[oid]
+        self._kp_count = np.array([len(g.kp_obj) for g in self._groups], np.int64)[oid]
+        self._symmetry = np.array([SYMMETRY_CODES[o.symmetric] for o in objs], np.int64)[oid]
 
     def _init_collision_tables(self) -> None:
-        info = self.info
-        self._is_pad = info.geom_is_pad
-        self._is_obj = info.geom_is_object
-        from karl.sim.collisions import hand_geoms
-
-        self._is_hand = hand_geoms(self.model)
-        self._has_obstacles = info.obstacle_geoms.size > 0
+        self._has_obstacles = self._groups[0].info.obstacle_geoms.size > 0
         # A collision worker process overlaps MuJoCo with the numpy work (not with obstacles:
-        # their occlusion rays are cast inside this process's MuJoCo pass).
+        # their occlusion rays are cast inside this process's MuJoCo pass; one object only).
         self._worker: CollisionWorker | None = None
-        if self.cfg.collision_worker and not self._has_obstacles:
-            self._worker = CollisionWorker(self.obj, self.cfg.scene, self.n, self.model.nq)
+        if self.cfg.collision_worker and not self._has_obstacles and len(self._groups) == 1:
+            g = self._groups[0]
+            self._worker = CollisionWorker(g.obj, self.cfg.scene, self.n, g.model.nq)
+
+    def _physics_judge(self) -> PhysicsJudge | SlotPhysicsJudges:
+        """The physics judge: the object's, or one per object made when its first slot closes."""
+        cfg = self.cfg
+        if len(self.objects) == 1:
+            return PhysicsJudge(self.objects[0], cfg.scene, world=cfg.judge_world)
+        return SlotPhysicsJudges(self.objects, self.object_id, cfg.scene, cfg.judge_world)
+
+    def _registration_sampler(self):
+        """The re-registration outcome sampler (:data:`karl.task.reacquisition.RegistrationSampler`):
+        the registration model's table of each slot's object; None without re-registration."""
+        if self.cfg.reacquire != "reregister":
+            return None
+        from karl.perception.registration_model import load_registration_model
+
+        reg = load_registration_model()
+        table = reg.object_index(self.names)[self.object_id]  # (N,) int32
+
+        def sample(rows, seeded, pe, re, u):
+            c = np.ascontiguousarray
+            return reg.sample(table[rows], c(seeded, np.bool_), c(pe, np.float64), c(re, np.float64),
+                              c(u, np.float64))
+
+        return sample
+
+    # ------------------------------------------------------------------ one-object views
+    def _single(self, what: str) -> ObjectGroup:
+        if len(self._groups) != 1:
+            raise KarlError(f"this batch holds {len(self._groups)} objects: it has no single {what} "
+                            f"(per slot: objects[object_id[i]]; per object: groups)")
+        return self._groups[0]
+
+    @property
+    def groups(self) -> list[ObjectGroup]:
+        """The objects' slot blocks and scenes (:class:`ObjectGroup`), object 0 first."""
+        return self._groups
+
+    @property
+    def obj(self) -> ObjectSpec:
+        """The target object of a one-object batch (a batch over several has none: an error)."""
+        return self._single("obj").obj
+
+    @property
+    def model(self) -> mujoco.MjModel:
+        return self._single("model").model
+
+    @property
+    def info(self):
+        return self._single("info").info
+
+    @property
+    def data(self) -> mujoco.MjData:
+        return self._single("data").data
+
+    @property
+    def kp_obj(self) -> np.ndarray:
+        """(K, 3) the object's keypoints (object frame, m)."""
+        return self._single("kp_obj").kp_obj
+
+    @property
+    def T_obj_grasp(self) -> np.ndarray:
+        """(G, 4, 4) the object's grasp pool (TCP poses, object frame)."""
+        self._single("T_obj_grasp")
+        return self._selector.T_obj_grasp
+
+    @property
+    def _qpos(self) -> np.ndarray:
+        return self._single("_qpos").qpos
+
+    @property
+    def _is_pad(self) -> np.ndarray:
+        return self._single("_is_pad").is_pad
+
+    @property
+    def _is_obj(self) -> np.ndarray:
+        return self._single("_is_obj").is_obj
+
+    @property
+    def _is_hand(self) -> np.ndarray:
+        return self._single("_is_hand").is_hand
 
     def seed(self, seed: int | None, row: int | None = None) -> None:
         """Key the episode streams with ``(seed, row)`` and restart the episode counter at 0.
 
         The next episodes started by :meth:`reset` are episodes 0, 1, 2 … of that key, in the order
-        the envs are reset; episode ``k`` is the same whichever env slot or method runs it.
+        the envs are reset; episode ``k`` is the same whichever env slot or method runs it.  Over a set
+        of objects object ``k`` has row ``1000 · row + k`` and its own counter.
         """
         self._seed = int(np.random.SeedSequence().entropy % (2**31)) if seed is None else int(seed)
         if self._seed < 0:
             raise KarlError(f"seed must be ≥ 0 (got {self._seed})")
         self._row = getattr(self, "_row", 0) if row is None else int(row)
-        self._next_episode = 0
+        k = np.arange(len(self.objects), dtype=np.int64)
+        rows = 1000 * self._row + k if self.object_set else np.full(k.size, self._row, np.int64)
+        #: (N,) the episode-key row of each slot (its object's).
+        self.slot_row = rows[self.object_id]
+        #: (K,) episodes started per object since :meth:`seed`.
+        self.episode_counter = np.zeros(len(self.objects), np.int64)
+
+    @property
+    def _next_episode(self) -> int:
+        """Episodes started since :meth:`seed` (all objects together)."""
+        return int(self.episode_counter.sum())
+
+    def _number_episodes(self, idx: np.ndarray) -> np.ndarray:
+        """The next episode numbers (k,) for the slots ``idx``: each object's counter counts on in the
+        order of ``idx`` (the counters advance)."""
+        if len(self.objects) == 1:
+            ep = self.episode_counter[0] + np.arange(idx.size, dtype=np.int64)
+            self.episode_counter[0] += idx.size
+            return ep
+        k_of = self.object_id[idx]
+        order = np.argsort(k_of, kind="stable")
+        per = np.bincount(k_of, minlength=len(self.objects))
+        first = np.cumsum(per) - per  # position in ``order`` of each object's first slot
+        rank = np.empty(idx.size, np.int64)
+        rank[order] = np.arange(idx.size) - first[k_of[order]]
+        ep = self.episode_counter[k_of] + rank
+        self.episode_counter += per
+        return ep
 
     # ------------------------------------------------------------------ reset
     def reset(self, idx: np.ndarray, episodes: np.ndarray | None = None) -> np.ndarray:
@@ -330,14 +547,13 @@ class BatchedEnv:
         if self.phys_judge is not None:
             self.phys_judge.end_all(idx)
         if episodes is None:
-            ep = self._next_episode + np.arange(k, dtype=np.int64)
-            self._next_episode += k
+            ep = self._number_episodes(idx)
         else:
             ep = np.asarray(episodes, dtype=np.int64).reshape(-1)
             if ep.size != k or (ep < 0).any():
                 raise KarlError(f"reset: need one episode number ≥ 0 per env (got {ep.tolist()} for {k} envs)")
         self.episode_index[idx] = ep
-        keys = kr.episode_keys(self._seed, self._row, ep)
+        keys = kr.episode_keys(self._seed, self.slot_row[idx], ep)
         self.keys[idx] = keys
         cfg = self.cfg
         u = kr.uniform(keys, 0, STREAM_START, 8)  # (k, 8): 6 joints, motion pick, spare
@@ -401,7 +617,7 @@ class BatchedEnv:
         self.ekf.reset(idx, T_world_obj)
         self.T_world_obj_est[idx] = T_world_obj
         self.grasp_idx[idx] = -1
-        self.T_obj_target[idx] = self.T_obj_grasp[0]  # until a reachable grasp exists
+        self.T_obj_target[idx] = self._first_grasp[self.object_id[idx]]  # until a reachable grasp exists
         self._select_grasp(idx, T_world_tcp)
         P_o, self.dist[idx], self.rot_err[idx] = grasp_errors(
             self.T_world_obj_est[idx], self.T_obj_target[idx], self.kp_tcp, P_g, T_world_tcp
@@ -422,11 +638,11 @@ class BatchedEnv:
         r = self.cfg.near_radius
         u = kr.uniform(keys, 0, STREAM_NEAR, 3)
         p[:, :2] += r * (2.0 * u[:, :2] - 1.0)
-        lo, hi = self.motion.lower, self.motion.upper
+        lo, hi = self.motion.lower_env[idx], self.motion.upper_env[idx]  # (k, 3) each slot's motion box
         p = np.clip(p, lo, hi)
         planar = self.motion.planar[idx]
-        z = lo[2] + u[:, 2] * (min(hi[2], lo[2] + 0.15) - lo[2])
-        p[:, 2] = np.where(planar, lo[2], z)
+        z = lo[:, 2] + u[:, 2] * (np.minimum(hi[:, 2], lo[:, 2] + 0.15) - lo[:, 2])
+        p[:, 2] = np.where(planar, lo[:, 2], z)
         self.motion.p_world_obj[idx] = p
 
     # ------------------------------------------------------------------ helpers
@@ -438,7 +654,7 @@ class BatchedEnv:
     def _select_grasp(self, idx: np.ndarray | slice, T_world_tcp: np.ndarray) -> None:
         """``SelectBestGrasp`` on the estimated object pose: nearest reachable pool grasp,
         flip-symmetric, with hysteresis.  Envs where no grasp is reachable keep their target."""
-        gi, T_target = self._selector(self.T_world_obj_est[idx], T_world_tcp, self.grasp_idx[idx])
+        gi, T_target = self._selector(self.T_world_obj_est[idx], T_world_tcp, self.grasp_idx[idx], idx)
         ok = gi >= 0
         self.T_obj_target[idx] = np.where(ok[:, None, None], T_target, self.T_obj_target[idx])
         self.grasp_idx[idx] = np.where(ok, gi, self.grasp_idx[idx])
@@ -447,39 +663,66 @@ class BatchedEnv:
         self, idx: np.ndarray | slice, T_world_obj: np.ndarray, T_world_cam: np.ndarray, occluded: np.ndarray | None
     ) -> tuple[np.ndarray, np.ndarray]:
         """Oracle perception: the true pose with the calibrated, temporally correlated camera-frame
-        noise, and the mask-present flag."""
+        noise, and the mask-present flag (each slot's object keypoints)."""
         noise = self.oracle_noise.e[idx] if self.cfg.oracle_noise else np.zeros((len(T_world_obj), 6))
         return oracle_observe(
-            T_world_obj, T_world_cam, None, keypoints_obj=self.kp_obj, occluded=occluded, noise=noise,
-            cfg=self._oracle_cfg, camera_cfg=self.cam_cfg,
+            T_world_obj, T_world_cam, None, keypoints_obj=self._kp_slot[idx], occluded=occluded, noise=noise,
+            cfg=self._oracle_cfg, camera_cfg=self.cam_cfg, keypoint_count=self._kp_count[idx],
         )
 
-    def _write_states(self, qpos: np.ndarray) -> None:
-        """Kinematic states (arm joints, object pose; fingers open) into ``qpos`` (N, nq).
+    def _write_states(self, qpos: np.ndarray, g: ObjectGroup | None = None) -> None:
+        """Kinematic states (arm joints, object pose; fingers open) of group ``g``'s envs into ``qpos``
+        (n_k, nq) (``g`` may be left out in a one-object batch).
 
         Fingers stay at the open position for contact tests: in the kinematic world a closure is
         decided by the grasp judge, and closed kinematic fingers would overlap the object."""
-        qpos[:] = self.info.home_qpos
-        qpos[:, self.info.arm_qpos_adr] = self.q
-        oa = self.info.object_qpos_adr
-        qpos[:, oa : oa + 3] = self.T_world_obj_true[:, :3, 3]
-        qpos[:, oa + 3 : oa + 7] = mat_to_quat_batch(self.T_world_obj_true)
+        g = g or self._single("_write_states group")
+        self._fill_states(qpos, g.info, g.rows)
+
+    def _fill_states(self, qpos: np.ndarray, info, rows: slice) -> None:
+        """States of slots ``rows`` into ``qpos`` (one row each) in the qpos layout of scene ``info``."""
+        qpos[:] = info.home_qpos
+        qpos[:, info.arm_qpos_adr] = self.q[rows]
+        oa = info.object_qpos_adr
+        T = self.T_world_obj_true[rows]
+        qpos[:, oa : oa + 3] = T[:, :3, 3]
+        qpos[:, oa + 3 : oa + 7] = mat_to_quat_batch(T)
+
+    def _write_all_states(self) -> None:
+        """Every group's scratch states (``ObjectGroup.qpos``) for this step's MuJoCo pass."""
+        if self._qpos_all is not None:
+            self._fill_states(self._qpos_all, self._groups[0].info, slice(None))
+            return
+        for g in self._groups:
+            self._write_states(g.qpos, g)
 
     def _classify_collisions(self, idx: np.ndarray) -> None:
         """``collision_kind`` of envs ``idx`` (:data:`karl.sim.collisions.COLLISION_KINDS`): what they hit."""
         from karl.sim.collisions import classify_collision
 
-        qpos = np.tile(self.info.home_qpos, (self.n, 1))
-        self._write_states(qpos)
-        for i in idx.tolist():
-            self.collision_kind[i] = classify_collision(self.model, self.data, qpos[i], self._is_pad, self._is_obj,
-                                                        self.info.geom_is_robot, self._is_hand)
+        k_of = self.object_id[idx]
+        for k in np.unique(k_of).tolist():
+            g = self._groups[k]
+            qpos = np.tile(g.info.home_qpos, (g.rows.stop - g.rows.start, 1))
+            self._write_states(qpos, g)
+            for i in idx[k_of == k].tolist():
+                self.collision_kind[i] = classify_collision(g.model, g.data, qpos[i - g.rows.start], g.is_pad,
+                                                            g.is_obj, g.info.geom_is_robot, g.is_hand)
 
-    def _mujoco_pass(self, occlusion: tuple | None = None) -> np.ndarray:
-        """Collisions of this step, in-process (and the occlusion rays, see :func:`collide_batch`)."""
-        self._write_states(self._qpos)
+    def _mujoco_pass(self, occluded: np.ndarray | None = None) -> np.ndarray:
+        """Collisions (N,) of this step, in-process, one call per object group (:func:`collide_batch`).
+
+        With ``occluded`` (N, K) bool (K ≥ every object's keypoint count) the occlusion rays of each
+        slot's object keypoints are cast on the way and fill its first ``K_k`` columns."""
         out = np.zeros(self.n, bool)
-        return collide_batch(self.model, self.data, self._qpos, self._is_pad, self._is_obj, out, occlusion=occlusion)
+        self._write_all_states()
+        for g in self._groups:
+            occlusion = None
+            if occluded is not None:
+                kp_world = transform_points(self.T_world_obj_true[g.rows], g.kp_obj)
+                occlusion = (g.info.camera, kp_world, g.info.object_body, occluded[g.rows, : len(g.kp_obj)])
+            collide_batch(g.model, g.data, g.qpos, g.is_pad, g.is_obj, out[g.rows], occlusion=occlusion)
+        return out
 
     def _write_obs(self, idx: np.ndarray | None = None) -> None:
         """Observation rows ``idx`` (all when None) from the current state."""
@@ -514,7 +757,8 @@ class BatchedEnv:
         lifted = np.isin(self.phase, (PHASE_SETTLE, PHASE_LIFT, PHASE_HOLD))
         held, closure_failed = self._grasp_event(close_now, frames, dt, t)  # 8
         if self._worker is not None:
-            self._worker.help(self.model, self.data, self._is_pad, self._is_obj)
+            g = self._groups[0]
+            self._worker.help(g.model, g.data, g.is_pad, g.is_obj)
             self.collision = self._worker.wait()
         # the scripted lift carries the object in the hand: its contacts are the judge's business
         self.collision &= ~lifted
@@ -598,9 +842,8 @@ class BatchedEnv:
             self._write_states(self._worker.qpos)
             self._worker.start()
         elif self._has_obstacles:  # occlusion rays on the way through the MuJoCo pass
-            occluded = np.zeros((self.n, len(self.kp_obj)), bool)
-            kp_world = transform_points(self.T_world_obj_true, self.kp_obj)
-            self.collision = self._mujoco_pass((self.info.camera, kp_world, self.info.object_body, occluded))
+            occluded = np.zeros(self._kp_slot.shape[:2], bool)
+            self.collision = self._mujoco_pass(occluded)
         else:
             self.collision = self._mujoco_pass()
         return occluded
@@ -686,9 +929,11 @@ class BatchedEnv:
             err_true = closure_errors(self.T_world_obj_true, self.T_world_obj_est, self.T_obj_target, self.kp_tcp,
                                       P_g, self._symmetry)
             rel_speed = np.linalg.norm(self._v_tcp - self.motion.v_world, axis=1)
+            several = len(self.objects) > 1
             self.kin_judge.observe(closing, err_true, rel_speed, T_world_tcp=T_world_tcp,
                                    T_world_obj=self.T_world_obj_true, phase_t=self.phase_t, dt=dt,
-                                   obj=self.obj, cfg=self.cfg)
+                                   obj=self.objects if several else self.objects[0], cfg=self.cfg,
+                                   object_id=self.object_id if several else None)
         if self.phys_judge is not None:
             self._advance_physics(dt)
         end_close = closing & (self.phase_t >= self.closing_time - 1e-9)
@@ -749,7 +994,8 @@ class BatchedEnv:
 
     def _log_closures(self, idx: np.ndarray, physics_ok: bool) -> None:
         for i in idx.tolist():
-            self.closure_log.append((self.obj.name, int(self.episode_index[i]), bool(self._kin_verdict[i]),
+            self.closure_log.append((self.names[self.object_id[i]], int(self.episode_index[i]),
+                                     bool(self._kin_verdict[i]),
                                      physics_ok, self.phys_judge.reasons.get(i, "")))
 
     def _advance_physics(self, dt: float) -> None:

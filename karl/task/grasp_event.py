@@ -430,11 +430,15 @@ class KinematicJudge:
 
     def observe(self, closing: np.ndarray, err_true: np.ndarray, rel_speed: np.ndarray, *,
                 T_world_tcp: np.ndarray | None = None, T_world_obj: np.ndarray | None = None,
-                phase_t: np.ndarray | None = None, dt: float | None = None, obj=None, cfg=None) -> None:
+                phase_t: np.ndarray | None = None, dt: float | None = None, obj=None, cfg=None,
+                object_id: np.ndarray | None = None) -> None:
         """One CLOSING step: keypoint error (m) on the true pose and TCP–object speed (m/s) (``keypoints``
         rule); the TCP and true object poses (N, 4, 4), seconds into CLOSING, the control period, the
         object (its :class:`ContactModel`) and the env config (rule, thresholds) for the ``contact`` rule.
-        Without them (or with ``cfg.close_rule == "keypoints"``) the keypoint rule decides."""
+        Without them (or with ``cfg.close_rule == "keypoints"``) the keypoint rule decides.
+
+        A batch over several objects passes ``obj`` as the list of objects and ``object_id`` (N,), each
+        env's index into it: the contact rule then runs once per object over its closing envs."""
         closing = np.asarray(closing, bool)
         self.worst_err = np.where(closing, np.maximum(self.worst_err, err_true), self.worst_err)
         rule = getattr(cfg, "close_rule", "keypoints") if T_world_tcp is not None else "keypoints"
@@ -450,27 +454,42 @@ class KinematicJudge:
         if e.size == 0:
             return
         pads = pad_geometry()
-        model = contact_model(obj)
         th = ContactThresholds.of(cfg)
-        T = np.linalg.inv(T_world_obj[e]) @ T_world_tcp[e]
+        objs, k_of = ([obj], None) if object_id is None else (obj, np.asarray(object_id)[e])
+        T = np.linalg.inv(T_world_obj[e]) @ T_world_tcp[e]  # TCP poses in the object frame
         f = first[e]
         if f.any():
-            pen = finger_penetration(model, T[f], pads)
+            T_f, pen = T[f], np.empty(int(f.sum()))
+            for k, rows in _object_rows(None if k_of is None else k_of[f]):
+                pen[rows] = finger_penetration(contact_model(objs[k]), T_f[rows], pads)
             self.penetration[e[f]] = pen
             inside = e[f][pen > th.max_penetration]
             self.decided[inside] = True  # fails: ok stays False
             keep = ~np.isin(e, inside)
             e, T = e[keep], T[keep]
+            k_of = None if k_of is None else k_of[keep]
             if e.size == 0:
                 return
         o = pad_opening(pads, np.asarray(phase_t, float)[e] + dt)
-        reach, align, patch = pad_contacts(model, T, o, pads)
+        reach, align, patch = np.empty((e.size, 2)), np.empty((e.size, 2)), np.empty((e.size, 2))
+        for k, rows in _object_rows(k_of):
+            model = contact_model(objs[k])
+            reach[rows], align[rows], patch[rows] = pad_contacts(model, T[rows], o[rows], pads)
         touched = self.touched[e]
         decided, ok = contact_step(touched, reach, align, patch, o, th, pads.hold_min_opening)
         self.touched[e] = touched
         self.decided[e] = decided
         self.ok[e] = ok
         self.contact_opening[e[decided]] = o[decided]
+
+
+def _object_rows(k_of: np.ndarray | None) -> list[tuple[int, np.ndarray | slice]]:
+    """``[(object k, its rows)]`` of rows labelled ``k_of`` (m,) with their objects; None: one object,
+    all rows.  The contact rule runs each object's kernels once, on its rows."""
+    if k_of is None:
+        return [(0, slice(None))]
+    return [(k, np.flatnonzero(k_of == k)) for k in np.unique(k_of).tolist()]
+
 
 class PhysicsJudge:
     """One MuJoCo physics session per closing env, stepped with the env (module docstring).
@@ -522,6 +541,67 @@ class PhysicsJudge:
     def end(self, i: int) -> None:
         self.sessions.pop(i, None)
         self.z_start.pop(i, None)
+
+    def end_all(self, idx) -> None:
+        for i in np.asarray(idx).reshape(-1).tolist():
+            self.end(int(i))
+
+
+class SlotPhysicsJudges:
+    """:class:`PhysicsJudge`'s interface for a batch over several objects: one judge per object, made
+    the first time one of its env slots closes; env slot ``i`` is judged by ``object_id[i]``'s.
+
+    ``sessions`` and ``reasons`` are merged views (keyed by env slot) of the judges' own.
+    """
+
+    def __init__(self, objects: list, object_id: np.ndarray, scene: str, world: str = "arm") -> None:
+        self.objects = list(objects)
+        self.object_id = np.asarray(object_id, int)
+        self.scene, self.world_name = scene, world
+        self.judges: dict[int, PhysicsJudge] = {}
+
+    def judge_of(self, i: int) -> PhysicsJudge:
+        """The judge of env slot ``i``'s object (created on first use)."""
+        k = int(self.object_id[i])
+        if k not in self.judges:
+            self.judges[k] = PhysicsJudge(self.objects[k], self.scene, world=self.world_name)
+        return self.judges[k]
+
+    @property
+    def closing_time(self) -> float:
+        """s for the 2F-85 to close its stroke (the robot's, the same for every object)."""
+        from karl.sim.config import load_robot_config
+
+        g = load_robot_config().gripper
+        return g.stroke / g.speed
+
+    @property
+    def sessions(self) -> dict[int, object]:
+        return {i: s for j in self.judges.values() for i, s in j.sessions.items()}
+
+    @property
+    def reasons(self) -> dict[int, str]:
+        return {i: r for j in self.judges.values() for i, r in j.reasons.items()}
+
+    def begin(self, i: int, q, qvel, p_obj, q_obj, v_obj, w_obj) -> None:
+        self.judge_of(i).begin(i, q, qvel, p_obj, q_obj, v_obj, w_obj)
+
+    def advance(self, i: int, q_next, dt: float, close: bool, p_obj, q_obj, v_obj, w_obj):
+        return self.judge_of(i).advance(i, q_next, dt, close, p_obj, q_obj, v_obj, w_obj)
+
+    def state(self, i: int):
+        return self.judge_of(i).state(i)
+
+    def closure_holds(self, i: int) -> bool:
+        return self.judge_of(i).closure_holds(i)
+
+    def hold_verdict(self, i: int) -> bool:
+        return self.judge_of(i).hold_verdict(i)
+
+    def end(self, i: int) -> None:
+        k = int(self.object_id[i])
+        if k in self.judges:
+            self.judges[k].end(i)
 
     def end_all(self, idx) -> None:
         for i in np.asarray(idx).reshape(-1).tolist():

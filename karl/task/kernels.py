@@ -54,15 +54,23 @@ def grasp_errors(T_world_obj, T_obj_target, kp_tcp, P_g, T_world_tcp):
     return P_o, dist, rot
 
 
-@njit
-def closure_errors(T_world_obj, T_world_obj_est, T_obj_target, kp_tcp, P_g, symmetry):
+def closure_errors(T_world_obj, T_world_obj_est, T_obj_target, kp_tcp, P_g, symmetry) -> np.ndarray:
     """Largest gripper-keypoint distance (N,) m to the target grasp on the *true* object.
 
     The true pose is first re-expressed by the object's symmetry to be closest to the estimate
     (``symmetry`` 1: rotation about the object z axis by ``φ = atan2(M₁₀ − M₀₁, M₀₀ + M₁₁)`` with
     ``M = R_trueᵀ R_est``; 2: the estimate's orientation; 0: as is), because a grasp planned on
-    any of those orientations is the same grasp on the real object.
+    any of those orientations is the same grasp on the real object.  ``symmetry`` is one code
+    (:data:`SYMMETRY_CODES`) for all envs or one per env (N,) (a batch over several objects).
     """
+    n = len(T_world_obj)
+    sym = np.ascontiguousarray(np.broadcast_to(np.asarray(symmetry, np.int64), (n,)))
+    return _closure_errors_kernel(T_world_obj, T_world_obj_est, T_obj_target, kp_tcp, P_g, sym)
+
+
+@njit
+def _closure_errors_kernel(T_world_obj, T_world_obj_est, T_obj_target, kp_tcp, P_g, symmetry):
+    """:func:`closure_errors` with one symmetry code per env, ``symmetry`` (N,) int64."""
     n, nk = T_world_obj.shape[0], kp_tcp.shape[0]
     out = np.empty(n)
     T = np.zeros((4, 4))
@@ -73,11 +81,11 @@ def closure_errors(T_world_obj, T_world_obj_est, T_obj_target, kp_tcp, P_g, symm
         for i in range(4):
             for j in range(4):
                 T[i, j] = Tt[i, j]
-        if symmetry == 2:
+        if symmetry[e] == 2:
             for i in range(3):
                 for j in range(3):
                     T[i, j] = Te[i, j]
-        elif symmetry == 1:
+        elif symmetry[e] == 1:
             m00 = m01 = m10 = m11 = 0.0
             for k in range(3):
                 m00 += Tt[k, 0] * Te[k, 0]

@@ -1,11 +1,15 @@
-"""Many objects in one batch: one :class:`~karl.task.env.BatchedEnv` per object, stepped together.
+"""Many objects in one batch: :func:`make_env` and the older one-env-per-object :class:`MultiObjectEnv`.
 
-Each object needs its own MuJoCo model (geometry, grasp pool, keypoints), so a batch over a
-distribution of shapes is a list of single-object envs, each with a contiguous block of the env
-slots.  :class:`MultiObjectEnv` offers the :class:`BatchedEnv` interface the SB3 and gymnasium
-views and the evaluation read (``step``, ``reset``, ``seed`` and the per-env state arrays, which
-it concatenates), so training over the object distribution needs no other change.
-Object ``k`` keys its episodes with row ``1000 · row + k``, so episodes stay reproducible.
+A batch over a distribution of shapes is one :class:`~karl.task.env.BatchedEnv` holding per-slot
+object tables (``BatchedEnv(..., objects=[...])``): the slots are split as evenly as possible into
+contiguous blocks, one per object, and the whole batch is stepped at once; only the per-env MuJoCo
+work runs once per object on its own model.  Object ``k`` keys its episodes with row ``1000 · row + k``
+and its own episode counter, so episodes stay reproducible.
+
+:class:`MultiObjectEnv` is the former way, kept as the reference the per-slot env is tested against
+(``tests/test_env_slots.py``: the same observations, rewards, terminations and outcomes bit for bit):
+a list of single-object envs, each with its block of slots, stepped one after the other, so every
+object pays the step's whole Python overhead.
 """
 
 from __future__ import annotations
@@ -15,7 +19,7 @@ import dataclasses
 import numpy as np
 
 from karl.task.config import EnvConfig
-from karl.task.env import BatchedEnv, StepResult
+from karl.task.env import BatchedEnv, StepResult, slot_counts
 from karl.task.rewards import RewardWeights
 
 #: Per-env arrays concatenated over the sub-envs (the attributes the views and evaluation read).
@@ -34,9 +38,11 @@ def object_names(cfg: EnvConfig) -> list[str]:
 
 
 def make_env(num_envs: int, cfg: EnvConfig | None = None, reward_weights: RewardWeights | None = None,
-             *, seed: int | None = 0, obj=None, row: int = 0):
-    """A :class:`BatchedEnv` for one object, a :class:`MultiObjectEnv` for a set of them."""
+             *, seed: int | None = 0, obj=None, row: int = 0, grouped: bool = True):
+    """A :class:`BatchedEnv` for one object or, with per-slot object tables, for a set of them
+    (``grouped=False``: a :class:`MultiObjectEnv` of single-object envs instead)."""
     from karl.task.config import load_env_config
+    from karl.task.env import _resolve_object
 
     cfg = cfg or load_env_config()
     if obj is not None:
@@ -44,7 +50,10 @@ def make_env(num_envs: int, cfg: EnvConfig | None = None, reward_weights: Reward
     names = object_names(cfg)
     if len(names) == 1:
         return BatchedEnv(num_envs, dataclasses.replace(cfg, object=names[0]), reward_weights, seed=seed, row=row)
-    return MultiObjectEnv(num_envs, cfg, names, reward_weights, seed=seed, row=row)
+    if not grouped:
+        return MultiObjectEnv(num_envs, cfg, names, reward_weights, seed=seed, row=row)
+    objects = [_resolve_object(nm) for nm in names[:num_envs]]
+    return BatchedEnv(num_envs, cfg, reward_weights, seed=seed, row=row, objects=objects)
 
 
 class MultiObjectEnv:
@@ -54,8 +63,7 @@ class MultiObjectEnv:
                  *, seed: int | None = 0, row: int = 0) -> None:
         if num_envs < len(names):
             names = names[:num_envs]
-        counts = np.full(len(names), num_envs // len(names))
-        counts[: num_envs % len(names)] += 1
+        counts = slot_counts(num_envs, len(names))
         # one collision worker process per object would oversubscribe the cores
         sub_cfg = [dataclasses.replace(cfg, object=nm, collision_worker=False) for nm in names]
         self.envs = [BatchedEnv(int(c), sc, reward_weights, seed=seed, row=1000 * row + k)

@@ -23,9 +23,10 @@ from collections.abc import Callable
 
 import numpy as np
 
-#: (seeded (N,) bool, pos_err (N,) m, rot_err (N,) rad, u (N,)) → (success (N,), latency_s (N,)) for this
-#: env's object.
-RegistrationSampler = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
+#: (envs (k,) slot indices, seeded (k,) bool, pos_err (k,) m, rot_err (k,) rad, u (k,)) → (success (k,),
+#: latency_s (k,)): the attempts of those env slots, each for its slot's object.
+RegistrationSampler = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+                               tuple[np.ndarray, np.ndarray]]
 
 
 class Reacquisition:
@@ -80,7 +81,7 @@ class Reacquisition:
             if start.any():
                 e = np.flatnonzero(start)
                 seeded = self.seeded_failures[e] < self.max_seeded
-                ok, lat = self.sampler(seeded, seed_pos_err[e], seed_rot_err[e], u[e])
+                ok, lat = self.sampler(e, seeded, seed_pos_err[e], seed_rot_err[e], u[e])
                 self.pending[e] = True
                 self.pending_left[e] = np.asarray(lat, float)
                 self.pending_ok[e] = np.asarray(ok, bool)
