@@ -1,7 +1,7 @@
 """Ship the real-task runs of scripts/train_real_task.sh into assets/policies/, with their records.
 
     .venv/bin/python scripts/ship_real_task.py [--episodes 500] [--seed 9000] [--runs runs/real]
-                                               [--only karl,earl] [--choose 0] [--from-report DIR | --no-eval]
+                                               [--only karl,earl] [--choose 0 --because TEXT] [--from-report DIR | --no-eval]
 
 For each curriculum with finished runs (``runs/real/<curriculum>_s<seed>/``, every stage's
 ``summary.json`` present) this script
@@ -106,6 +106,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--envs", type=int, default=128)
     ap.add_argument("--only", default=",".join(CURRICULA))
     ap.add_argument("--choose", type=int, default=None, help="training seed to ship (default: the median)")
+    ap.add_argument("--because", default="no reason given", help="why --choose overrides the median (kept in the record)")
     ap.add_argument("--from-report", type=Path, default=None, help="take the evaluation from DIR/objects.json")
     ap.add_argument("--no-eval", action="store_true", help="ship and write the record without an evaluation")
     args = ap.parse_args(argv)
@@ -141,7 +142,7 @@ def main(argv: list[str] | None = None) -> int:
         record["shipped_seed"] = chosen
         record["shipped_because"] = ("the only finished training seed" if len(runs) == 1 else
                                      "median final-stage training success among the finished seeds"
-                                     if args.choose is None else "chosen with --choose")
+                                     if args.choose is None else f"chosen with --choose: {args.because}")
         record["task"] = "real task (docs/task.md): cell_safe limits, grasp events, training objects, losses"
         record_path.write_text(json.dumps(record, indent=2))
         records[cur] = record
