@@ -123,10 +123,8 @@ class RobotModelView:
         self.data.qpos[:] = self.info.home_qpos
         self.camera = WristCamera(self.model, self.info.camera, render_cfg, noise=False)
         self.renderer = RobotDepthRenderer(self.camera, self.data)
-        geo = gripper_geometry()
-        o0, o1 = float(geo.opening(0.0)), float(geo.opening(1.0))
-        self._slide_per_m, self._open0, self._travel = 1.0 / (o0 - o1), o0, geo.slide_travel
-        self.set_state(np.asarray(self.info.home_qpos[self.info.arm_qpos_adr], float), o0)
+        self._geo = gripper_geometry()
+        self.set_state(np.asarray(self.info.home_qpos[self.info.arm_qpos_adr], float), self._geo.max_opening)
 
     @property
     def renders(self) -> int:
@@ -136,7 +134,7 @@ class RobotModelView:
     def set_state(self, q: np.ndarray, opening: float) -> None:
         """Pose the model: joint angles ``q`` (6,) rad and the gripper's inner-face opening, m."""
         q = np.asarray(q, float).reshape(6)
-        slide = np.clip((self._open0 - float(opening)) * self._slide_per_m, 0.0, self._travel)
+        slide = self._geo.slide(float(opening))
         self.data.qpos[self.info.arm_qpos_adr] = q
         self.data.qpos[self.info.finger_qpos_adr] = slide
         mujoco.mj_kinematics(self.model, self.data)

@@ -111,7 +111,8 @@ class SimWorld:
         self.width_goal = g.stroke
         from karl.sim.robot import gripper_geometry
 
-        self.T_tool0_tcp = make_T(gripper_geometry().tcp, np.eye(3))
+        self._geo = gripper_geometry()
+        self.T_tool0_tcp = make_T(self._geo.tcp, np.eye(3))
         #: ``T_tcp_obj`` (4, 4) while the gripper holds the object, else None.
         self.held: np.ndarray | None = None
         self._contact = None
@@ -150,21 +151,12 @@ class SimWorld:
         d, info = self.data, self.info
         d.qpos[:] = info.home_qpos
         d.qpos[info.arm_qpos_adr] = self.q
-        d.qpos[info.finger_qpos_adr] = self._slide()
+        d.qpos[info.finger_qpos_adr] = self._geo.slide(self.width)  # the camera sees the fingers where they are
         oa = info.object_qpos_adr
         d.qpos[oa : oa + 3] = self.motion.p_world_obj[0]
         d.qpos[oa + 3 : oa + 7] = self.motion.q_world_obj[0]
         mujoco.mj_kinematics(self.model, d)
         mujoco.mj_camlight(self.model, d)
-
-    def _slide(self) -> float:
-        """Finger slide displacement (m, 0 = open) of the current opening, so the camera sees the fingers
-        where they are."""
-        from karl.sim.robot import gripper_geometry
-
-        geo = gripper_geometry()
-        o0, o1 = float(geo.opening(0.0)), float(geo.opening(1.0))
-        return float(np.clip((o0 - self.width) / (o0 - o1), 0.0, geo.slide_travel))
 
     def now(self) -> float:
         """The world's time, s (wall-clock seconds since start when ``realtime``)."""

@@ -109,6 +109,12 @@ class GripperGeometry:
         dx = abs(ax[0]) / np.linalg.norm(ax)
         return self.max_opening - 2 * dx * np.asarray(slide)
 
+    def slide(self, opening: float) -> float:
+        """Slide displacement (m, 0 = open) for an inner-face opening (m): :meth:`opening` inverted,
+        clipped to the slide's travel."""
+        per_m = float(self.opening(0.0) - self.opening(1.0))  # opening lost per metre of slide
+        return float(np.clip((self.max_opening - opening) / per_m, 0.0, self.slide_travel))
+
 
 def _urdf_link_poses(urdf: Urdf, angles: dict[str, float]) -> dict[str, np.ndarray]:
     """Forward kinematics of a URDF tree (4x4 poses of every link in the root frame)."""
