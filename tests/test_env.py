@@ -93,6 +93,7 @@ def test_collision_terminates_without_timelimit_flag():
     assert infos[0]["outcome"] == "collision"
     assert infos[0]["TimeLimit.truncated"] is False
     assert infos[0]["collision_kind"] == "arm_object"  # the lowered forearm meets the object beside it first
+    assert infos[0]["collision_phase"] == "open"  # during the approach, the gripper open
 
 
 def test_collision_kind_tells_the_palm_on_the_object_from_a_finger_grasp():

@@ -16,7 +16,7 @@ from karl.task.outcomes import OUTCOME_COLLISION, OUTCOME_SUCCESS
 #: Objects of different pool sizes (147, 200, 101 grasps …), symmetries (none, z, full) and shapes.
 OBJECTS = "toy duck, soda can, proc sphere 0, cereal box, proc capsule 1, box"
 #: Per-env state compared after every step and reset.
-STATE = ("outcome", "collision_kind", "phase", "success", "time_to_grasp", "episode_index", "attempts",
+STATE = ("outcome", "collision_kind", "collision_phase", "phase", "success", "time_to_grasp", "episode_index", "attempts",
          "closures", "premature", "lost_time", "visible", "has_pose", "dist", "rot_err", "q", "qvel")
 
 

@@ -82,7 +82,8 @@ def test_config_drift_warns_in_one_line_naming_the_files(tmp_path, caplog):
     good = prov.collect_provenance("karl", 2)
     assert good["configs"].keys() == {"curriculum_karl.toml", "env.toml", "robot.toml"}
     save_policy_file(tmp_path / "same.pt", _payload(provenance=good))
-    drifted = {**good, "configs": {**good["configs"], "env.toml": "0" * 64}}
+    drifted = {**good, "configs": {**good["configs"], "env.toml": "0" * 64},
+               "config_values": {**good["config_values"], "env.toml": "0" * 64}}
     save_policy_file(tmp_path / "drift.pt", _payload(provenance=drifted))
     with caplog.at_level(logging.WARNING, logger="karl.control.policy"):
         KarlPolicy.load(tmp_path / "same.pt")
@@ -90,6 +91,36 @@ def test_config_drift_warns_in_one_line_naming_the_files(tmp_path, caplog):
         KarlPolicy.load(tmp_path / "drift.pt")
     (rec,) = caplog.records
     assert "env.toml" in rec.getMessage() and "robot.toml" not in rec.getMessage() and "\n" not in rec.getMessage()
+
+
+def test_config_drift_looks_at_values_not_bytes(tmp_path, monkeypatch, caplog):
+    """A file whose bytes changed but whose validated values did not (a comment, a key written out at
+    its default) is no drift; a changed value is."""
+    from karl.config.schema import CONFIG_DIR
+
+    good = prov.collect_provenance("karl", 2)
+    env = CONFIG_DIR / "env.toml"
+    assert good["config_values"]["env.toml"] == prov.config_values_sha256("env.toml", env)
+    cfg_dir = tmp_path / "config"
+    cfg_dir.mkdir()
+    for f in CONFIG_DIR.glob("*.toml"):
+        (cfg_dir / f.name).write_bytes(f.read_bytes())
+    text = env.read_text()
+    (cfg_dir / "env.toml").write_text("# an edited comment\n" + text.replace('judge = "kinematic"', 'judge = "kinematic"\njudge_world = "arm"'))
+    monkeypatch.setattr("karl.config.schema.CONFIG_DIR", cfg_dir)
+    assert prov.file_sha256(cfg_dir / "env.toml") != good["configs"]["env.toml"]
+    assert prov.config_drift(good) == []  # same values: judge_world's default written out
+    assert prov.config_drift({k: v for k, v in good.items() if k != "config_values"}) == ["env.toml"]
+    (cfg_dir / "env.toml").write_text(text.replace("close_max_rel_speed = 0.08", "close_max_rel_speed = 0.09"))
+    assert prov.config_drift(good) == ["env.toml"]
+
+
+def test_recorded_config_values_come_from_the_exact_trained_files():
+    good = prov.collect_provenance("karl", 2)
+    old = {k: v for k, v in good.items() if k != "config_values"}
+    assert prov.recorded_config_values(old) == good["config_values"]  # the current files are the trained ones
+    unknown = {**old, "configs": {**old["configs"], "env.toml": "0" * 64}, "git_commit": None}
+    assert prov.recorded_config_values(unknown)["env.toml"] is None  # bytes nowhere to be found: no claim
 
 
 def test_huge_weights_are_refused_even_with_a_matching_checksum(tmp_path):

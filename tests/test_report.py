@@ -103,3 +103,21 @@ def test_collision_breakdown_counts_what_each_collision_touched() -> None:
     md = collisions_markdown([{"row": "15 cm/s", "label": "KARL", "collisions_by_kind_pct": b}])
     assert "| hand object | arm static |" in md[3] and md[-1] == "| 15 cm/s | KARL | 30.0 | 10.0 |"
     assert collisions_markdown([{"row": "x", "label": "EARL"}]) == []  # tables from before the breakdown
+
+
+def test_collision_phases_say_when_each_collision_happened() -> None:
+    from karl.eval.episodes import EvalResult, collision_phases, summarise
+    from karl.eval.report import collisions_markdown
+    from karl.task.grasp_event import PHASE_CLOSING, PHASE_OPEN, PHASE_REOPENING
+    from karl.task.outcomes import OUTCOME_COLLISION, OUTCOME_SUCCESS
+
+    codes = np.array([OUTCOME_SUCCESS] * 5 + [OUTCOME_COLLISION] * 5)
+    phases = np.array([-1] * 5 + [PHASE_CLOSING, PHASE_CLOSING, PHASE_CLOSING, PHASE_OPEN, PHASE_REOPENING])
+    res = EvalResult(10, 0.0, codes, np.zeros(10), np.zeros(10, bool), np.zeros(10), np.zeros(10, int),
+                     np.zeros(10, int), {}, np.array([0] * 5 + [1] * 5), phases)
+    assert collision_phases(res) == {"open": 10.0, "closing": 30.0, "reopening": 10.0}
+    s = summarise(res)
+    assert s["collisions_by_phase_pct"] == collision_phases(res) and s["collisions_by_kind_pct"] == {"hand_object": 50.0}
+    md = collisions_markdown([{"row": "15 cm/s", "label": "KARL", **s}])
+    assert md[3] == "| row | method | hand object | in approach | in closing | in reopening |"
+    assert md[-1] == "| 15 cm/s | KARL | 50.0 | 10.0 | 30.0 | 10.0 |"

@@ -30,7 +30,13 @@ import numpy as np
 import torch
 from torch import nn
 
-from karl.control.provenance import check_provenance, collect_provenance, config_drift, weights_checksum
+from karl.control.provenance import (
+    check_provenance,
+    collect_provenance,
+    config_drift,
+    recorded_config_values,
+    weights_checksum,
+)
 from karl.errors import KarlError
 from karl.task.observation import OBS_LAYOUT, obs_dim
 
@@ -172,12 +178,16 @@ def resave_policy_file(path: Path, dest: Path | None = None, *, recorded_at: str
                        with_configs: bool = False) -> Path:
     """Re-write a policy file through :func:`save_policy_file` (adding the weights checksum), and a
     provenance record when it has none (``recorded_at``; configs hashed only with ``with_configs``,
-    since the configs of an old training run are unknown).  Weights are unchanged.  Returns ``dest``."""
+    since the configs of an old training run are unknown).  A record with the config files' byte hashes
+    but no ``config_values`` gets them from the exact files it names
+    (:func:`~karl.control.provenance.recorded_config_values`).  Weights are unchanged.  Returns ``dest``."""
     data = read_policy_file(path)
     meta = dict(data["meta"])
     if "provenance" not in meta:
         meta["provenance"] = collect_provenance(str(meta["curriculum"]), layout_of(int(data["obs_dim"])),
                                                 recorded_at=recorded_at, with_configs=with_configs)
+    elif "config_values" not in meta["provenance"] and meta["provenance"].get("configs"):
+        meta["provenance"] = {**meta["provenance"], "config_values": recorded_config_values(meta["provenance"])}
     data["meta"] = meta
     dest = Path(dest) if dest is not None else Path(path)
     save_policy_file(dest, {k: v for k, v in data.items() if k not in ("format", CHECKSUM_KEY)})

@@ -16,10 +16,15 @@ A policy file (:mod:`karl.control.policy`) carries two records written here:
       obs_terms           [[name, width], ...] of that layout: what "layout N" meant then
       configs             {file name: SHA-256} of the curriculum, env and robot config files
                           (None when unknown)
+      config_values       {file name: SHA-256} of each file's *validated values*
+                          (:func:`config_values_sha256`: defaults filled in, comments and layout
+                          ignored); absent in records written before it existed
       libraries           {karl, torch, stable_baselines3, mujoco, numpy, python: version}
 
 At load, :func:`check_provenance` refuses an observation layout this karl does not read the
-same way and :func:`config_drift` names the config files that changed since training.
+same way and :func:`config_drift` names the config files that changed since training: a file
+whose bytes differ but whose validated values are those recorded (an edited comment, a key
+written out at its default) has not changed what the policy was trained on.
 
 The git state is read from the ``.git`` folder's files (HEAD, refs, index) without running
 git, so recording it never touches the repository.  ``git_dirty`` compares each tracked
@@ -29,8 +34,12 @@ seen.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
+import json
 import platform
+import subprocess
+import tempfile
 import struct
 import tomllib
 from collections.abc import Mapping
@@ -176,6 +185,89 @@ def file_sha256(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
+def _plain(v: Any) -> Any:
+    """JSON-able canonical form of a config value (dataclasses, tuples, paths, numpy)."""
+    if dataclasses.is_dataclass(v) and not isinstance(v, type):
+        return {f.name: _plain(getattr(v, f.name)) for f in dataclasses.fields(v)}
+    if isinstance(v, Mapping):
+        return {str(k): _plain(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_plain(x) for x in v]
+    if isinstance(v, np.ndarray):
+        return _plain(v.tolist())
+    if isinstance(v, np.generic):
+        return v.item()
+    if isinstance(v, Path):
+        return str(v)
+    return v
+
+
+def config_values_sha256(name: str, path: Path) -> str | None:
+    """SHA-256 (hex) of the validated values a config file loads to (``env.toml`` → ``EnvConfig``,
+    ``robot.toml`` → ``RobotConfig``, ``curriculum_X.toml`` → ``Curriculum``), defaults filled in, as
+    canonical JSON; None for a file that does not load (or a config this function does not know)."""
+    from karl.errors import KarlError
+
+    path = Path(path)
+    try:
+        if name == "env.toml":
+            from karl.task.config import load_env_config
+
+            obj: Any = load_env_config.__wrapped__(path)
+        elif name == "robot.toml":
+            from karl.sim.config import load_robot_config
+
+            obj = load_robot_config.__wrapped__(path)
+        elif name.startswith("curriculum_") and name.endswith(".toml"):
+            from karl.control.curriculum import load_curriculum
+
+            obj = load_curriculum(name[len("curriculum_"):-len(".toml")], path)
+        else:
+            return None
+    except (KarlError, OSError, ValueError):
+        return None
+    text = json.dumps(_plain(obj), sort_keys=True, separators=(",", ":"), default=repr)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def config_at_commit(name: str, commit: str, root: Path = _REPO_ROOT) -> bytes | None:
+    """The bytes of built-in config ``name`` at git ``commit`` of the checkout at ``root`` (``git show``),
+    or None when there is no git, no such commit or no such file."""
+    from karl.config.schema import CONFIG_DIR
+
+    try:
+        rel = (CONFIG_DIR / name).relative_to(root).as_posix()
+        out = subprocess.run(["git", "-C", str(root), "show", f"{commit}:{rel}"], capture_output=True, timeout=30)
+    except (ValueError, OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout if out.returncode == 0 else None
+
+
+def recorded_config_values(prov: Mapping[str, Any], root: Path = _REPO_ROOT) -> dict[str, str | None]:
+    """``config_values`` for a provenance record that has only the files' byte hashes: each file's
+    values hash from the exact bytes it was trained with, found as the current file or the file at
+    the record's git commit when their SHA-256 equals the recorded one (None where neither does)."""
+    from karl.config.schema import CONFIG_DIR
+
+    out: dict[str, str | None] = {}
+    for name, sha in (prov.get("configs") or {}).items():
+        out[name] = None
+        if sha is None:
+            continue
+        current = CONFIG_DIR / name
+        if current.is_file() and file_sha256(current) == sha:
+            out[name] = config_values_sha256(name, current)
+            continue
+        body = config_at_commit(name, prov["git_commit"], root) if prov.get("git_commit") else None
+        if body is None or hashlib.sha256(body).hexdigest() != sha:
+            continue
+        with tempfile.TemporaryDirectory() as tmp:
+            f = Path(tmp) / name
+            f.write_bytes(body)
+            out[name] = config_values_sha256(name, f)
+    return out
+
+
 def config_files(curriculum: str) -> dict[str, Path]:
     """The config files a policy of ``curriculum`` is trained with: its curriculum file (and the
     base curriculum of a variant), ``env.toml`` and ``robot.toml``; file name → path."""
@@ -237,6 +329,7 @@ def collect_provenance(curriculum: str, obs_layout: int, *, recorded_at: str = "
         "obs_layout": int(obs_layout),
         "obs_terms": obs_terms(obs_layout),
         "configs": {name: file_sha256(p) if with_configs else None for name, p in files.items()},
+        "config_values": {name: config_values_sha256(name, p) if with_configs else None for name, p in files.items()},
         "libraries": library_versions(),
     }
 
@@ -262,13 +355,18 @@ def check_provenance(prov: Any, obs_layout: int) -> str | None:
 
 
 def config_drift(prov: Mapping[str, Any]) -> list[str]:
-    """Config files whose SHA-256 differs from the one recorded in ``prov`` (unknown hashes and
-    files no longer present are skipped)."""
+    """Config files whose SHA-256 differs from the one recorded in ``prov`` and whose validated values
+    are not the recorded ``config_values`` either (unknown hashes and files no longer present are
+    skipped)."""
     from karl.config.schema import CONFIG_DIR
 
+    values = prov.get("config_values") or {}
     changed = []
     for name, sha in (prov.get("configs") or {}).items():
         path = CONFIG_DIR / name
-        if sha is not None and path.is_file() and file_sha256(path) != sha:
-            changed.append(name)
+        if sha is None or not path.is_file() or file_sha256(path) == sha:
+            continue
+        if values.get(name) is not None and config_values_sha256(name, path) == values[name]:
+            continue
+        changed.append(name)
     return changed

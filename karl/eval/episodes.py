@@ -26,7 +26,8 @@ from karl.task.rewards import RewardWeights
 Controller = Callable[[BatchedEnv, np.ndarray], np.ndarray]
 
 #: Per-episode records kept by :func:`run_episodes` (arrays ordered by episode number).
-RECORDS = ("outcome", "time_to_grasp", "ever_lost", "peak_tcp_speed", "premature", "closures", "collision_kind")
+RECORDS = ("outcome", "time_to_grasp", "ever_lost", "peak_tcp_speed", "premature", "closures", "collision_kind",
+           "collision_phase")
 
 
 @dataclass
@@ -44,6 +45,8 @@ class EvalResult:
     conditions: dict[str, Any] = field(default_factory=dict)
     #: what each collision touched (index into ``karl.sim.collisions.COLLISION_KINDS``, 0 = no collision)
     collision_kind: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
+    #: the grasp phase each collision happened in (index into ``karl.task.grasp_event.PHASE_NAMES``, −1 = none)
+    collision_phase: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
 
     @property
     def rates(self) -> dict[str, float]:
@@ -64,7 +67,8 @@ class EvalResult:
         cat = lambda name: np.concatenate([getattr(p, name) for p in parts])  # noqa: E731
         return EvalResult(sum(p.episodes for p in parts), sum(p.wall_s for p in parts), cat("outcome_codes"),
                           cat("times_to_grasp"), cat("ever_lost"), cat("peak_tcp_speed"), cat("premature"),
-                          cat("closures"), dict(parts[0].conditions) if parts else {}, cat("collision_kind"))
+                          cat("closures"), dict(parts[0].conditions) if parts else {}, cat("collision_kind"),
+                          cat("collision_phase"))
 
 
 def outcome_rates(codes: np.ndarray) -> dict[str, float]:
@@ -86,6 +90,19 @@ def collision_breakdown(res: EvalResult) -> dict[str, float]:
     kinds = res.collision_kind[hit]
     return {COLLISION_KINDS[k]: 100.0 * float(np.sum(kinds == k)) / n for k in range(1, len(COLLISION_KINDS))
             if np.any(kinds == k)}
+
+
+def collision_phases(res: EvalResult) -> dict[str, float]:
+    """Percent of all episodes that ended in a collision, per grasp phase the collision happened in
+    (``open`` = the approach, ``closing``, ``reopening`` after a failed grasp; phases that did not
+    occur are left out)."""
+    from karl.task.grasp_event import PHASE_NAMES
+
+    n = int(res.outcome_codes.size)
+    if n == 0 or res.collision_phase.size != n:
+        return {}
+    ph = res.collision_phase[res.outcome_codes == OUTCOME_COLLISION]
+    return {name: 100.0 * float(np.sum(ph == k)) / n for k, name in enumerate(PHASE_NAMES) if np.any(ph == k)}
 
 
 def summarise(res: EvalResult) -> dict[str, Any]:
@@ -111,6 +128,7 @@ def summarise(res: EvalResult) -> dict[str, Any]:
     p50, p95, pmax = percentiles(res.peak_tcp_speed, (50, 95, 100)) if n else (None, None, None)
     out["peak_tcp_speed_m_s"] = {"p50": p50, "p95": p95, "max": pmax}
     out["collisions_by_kind_pct"] = collision_breakdown(res)
+    out["collisions_by_phase_pct"] = collision_phases(res)
     out["wall_s"] = res.wall_s
     return out
 
@@ -165,6 +183,7 @@ def run_episodes(
         episodes, time.perf_counter() - t0, rec["outcome"].astype(int), rec["time_to_grasp"],
         rec["ever_lost"].astype(bool), rec["peak_tcp_speed"], rec["premature"].astype(int),
         rec["closures"].astype(int), conditions(cfg, sim.obj.name), rec["collision_kind"].astype(int),
+        rec["collision_phase"].astype(int),
     )
 
 

@@ -321,21 +321,27 @@ def table_markdown(res: dict[str, Any]) -> list[str]:
 
 
 def collisions_markdown(cells: list[dict[str, Any]]) -> list[str]:
-    """What the collisions of each cell touched (% of the cell's episodes per kind), for the cells that
-    had collisions and were run with the breakdown (tables from before it have none)."""
+    """What the collisions of each cell touched and in which grasp phase they happened (% of the cell's
+    episodes per kind and per phase), for the cells that had collisions and were run with the breakdown
+    (tables from before it have none; phases came later than kinds)."""
     from karl.sim.collisions import COLLISION_KINDS
+    from karl.task.grasp_event import PHASE_NAMES
 
     rows = [c for c in cells if c.get("collisions_by_kind_pct")]
     if not rows:
         return []
     kinds = [k for k in COLLISION_KINDS[1:] if any(k in c["collisions_by_kind_pct"] for c in rows)]
+    phases = [p for p in PHASE_NAMES if any(p in (c.get("collisions_by_phase_pct") or {}) for c in rows)]
+    heads = [k.replace("_", " ") for k in kinds] + [f"in {'approach' if p == 'open' else p}" for p in phases]
     lines = ["", "What the collisions touched (% of the cell's episodes; hand = gripper body, palm and camera, "
-             "fingers only off the object; arm = the UR5e's links; static = table and obstacles):", "",
-             "| row | method | " + " | ".join(k.replace("_", " ") for k in kinds) + " |",
-             "| --- | --- | " + " | ".join("---" for _ in kinds) + " |"]
+             "fingers only off the object; arm = the UR5e's links; static = table and obstacles)"
+             + (" and the grasp phase they happened in (approach = gripper open)" if phases else "") + ":", "",
+             "| row | method | " + " | ".join(heads) + " |",
+             "| --- | --- | " + " | ".join("---" for _ in heads) + " |"]
     for c in rows:
-        v = c["collisions_by_kind_pct"]
-        lines.append(f"| {c['row']} | {c['label']} | " + " | ".join(f"{v.get(k, 0.0):.1f}" for k in kinds) + " |")
+        v, ph = c["collisions_by_kind_pct"], c.get("collisions_by_phase_pct") or {}
+        vals = [f"{v.get(k, 0.0):.1f}" for k in kinds] + [f"{ph.get(p, 0.0):.1f}" for p in phases]
+        lines.append(f"| {c['row']} | {c['label']} | " + " | ".join(vals) + " |")
     return lines
 
 

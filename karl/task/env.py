@@ -260,6 +260,8 @@ class BatchedEnv:
         self.collision = np.zeros(n, bool)
         #: What the collision that ended the episode touched (index into ``COLLISION_KINDS``; 0 = none).
         self.collision_kind = np.zeros(n, np.int8)
+        #: The grasp phase (index into ``PHASE_NAMES``) at that collision; −1 = none.
+        self.collision_phase = np.full(n, -1, np.int8)
         self.outcome = np.zeros(n, int)
         self.success = np.zeros(n, bool)
         self.time_to_grasp = np.full(n, np.nan)
@@ -574,6 +576,7 @@ class BatchedEnv:
         self.lost_time[idx] = 0.0
         self.outcome[idx] = OUTCOME_RUNNING
         self.collision_kind[idx] = 0
+        self.collision_phase[idx] = -1
         self.success[idx] = False
         self.time_to_grasp[idx] = np.nan
         self.ever_lost[idx] = False
@@ -755,6 +758,7 @@ class BatchedEnv:
         T_meas, mask = self._perceive(perceive, frames, occluded, t)   # 6
         dist_prev, rot_prev = self._estimate(T_meas, frames)           # 7
         lifted = np.isin(self.phase, (PHASE_SETTLE, PHASE_LIFT, PHASE_HOLD))
+        phase = self.phase.copy()  # the phase the step's contacts happened in
         held, closure_failed = self._grasp_event(close_now, frames, dt, t)  # 8
         if self._worker is not None:
             g = self._groups[0]
@@ -765,6 +769,7 @@ class BatchedEnv:
         first = self.collision & (self.collision_kind == 0)
         if first.any():  # once per episode: the first collision
             self._classify_collisions(np.flatnonzero(first))
+            self.collision_phase[first] = phase[first]
         reward, terms = self._reward(close_now, closure_failed, held, mask, dist_prev, rot_prev)  # 9
         term, trunc = self._terminate(held, t)                         # 10
         self._write_obs()

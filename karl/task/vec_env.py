@@ -29,6 +29,7 @@ from karl.task.observation import OBS_BOUND, OBS_LAYOUT, obs_dim
 from karl.task.rewards import TERM_NAMES, RewardWeights
 from karl.objects.spec import ObjectSpec
 from karl.task.env import OUTCOME_NAMES, OUTCOME_SUCCESS, BatchedEnv
+from karl.task.grasp_event import PHASE_NAMES
 from karl.task.config import EnvConfig
 
 def observation_space(layout: int = OBS_LAYOUT) -> spaces.Box:
@@ -97,6 +98,7 @@ class KarlVecEnv(VecEnv):
             premature = sim.premature[done_idx].tolist()
             closures = sim.closures[done_idx].tolist()
             touched = sim.collision_kind[done_idx].tolist()
+            hit_in = sim.collision_phase[done_idx].tolist()
             terms = sim.episode_term_sums[:, done_idx].T.tolist()
             for k, i in enumerate(done_idx.tolist()):
                 infos[i] = {
@@ -111,6 +113,7 @@ class KarlVecEnv(VecEnv):
                     "premature_grasps": premature[k],
                     "closures": closures[k],
                     "collision_kind": COLLISION_KINDS[touched[k]],
+                    "collision_phase": PHASE_NAMES[hit_in[k]] if hit_in[k] >= 0 else None,
                     "reward_terms": dict(zip(TERM_NAMES, terms[k])),
                 }
             self._ep_return[done_idx] = 0
