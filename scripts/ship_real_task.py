@@ -32,7 +32,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from karl.control.ship import ship_policy, stage_summaries, write_readme  # noqa: E402
+from karl.control.ship import run_summaries, ship_policy, stage_summaries, write_readme  # noqa: E402
 from karl.control.curriculum import load_curriculum  # noqa: E402
 from karl.eval.stage_eval import evaluate_stage  # noqa: E402
 
@@ -40,8 +40,9 @@ CURRICULA = ("karl", "earl", "karl_no_ekf", "earl_ekf")
 
 
 def finished_runs(runs: Path, curriculum: str) -> dict[int, Path]:
-    """``{training seed: run folder}`` of the runs whose every stage finished."""
-    n_stages = len(load_curriculum(curriculum).stages)
+    """``{training seed: run folder}`` of the runs whose every stage (and every stage's tail) finished."""
+    cur = load_curriculum(curriculum)
+    n_parts = len(cur.stages) + sum(st.tail is not None for st in cur.stages)
     out = {}
     for d in sorted(runs.glob(f"{curriculum}_s*")):
         if not d.is_dir():
@@ -50,14 +51,14 @@ def finished_runs(runs: Path, curriculum: str) -> dict[int, Path]:
             seed = int(d.name.rsplit("_s", 1)[1])
         except ValueError:
             continue
-        if len(stage_summaries(d)) == n_stages:
+        if len(stage_summaries(d)) == len(cur.stages) and len(run_summaries(d)) == n_parts:
             out[seed] = d
     return out
 
 
 def median_seed(runs: dict[int, Path]) -> int:
     """The seed whose final-stage training success rate is the median (lower median for an even count)."""
-    final = sorted((stage_summaries(d)[-1]["success_rate"], s) for s, d in runs.items())
+    final = sorted((run_summaries(d)[-1]["success_rate"], s) for s, d in runs.items())
     return final[(len(final) - 1) // 2][1]
 
 
@@ -129,9 +130,9 @@ def main(argv: list[str] | None = None) -> int:
         record = json.loads(record_path.read_text())
         record["evaluation"] = evaluation
         record["training_seeds"] = {str(s): {"run": str(d.relative_to(ROOT) if d.is_relative_to(ROOT) else d),
-                                             "final_training_success": stage_summaries(d)[-1]["success_rate"],
-                                             "total_steps": sum(x["steps"] for x in stage_summaries(d)),
-                                             "total_wall_s": sum(x["wall_s"] for x in stage_summaries(d))}
+                                             "final_training_success": run_summaries(d)[-1]["success_rate"],
+                                             "total_steps": sum(x["steps"] for x in run_summaries(d)),
+                                             "total_wall_s": sum(x["wall_s"] for x in run_summaries(d))}
                                     for s, d in runs.items()}
         stages = f"0..{n_stages - 1}"
         record["commands"] = [

@@ -86,3 +86,14 @@ def test_agreement_table_of_a_known_log():
 def test_cli_rejects_an_unknown_controller_in_one_line():
     r = CliRunner().invoke(app, ["bench", "judge", "--controller", "joystick", "--episodes", "2"])
     assert r.exit_code != 0 and "pbvs, policy" in r.output and "Traceback" not in r.output
+
+
+def test_collision_bench_describes_every_first_collision():
+    from karl.bench.collisions import collisions
+
+    out = collisions(objects="soda can", episodes=3, n_envs=3)
+    s = out["summary"]
+    assert s["episodes"] == 3 and sum(s["outcomes"].values()) == 3
+    assert len(out["collisions"]) == s["outcomes"].get("collision", 0) == sum(s["by_phase"].values())
+    for r in out["collisions"]:
+        assert r["phase"] in ("open", "closing", "reopening") and r["geoms"] and len(r["offset_mm"]) == 3

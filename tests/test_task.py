@@ -402,3 +402,53 @@ def test_reward_terms_inside_the_env_follow_the_documented_formulas():
                 seen[name] |= bool(np.any(v != 0))
         np.testing.assert_allclose(r.reward, sum(r.terms.values()), rtol=1e-6, atol=1e-6)
     assert seen["gripper_penalty"] and seen["move"], seen  # the rarer terms were exercised
+
+
+@pytest.mark.slow
+def test_palm_on_an_object_the_fingers_hold_in_physics_is_no_collision():
+    """Physics judge: once the closing fingers hold the object in physics, the env tests collisions with
+    the object where physics has it.  The scripted path carrying its phantom into the palm meanwhile is
+    no collision (before that fix it ended the episode as one); the grasp then holds and lifts."""
+    from karl.geometry import invert
+    from karl.sim.kinematics import solve_ik
+
+    cfg = load_env_config().replace(motions={"static": 1.0}, oracle_noise=False, object_start="near",
+                                    judge="physics")
+    sim = BatchedEnv(1, cfg, seed=0)
+    T_goal = sim.T_world_obj_true[0] @ sim.T_obj_target[0]
+    q, err = solve_ik(T_goal @ invert(sim.T_tool0_tcp), sim.q[0])
+    assert err < 1e-5
+    sim.q[0] = q
+    a = np.zeros((1, 7))
+    sim.step(a)
+    a[0, 6] = 1.0
+    approach = T_goal[:3, 2]
+    pushed = rechecked = 0
+    for _ in range(200):
+        if sim._phys_released[0] and sim.phase[0] == PHASE_CLOSING:
+            sim.motion.p_world_obj[0] = T_goal[:3, 3] - 0.06 * approach  # the script puts its phantom in the palm
+            pushed += 1
+        r = sim.step(a)
+        rechecked += int(sim.phase[0] == PHASE_CLOSING and sim._phys_released[0])
+        if r.terminated[0] or r.truncated[0]:
+            break
+    assert pushed >= 2 and rechecked >= 2
+    assert sim.outcome[0] == OUTCOME_SUCCESS and sim.collision_kind[0] == 0
+    sim.close()
+
+
+def test_a_failed_closure_hands_the_object_back_where_physics_left_it():
+    """After a failed closure that physics had taken, the scripted motion goes on from the physics x, y
+    (inside the motion's box), keeping the script's height; closed-form paths keep their path."""
+    cfg = load_env_config().replace(motions={"linear": 1.0}, object_start="near", judge="physics")
+    sim = BatchedEnv(2, cfg, seed=0)
+    p0 = sim.motion.p_world_obj.copy()
+    sim._T_world_obj_phys[:, :3, 3] = p0 + np.array([0.03, -0.02, 0.05])
+    sim._hand_back(np.array([0]))
+    np.testing.assert_allclose(sim.motion.p_world_obj[0], p0[0] + [0.03, -0.02, 0.0])
+    np.testing.assert_array_equal(sim.motion.p_world_obj[1], p0[1])  # not handed back
+    sim._T_world_obj_phys[0, :2, 3] = [50.0, -50.0]  # far outside: clipped to the motion's box
+    sim._hand_back(np.array([0]))
+    assert np.all(sim.motion.p_world_obj[0, :2] <= sim.motion.upper_env[0, :2] + 1e-12)
+    assert np.all(sim.motion.p_world_obj[0, :2] >= sim.motion.lower_env[0, :2] - 1e-12)
+    sim.close()

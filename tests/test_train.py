@@ -102,3 +102,50 @@ def test_corrupt_and_mismatched_policy_files_are_clear_errors(tmp_path: Path, ti
         KarlPolicy.load(bad)
     with pytest.raises(PolicyFileError, match="not found"):
         KarlPolicy.load(tmp_path / "missing.pt")
+
+
+def test_a_stage_tail_trains_after_its_stage_and_ships_as_the_final_policy(tmp_path: Path):
+    """A stage with a tail: the tail trains next from the stage's policy with its overrides, its policy is
+    the run's final one, the shipped record lists it after its stage, and resuming retrains nothing."""
+    import dataclasses
+
+    from karl.control.curriculum import TailConfig
+    from karl.control.ship import ship_policy
+    from karl.control.train import final_policy
+
+    cur = load_curriculum("karl")
+    st0 = dataclasses.replace(cur.stages[0], tail=TailConfig(1024, {"episode_time": 10.0}, {"move": 1.0}))
+    cur = dataclasses.replace(cur, stages=(st0,))
+    tail = st0.tail_stage()
+    assert tail.reward.move == 1.0 and tail.reward.grasp == st0.reward.grasp
+    assert tail.env_config().episode_time == 10.0 and tail.env_config().workspace == st0.env_config().workspace
+    out = tmp_path / "run"
+    assert final_policy(out, 0) == out / "stage0" / "policy.pt"  # no tail yet
+    res = train_stages(cur, [0], out, steps=1024, n_envs=16, seed=0, tensorboard=False)
+    assert len(res) == 2 and res[1]["tail"] and res[1]["init_policy"].endswith("stage0/policy.pt")
+    assert final_policy(out, 0) == out / "stage0" / "tail" / "policy.pt"
+    shipped = ship_policy(out, "karl", tmp_path / "ship")
+    rec = json.loads((tmp_path / "ship" / "karl.json").read_text())
+    assert [s.get("tail", False) for s in rec["stages"]] == [False, True]
+    assert rec["total_steps"] == res[0]["steps"] + res[1]["steps"]
+    assert read_policy_file(shipped)["weights_sha256"] == read_policy_file(final_policy(out, 0))["weights_sha256"]
+    again = train_stages(cur, [0], out, steps=1024, n_envs=16, seed=0, resume=True, tensorboard=False)
+    assert [r["steps"] for r in again] == [r["steps"] for r in res]  # finished: nothing retrained
+
+
+def test_stage_tail_tables_are_validated(tmp_path: Path):
+    from karl.errors import ConfigError
+
+    src = (Path(__file__).resolve().parents[1] / "karl/config/curriculum_earl.toml").read_text()
+    good = tmp_path / "good.toml"
+    good.write_text(src + 'tail = { steps = 1000, env = { judge = "physics" }, reward = { collision = 9.0 } }\n')
+    last = load_curriculum(path=good).stages[-1]
+    assert last.tail.steps == 1000 and last.tail_stage().env_config().judge == "physics"
+    assert last.tail_stage().reward.collision == 9.0 and last.tail_stage().promote_success > 1
+    for tail, msg in (("{ steps = 0 }", "steps must be"), ("{ steps = 10, rewards = {} }", "unknown keys"),
+                      ("{ steps = 10, reward = { speed = 1.0 } }", "unknown terms"),
+                      ('{ steps = 10, env = { judge = "oracle" } }', "oracle")):
+        bad = tmp_path / "bad.toml"
+        bad.write_text(src + f"tail = {tail}\n")
+        with pytest.raises(KarlError, match=msg):
+            load_curriculum(path=bad)

@@ -3,11 +3,16 @@
 A stage is a set of env overrides (on top of ``config/env.toml``), the eight reward
 weights, a step budget and a promotion rule ("advance when the rolling success rate over
 the last ``window`` episodes reaches ``promote_success``, after ``min_steps``").
+
+A stage may end with a **tail** (``tail = { steps = …, env = {…}, reward = {…} }``): once the
+stage's own training is done, ``steps`` more env steps from its final policy, with some env keys
+and reward weights changed (e.g. the training judge, or a weight against needless motion near
+closure); its policy is then the stage's final one (:func:`karl.control.train.final_policy`).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -45,6 +50,16 @@ class PPOConfig:
 
 
 @dataclass(frozen=True)
+class TailConfig:
+    """The last part of a stage: ``steps`` env steps with ``env`` keys and ``reward`` weights overriding
+    the stage's (only the keys given change)."""
+
+    steps: int
+    env: dict[str, Any] = field(default_factory=dict)
+    reward: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
 class StageConfig:
     index: int
     steps: int
@@ -53,10 +68,23 @@ class StageConfig:
     promote_success: float
     env: dict[str, Any] = field(default_factory=dict)
     reward: RewardWeights | None = None
+    tail: TailConfig | None = None
 
     def env_config(self, base: EnvConfig | None = None) -> EnvConfig:
         """The stage's validated env settings."""
         return (base or load_env_config()).replace(**self.env)
+
+    def tail_stage(self) -> "StageConfig":
+        """The stage's tail as a stage of its own: the tail's budget (no promotion: it runs its budget),
+        the stage's env and weights with the tail's overrides."""
+        if self.tail is None:
+            raise ConfigError(f"stage {self.index} has no tail")
+        weights = self.reward.as_dict() if self.reward is not None else {}
+        return StageConfig(
+            index=self.index, steps=self.tail.steps, min_steps=self.tail.steps, window=self.window,
+            promote_success=1.1, env={**self.env, **self.tail.env},
+            reward=RewardWeights(**{**weights, **self.tail.reward}), tail=None,
+        )
 
 
 @dataclass(frozen=True)
@@ -96,13 +124,41 @@ def load_curriculum(name: str = "karl", path: Path | None = None) -> Curriculum:
         where = f"{path}:stages[{i}]"
         st = dict(st)
         reward = from_dict(RewardWeights, st.pop("reward", {}), f"{where}.reward")
+        tail = _tail(st.pop("tail", None), f"{where}.tail")
         stage = from_dict(StageConfig, {"index": i, **st, "reward": None}, where)
-        stage = StageConfig(**{**stage.__dict__, "reward": reward})
+        stage = StageConfig(**{**stage.__dict__, "reward": reward, "tail": tail})
         stage.env_config()  # validate the overrides now, not mid-training
+        if tail is not None:
+            stage.tail_stage().env_config()
         stages.append(stage)
     if not stages:
         raise ConfigError(f"{path}: needs at least one [[stages]] table")
     return Curriculum(data.get("name", name), data.get("description", ""), ppo, tuple(stages))
+
+
+def _tail(data: Any, where: str) -> TailConfig | None:
+    """A stage's ``tail`` table, validated (reward keys must be reward terms, steps ≥ 1)."""
+    if data is None:
+        return None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where} must be a table: tail = {{ steps = N, env = {{...}}, reward = {{...}} }}")
+    unknown = set(data) - {"steps", "env", "reward"}
+    if unknown:
+        raise ConfigError(f"{where}: unknown keys {sorted(unknown)} (a tail has steps, env, reward)")
+    steps = data.get("steps")
+    if not isinstance(steps, int) or isinstance(steps, bool) or steps < 1:
+        raise ConfigError(f"{where}.steps must be a whole number of env steps ≥ 1 (got {steps!r})")
+    env, reward = data.get("env", {}), data.get("reward", {})
+    if not isinstance(env, dict) or not isinstance(reward, dict):
+        raise ConfigError(f"{where}: env and reward must be tables")
+    terms = {f.name for f in fields(RewardWeights)}
+    bad = set(reward) - terms
+    if bad:
+        raise ConfigError(f"{where}.reward: unknown terms {sorted(bad)} (one of {', '.join(sorted(terms))})")
+    for k, v in reward.items():
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise ConfigError(f"{where}.reward.{k} must be a number (got {v!r})")
+    return TailConfig(steps, dict(env), {k: float(v) for k, v in reward.items()})
 
 
 def _load_variant(data: dict[str, Any], path: Path, name: str) -> Curriculum:

@@ -7,16 +7,29 @@ from pathlib import Path
 from typing import Any
 
 from karl.control.policy import CHECKSUM_KEY, read_policy_file, resave_policy_file
-from karl.control.train import POLICY_FILE, SUMMARY_FILE, stage_dir
+from karl.control.train import SUMMARY_FILE, final_policy, stage_dir
 from karl.errors import KarlError
 
 
 def stage_summaries(run_dir: Path) -> list[dict[str, Any]]:
+    """The finished stages' summaries of a run, in stage order (tails not included: :func:`run_summaries`)."""
     out = []
     k = 0
     while (stage_dir(run_dir, k) / SUMMARY_FILE).is_file():
         out.append(json.loads((stage_dir(run_dir, k) / SUMMARY_FILE).read_text()))
         k += 1
+    return out
+
+
+def run_summaries(run_dir: Path) -> list[dict[str, Any]]:
+    """Every finished part of a run in training order: each stage, and its tail (``"tail": true``) right
+    after it when the tail has finished."""
+    out = []
+    for k, summary in enumerate(stage_summaries(run_dir)):
+        out.append(summary)
+        tail = stage_dir(run_dir, k, tail=True) / SUMMARY_FILE
+        if tail.is_file():
+            out.append({**json.loads(tail.read_text()), "tail": True})
     return out
 
 
@@ -32,7 +45,8 @@ def ship_policy(run_dir: Path, curriculum: str, dest: Path, evaluation: dict[str
     summaries = stage_summaries(run_dir)
     if not summaries:
         raise KarlError(f"{run_dir} holds no finished stage (no stage*/summary.json)")
-    last = stage_dir(run_dir, len(summaries) - 1) / POLICY_FILE
+    last = final_policy(run_dir, len(summaries) - 1)
+    parts = run_summaries(run_dir)
     dest.mkdir(parents=True, exist_ok=True)
     target = resave_policy_file(last, dest / f"{curriculum}.pt", recorded_at="ship", with_configs=True)
     shipped = read_policy_file(target)  # validate what was written
@@ -40,11 +54,12 @@ def ship_policy(run_dir: Path, curriculum: str, dest: Path, evaluation: dict[str
         "curriculum": curriculum,
         "command": f"karl train --stage 0..{len(summaries) - 1} --curriculum {curriculum} --seed {summaries[0]['seed']}",
         "stages": [
-            {k: s[k] for k in ("stage", "steps", "wall_s", "promoted", "success_rate", "episodes", "outcomes")}
-            for s in summaries
+            {**{k: s[k] for k in ("stage", "steps", "wall_s", "promoted", "success_rate", "episodes", "outcomes")},
+             **({"tail": True} if s.get("tail") else {})}
+            for s in parts
         ],
-        "total_steps": sum(s["steps"] for s in summaries),
-        "total_wall_s": sum(s["wall_s"] for s in summaries),
+        "total_steps": sum(s["steps"] for s in parts),
+        "total_wall_s": sum(s["wall_s"] for s in parts),
         "evaluation": evaluation or {},
         "weights_sha256": shipped[CHECKSUM_KEY],
         "provenance": shipped["meta"]["provenance"],
@@ -96,8 +111,9 @@ def write_readme(dest: Path, records: dict[str, dict[str, Any]], extra: str = ""
         lines += ["| stage | steps | wall (s) | promoted | rolling success (training, kinematic judge) |",
                   "| --- | --- | --- | --- | --- |"]
         for st in rec["stages"]:
+            label = f"{st['stage']} (tail)" if st.get("tail") else f"{st['stage']}"
             lines.append(
-                f"| {st['stage']} | {st['steps']:,} | {st['wall_s']:.0f} | {'yes' if st['promoted'] else 'budget'} "
+                f"| {label} | {st['steps']:,} | {st['wall_s']:.0f} | {'yes' if st['promoted'] else 'budget'} "
                 f"| {100 * st['success_rate']:.1f} % |"
             )
         ev = rec.get("evaluation") or {}

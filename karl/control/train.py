@@ -12,6 +12,9 @@ from the previous stage's policy (``<out>/stage<N-1>/policy.pt``).  Per stage:
    Ctrl-C, and stops once the promotion rule holds (rolling success over ``window``
    episodes ≥ ``promote_success`` after ``min_steps``) or the step budget is spent;
 4. write ``policy.pt`` (plain weights) and ``summary.json`` (steps, wall time, rates).
+
+A stage with a tail (:class:`karl.control.curriculum.TailConfig`) trains it next, from the stage's
+final policy, in ``<out>/stage<N>/tail/`` (same files); :func:`final_policy` is then that policy.
 """
 
 from __future__ import annotations
@@ -65,8 +68,19 @@ class StageProgress:
     terms: dict[str, float]
 
 
-def stage_dir(out: Path, stage: int) -> Path:
-    return Path(out) / f"stage{stage}"
+def stage_dir(out: Path, stage: int, tail: bool = False) -> Path:
+    """``<out>/stage<N>`` (``<out>/stage<N>/tail`` for the stage's tail)."""
+    d = Path(out) / f"stage{stage}"
+    return d / "tail" if tail else d
+
+
+def final_policy(out: Path, stage: int) -> Path:
+    """The policy a run's stage ``stage`` ended with: its tail's when the tail has finished, else the
+    stage's own ``policy.pt``."""
+    tail = stage_dir(out, stage, tail=True)
+    if (tail / SUMMARY_FILE).is_file() and (tail / POLICY_FILE).is_file():
+        return tail / POLICY_FILE
+    return stage_dir(out, stage) / POLICY_FILE
 
 
 def _policy_payload(model: PPO, venv: VecNormalize, ppo_cfg, meta: dict, *, checkpoint: bool) -> dict[str, Any]:
@@ -235,11 +249,13 @@ def train_stage(
     checkpoint_every: int = 500_000,
     on_progress: Callable[[StageProgress], None] | None = None,
     tensorboard: bool = True,
+    tail: bool = False,
 ) -> dict[str, Any]:
-    """Train one curriculum stage; returns the stage summary (also written to ``summary.json``)."""
-    stage = curriculum.stage(stage_index)
+    """Train one curriculum stage (with ``tail``: its tail, from the stage's final policy); returns the
+    stage summary (also written to ``summary.json``)."""
+    stage = curriculum.stage(stage_index).tail_stage() if tail else curriculum.stage(stage_index)
     ppo_cfg = curriculum.ppo
-    sdir = stage_dir(out, stage_index)
+    sdir = stage_dir(out, stage_index, tail)
     budget = int(steps if steps is not None else stage.steps)
     n_envs = int(n_envs or ppo_cfg.n_envs)
     if budget <= 0 or n_envs <= 0:
@@ -247,18 +263,26 @@ def train_stage(
     ckpt_path = sdir / CHECKPOINT_FILE
     if resume and not ckpt_path.is_file():
         raise KarlError(f"nothing to resume: {ckpt_path} does not exist (start without --resume)")
-    if init_policy is None and stage_index > 0 and not resume:
-        prev = stage_dir(out, stage_index - 1) / POLICY_FILE
+    if init_policy is None and tail and not resume:
+        init_policy = stage_dir(out, stage_index) / POLICY_FILE
+        if not init_policy.is_file():
+            raise KarlError(
+                f"stage {stage_index}'s tail starts from the stage's policy, but {init_policy} is missing; "
+                f"run `karl train --stage {stage_index} --curriculum {curriculum.name} --out {out}` first"
+            )
+    elif init_policy is None and stage_index > 0 and not resume:
+        prev = final_policy(out, stage_index - 1)
         if not prev.is_file():
             raise KarlError(
                 f"stage {stage_index} starts from stage {stage_index - 1}'s policy, but {prev} is missing; "
                 f"run `karl train --stage {stage_index - 1} --curriculum {curriculum.name} --out {out}` first"
             )
         init_policy = prev
-    _seed_everything(seed + stage_index)
+    offset = 500 if tail else 0  # the tail's own random streams
+    _seed_everything(seed + stage_index + offset)
     # the collision worker overlaps MuJoCo with the rest of the step (same results, faster)
     env_cfg = stage.env_config().replace(collision_worker=n_envs >= 64)
-    env = KarlVecEnv(n_envs, env_cfg, stage.reward, seed=seed + 1000 * stage_index)
+    env = KarlVecEnv(n_envs, env_cfg, stage.reward, seed=seed + 1000 * stage_index + offset)
     venv = VecNormalize(env, norm_obs=True, norm_reward=True, clip_obs=10.0, gamma=ppo_cfg.gamma)
     n_steps = ppo_cfg.n_steps
     batch = min(ppo_cfg.batch_size, n_steps * n_envs)
@@ -269,7 +293,8 @@ def train_stage(
         max_grad_norm=ppo_cfg.max_grad_norm,
         policy_kwargs=dict(net_arch=dict(pi=list(ppo_cfg.net_arch), vf=list(ppo_cfg.net_arch)),
                            activation_fn=nn.ELU, log_std_init=ppo_cfg.log_std_init),
-        tensorboard_log=str(sdir / "tb") if tensorboard else None, device="cpu", seed=seed + stage_index, verbose=0,
+        tensorboard_log=str(sdir / "tb") if tensorboard else None, device="cpu", seed=seed + stage_index + offset,
+        verbose=0,
     )
     if resume:
         _load_into(model, venv, read_policy_file(ckpt_path), checkpoint=True)
@@ -281,7 +306,7 @@ def train_stage(
         prior_wall = float(json.loads((sdir / "wall.json").read_text())["wall_s"])
     meta = {
         "curriculum": curriculum.name, "stage": stage_index, "seed": seed, "n_envs": n_envs,
-        "init_policy": str(init_policy) if init_policy else "",
+        "init_policy": str(init_policy) if init_policy else "", **({"tail": True} if tail else {}),
         # code version, config hashes, observation layout and library versions (karl.control.provenance)
         "provenance": collect_provenance(curriculum.name, env_cfg.obs_layout),
     }
@@ -302,8 +327,9 @@ def train_stage(
     except KeyboardInterrupt:
         save(True)
         raise TrainingInterrupted(
-            f"interrupted at {model.num_timesteps} steps; checkpoint saved to {ckpt_path}; "
-            f"continue with `karl train --stage {stage_index} --curriculum {curriculum.name} --out {out} --resume`"
+            f"interrupted at {model.num_timesteps} steps{' of the tail' if tail else ''}; checkpoint saved to "
+            f"{ckpt_path}; continue with `karl train --stage {stage_index} --curriculum {curriculum.name} --out {out} "
+            f"--resume`"
         ) from None
     save(False)
     env.close()
@@ -334,18 +360,23 @@ def parse_stage_range(text: str, n_stages: int) -> list[int]:
 
 
 def train_stages(curriculum: Curriculum, stages: list[int], out: Path, **kwargs: Any) -> list[dict[str, Any]]:
-    """Run ``stages`` in order, each starting from the previous one's policy."""
+    """Run ``stages`` in order, each starting from the previous one's final policy (a stage with a tail
+    trains the tail right after it; the tail's summary follows the stage's in the result).  With
+    ``resume``, finished stages and tails are skipped and an interrupted one continues from its
+    checkpoint."""
     out = Path(out)
     results = []
     resume = kwargs.pop("resume", False)
-    for k, s in enumerate(stages):
-        summary_path = stage_dir(out, s) / SUMMARY_FILE
-        if resume and summary_path.is_file():
-            done = json.loads(summary_path.read_text())
-            wanted = kwargs.get("steps")
-            if done.get("promoted") or wanted is None or done["steps"] >= wanted:
-                results.append(done)  # finished: nothing to resume
-                continue
-        r = resume and (stage_dir(out, s) / CHECKPOINT_FILE).is_file()
-        results.append(train_stage(curriculum, s, out, resume=r, **kwargs))
+    for s in stages:
+        parts = [False] + ([True] if curriculum.stage(s).tail is not None else [])
+        for tail in parts:
+            sdir = stage_dir(out, s, tail)
+            if resume and (sdir / SUMMARY_FILE).is_file():
+                done = json.loads((sdir / SUMMARY_FILE).read_text())
+                wanted = kwargs.get("steps")
+                if tail or done.get("promoted") or wanted is None or done["steps"] >= wanted:
+                    results.append(done)  # finished: nothing to resume
+                    continue
+            r = resume and (sdir / CHECKPOINT_FILE).is_file()
+            results.append(train_stage(curriculum, s, out, resume=r, tail=tail, **kwargs))
     return results

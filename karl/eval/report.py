@@ -118,6 +118,16 @@ def _merge_run(path: Path, meta: dict[str, Any]) -> dict[str, Any]:
             "policies": list(files.values())}
 
 
+def _shown_path(path: str | Path) -> str:
+    """A policy file as the report names it: relative to the working folder when inside it (so one file
+    given as ``assets/policies/karl.pt`` and by its absolute path is one entry), else absolute."""
+    p = Path(path).resolve()
+    try:
+        return p.relative_to(Path.cwd().resolve()).as_posix()
+    except ValueError:
+        return str(p)
+
+
 def policy_records(tables: tuple[str, ...], seed_policies: dict[str, list[Path]] | None = None) -> list[dict[str, Any]]:
     """What each evaluated policy is: file, observation layout, curriculum stage and training steps, and
     its provenance (when and at which commit it was recorded).  Observation layout 1 marks the first
@@ -130,13 +140,13 @@ def policy_records(tables: tuple[str, ...], seed_policies: dict[str, list[Path]]
     for name in tables:
         for m in get_experiment(name).methods:
             if m.policy != PBVS:
-                path = str(Path(m.policy) if m.policy.endswith(".pt") else policy_path(m.policy))
+                path = _shown_path(Path(m.policy) if m.policy.endswith(".pt") else policy_path(m.policy))
                 files.setdefault(path, [])
                 if m.name not in files[path]:
                     files[path].append(m.name)
     for method, paths in (seed_policies or {}).items():
         for p in paths:
-            files.setdefault(str(p), []).append(f"{method} (seed spread)")
+            files.setdefault(_shown_path(p), []).append(f"{method} (seed spread)")
     from karl.control.policy import CHECKSUM_KEY, read_policy_file
 
     out = []
@@ -146,7 +156,8 @@ def policy_records(tables: tuple[str, ...], seed_policies: dict[str, list[Path]]
         meta = pol.meta
         prov = meta.get("provenance") or {}
         out.append({"file": path, "methods": methods, "obs_layout": pol.obs_layout,
-                    "curriculum": meta.get("curriculum"), "stage": meta.get("stage"), "training_seed": meta.get("seed"),
+                    "curriculum": meta.get("curriculum"), "stage": meta.get("stage"), "tail": bool(meta.get("tail")),
+                    "training_seed": meta.get("seed"),
                     "stage_steps": meta.get("steps"), "recorded_at": prov.get("recorded_at"),
                     "git_commit": prov.get("git_commit"), "git_dirty": prov.get("git_dirty"), "weights_sha256": sha})
     return out
@@ -391,13 +402,15 @@ def write_report(out: Path) -> Path:
     if run.get("policies"):
         lines += ["## Policies", "", "Observation layout 1 marks a first-milestone policy (trained on the easier task "
                   "of docs/eval.md, before the real task); layout 2 policies were trained on the real task.", "",
-                  "| file | methods | obs layout | curriculum, last stage | stage steps | provenance |",
-                  "| --- | --- | --- | --- | --- | --- |"]
+                  "| file | methods | training seed | obs layout | curriculum, last stage | stage steps | provenance |",
+                  "| --- | --- | --- | --- | --- | --- | --- |"]
         for r in run["policies"]:
             commit = (r.get("git_commit") or "?")[:10] + (" (dirty)" if r.get("git_dirty") else "")
             steps = "–" if r.get("stage_steps") is None else f"{r['stage_steps']:,}"
-            lines.append(f"| `{Path(r['file']).name}` | {', '.join(r['methods'])} | {r['obs_layout']} "
-                         f"| {r.get('curriculum')}, {r.get('stage')} | {steps} | {r.get('recorded_at')} at {commit} |")
+            stage = f"{r.get('stage')}{' (tail)' if r.get('tail') else ''}"
+            seed = "–" if r.get("training_seed") is None else r["training_seed"]
+            lines.append(f"| `{r['file']}` | {', '.join(r['methods'])} | {seed} | {r['obs_layout']} "
+                         f"| {r.get('curriculum')}, {stage} | {steps} | {r.get('recorded_at')} at {commit} |")
         lines.append("")
     if plots:
         lines += ["## Plots", ""] + [f"![{p.stem}]({p.name})" for p in plots] + [""]

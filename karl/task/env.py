@@ -290,6 +290,10 @@ class BatchedEnv:
         #: per finished closure, so the two judges can be compared on the same closures.
         self.closure_log: list[tuple[str, int, bool, bool, str]] = []
         self._kin_verdict = np.zeros(n, bool)
+        #: Physics judge only: envs whose closing fingers hold the object in physics this step (the session
+        #: released it to contact forces), and its physics pose (world frame).
+        self._phys_released = np.zeros(n, bool)
+        self._T_world_obj_phys = np.tile(np.eye(4), (n, 1, 1))
         self.phys_judge: PhysicsJudge | SlotPhysicsJudges | None = None
         if self.cfg.judge == "physics":
             self.phys_judge = self._physics_judge()
@@ -712,6 +716,24 @@ class BatchedEnv:
                 self.collision_kind[i] = classify_collision(g.model, g.data, qpos[i - g.rows.start], g.is_pad,
                                                             g.is_obj, g.info.geom_is_robot, g.is_hand)
 
+    def _recheck_released(self, idx: np.ndarray) -> None:
+        """Collisions of envs ``idx``, whose object physics holds between the closing fingers, tested again
+        with the object where physics has it instead of on its scripted path (which it left when the pads
+        took it): a palm resting on an object the fingers hold is part of the grasp, not a collision;
+        the physics judge decides whether that grasp holds."""
+        from karl.sim.collisions import classify_collision
+
+        for i in idx.tolist():
+            g = self._groups[int(self.object_id[i])]
+            qpos = np.empty((1, g.info.home_qpos.shape[0]))
+            self._fill_states(qpos, g.info, slice(i, i + 1))
+            oa = g.info.object_qpos_adr
+            T = self._T_world_obj_phys[i : i + 1]
+            qpos[0, oa : oa + 3] = T[0, :3, 3]
+            qpos[0, oa + 3 : oa + 7] = mat_to_quat_batch(T)[0]
+            if classify_collision(g.model, g.data, qpos[0], g.is_pad, g.is_obj, g.info.geom_is_robot, g.is_hand) == 0:
+                self.collision[i] = False
+
     def _mujoco_pass(self, occluded: np.ndarray | None = None) -> np.ndarray:
         """Collisions (N,) of this step, in-process, one call per object group (:func:`collide_batch`).
 
@@ -764,6 +786,8 @@ class BatchedEnv:
             g = self._groups[0]
             self._worker.help(g.model, g.data, g.is_pad, g.is_obj)
             self.collision = self._worker.wait()
+        if self._phys_released.any():  # held in physics while closing: test the pose physics has
+            self._recheck_released(np.flatnonzero(self.collision & self._phys_released))
         # the scripted lift carries the object in the hand: its contacts are the judge's business
         self.collision &= ~lifted
         first = self.collision & (self.collision_kind == 0)
@@ -982,6 +1006,7 @@ class BatchedEnv:
             self.phase_t[e] = 0.0
             self.attempts[e] += 1
             if self.phys_judge is not None:
+                self._hand_back(e[self._phys_released[e]])
                 self.phys_judge.end_all(e)
         reopened = (self.phase == PHASE_REOPENING) & (self.phase_t >= self.closing_time - 1e-9)
         self.phase[reopened] = PHASE_OPEN
@@ -997,6 +1022,20 @@ class BatchedEnv:
         self.success |= held
         return held, failed
 
+    def _hand_back(self, idx: np.ndarray) -> None:
+        """A closure that failed after physics took the object (envs ``idx``): the scripted motion goes on
+        from where physics left it on the table plane (its x, y, inside the motion's box), not from where
+        the script would have carried it meanwhile, so the object does not jump when the fingers open.
+        Height and orientation stay the script's (the object settles back onto its path's pose); motions
+        given as closed-form paths of time (arc, sinusoid, conveyor, B-spline, spin) keep their path."""
+        from karl.sim import motion_families as mf
+
+        m = self.motion
+        idx = idx[m.family[idx] == mf.BOUNCE]
+        if idx.size:
+            xy = self._T_world_obj_phys[idx, :2, 3]
+            m.p_world_obj[idx, :2] = np.clip(xy, m.lower_env[idx, :2], m.upper_env[idx, :2])
+
     def _log_closures(self, idx: np.ndarray, physics_ok: bool) -> None:
         for i in idx.tolist():
             self.closure_log.append((self.names[self.object_id[i]], int(self.episode_index[i]),
@@ -1007,6 +1046,7 @@ class BatchedEnv:
         """Step the physics sessions of envs in a closure; lifted objects follow physics."""
         pj = self.phys_judge
         m = self.motion
+        self._phys_released[:] = False
         for i in list(pj.sessions):
             ph = int(self.phase[i])
             if ph == PHASE_OPEN or ph == PHASE_REOPENING:
@@ -1015,6 +1055,9 @@ class BatchedEnv:
             st = pj.advance(i, self.q[i], dt, True, m.p_world_obj[i], m.q_world_obj[i], m.v_world[i], m.w_world[i])
             if ph in (PHASE_SETTLE, PHASE_LIFT, PHASE_HOLD) and st.finite:
                 self.T_world_obj_true[i] = st.T_world_obj
+            elif ph == PHASE_CLOSING and st.released and st.finite:
+                self._phys_released[i] = True
+                self._T_world_obj_phys[i] = st.T_world_obj
 
     # -- 9. reward
     def _reward(self, close_now, closure_failed, held, mask, dist_prev, rot_prev):
