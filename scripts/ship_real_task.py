@@ -90,7 +90,9 @@ def report_evaluation(report: Path, cur: str, target: Path) -> dict:
     out = {}
     for cell in table["rows"]:
         if cell["method"] == cur:
-            out[cell["row"]] = {**cell, "conditions": table["conditions"], "seed": table["seed"],
+            # the row's own objects (its per-object table), not the whole table's
+            conditions = {**table["conditions"], "objects": list(cell.get("per_object") or table["conditions"]["objects"])}
+            out[cell["row"]] = {**cell, "conditions": conditions, "seed": table["seed"],
                                 "judge": table["judge"], "command": f"karl eval all --out {report} (objects table)",
                                 "episodes_per_row": table["episodes_per_row"]}
     if not out:
