@@ -137,6 +137,7 @@ def test_stage_tail_tables_are_validated(tmp_path: Path):
     from karl.errors import ConfigError
 
     src = (Path(__file__).resolve().parents[1] / "karl/config/curriculum_earl.toml").read_text()
+    src = "\n".join(line for line in src.splitlines() if not line.startswith("tail =")) + "\n"  # the shipped tail
     good = tmp_path / "good.toml"
     good.write_text(src + 'tail = { steps = 1000, env = { judge = "physics" }, reward = { collision = 9.0 } }\n')
     last = load_curriculum(path=good).stages[-1]
