@@ -2,6 +2,7 @@
 
 import json
 
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
@@ -97,3 +98,24 @@ def test_collision_bench_describes_every_first_collision():
     assert len(out["collisions"]) == s["outcomes"].get("collision", 0) == sum(s["by_phase"].values())
     for r in out["collisions"]:
         assert r["phase"] in ("open", "closing", "reopening") and r["geoms"] and len(r["offset_mm"]) == 3
+
+
+def test_collision_description_names_the_phase_the_geoms_and_the_speeds():
+    """An arm driven into the table during the approach: described as an arm collision in phase ``open``,
+    with the touching link named and the TCP's speed measured."""
+    from karl.bench.collisions import _describe
+    from karl.task.vec_env import KarlVecEnv
+
+    env = KarlVecEnv(1, seed=0)
+    env.reset()
+    sim = env.sim
+    sim.q[0] = sim.home + np.array([0.0, 0.9, 0.0, 0.0, 0.0, 0.0])
+    a = np.zeros((1, 7), np.float32)
+    a[0, 1] = 1.0
+    for _ in range(40):
+        r = sim.step(a)
+        if r.terminated[0]:
+            break
+    d = _describe(sim, 0, sim.obj.name, sim.cfg.dt)
+    assert d["phase"] == "open" and d["kind"] == "arm_object" and d["closures"] == 0
+    assert any("link" in g for g in d["geoms"]) and d["v_tcp"] > 0.01 and not d["spike"]

@@ -72,9 +72,9 @@ def collisions(policy: Path | None = None, *, curriculum: str = "karl", stage: i
     """Run ``episodes`` episodes per object and describe every episode's first collision (module docstring)."""
     from karl.control.curriculum import load_curriculum
     from karl.control.policy import KarlPolicy
+    from karl.eval.episodes import policy_controller, run_episodes
     from karl.eval.stage_eval import default_policy_path, method_settings
     from karl.objects.sets import resolve_objects
-    from karl.task.env import BatchedEnv
     from karl.task.outcomes import OUTCOME_COLLISION, OUTCOME_NAMES
 
     st = load_curriculum(curriculum).stage(stage)
@@ -83,23 +83,14 @@ def collisions(policy: Path | None = None, *, curriculum: str = "karl", stage: i
     cfg = method_settings(st.env_config(), pol.meta, pol.obs_layout).replace(judge=judge)
     rows, outcomes = [], []
     for j, name in enumerate(resolve_objects(objects)):
-        sim = BatchedEnv(min(episodes, n_envs), cfg.replace(object=name), st.reward, seed=seed, row=j)
-        obs, active = sim._obs.copy(), np.ones(sim.n, bool)
-        try:
-            while active.any():
-                r = sim.step(pol.act(obs))
-                fin = np.flatnonzero((r.terminated | r.truncated) & active)
-                for i in fin.tolist():
-                    outcomes.append(OUTCOME_NAMES[int(sim.outcome[i])])
-                    if sim.outcome[i] == OUTCOME_COLLISION:
-                        rows.append(_describe(sim, i, name, cfg.dt))
-                more = fin[: max(0, episodes - sim._next_episode)]
-                active[np.setdiff1d(fin, more)] = False
-                if more.size:
-                    sim.reset(more)
-                obs = sim._obs.copy()
-        finally:
-            sim.close()
+        def finished(sim, idx, name=name) -> None:
+            for i in idx.tolist():
+                outcomes.append(OUTCOME_NAMES[int(sim.outcome[i])])
+                if sim.outcome[i] == OUTCOME_COLLISION:
+                    rows.append(_describe(sim, i, name, cfg.dt))
+
+        run_episodes(policy_controller(pol), cfg.replace(object=name), episodes, n_envs=n_envs, seed=seed, row=j,
+                     reward_weights=st.reward, on_finished=finished)
     counter = lambda key: dict(collections.Counter(r[key] for r in rows))  # noqa: E731
     turn = [r["turn_deg"] for r in rows if r["kind"] == "hand_object"]
     return {

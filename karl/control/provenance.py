@@ -185,23 +185,6 @@ def file_sha256(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
-def _plain(v: Any) -> Any:
-    """JSON-able canonical form of a config value (dataclasses, tuples, paths, numpy)."""
-    if dataclasses.is_dataclass(v) and not isinstance(v, type):
-        return {f.name: _plain(getattr(v, f.name)) for f in dataclasses.fields(v)}
-    if isinstance(v, Mapping):
-        return {str(k): _plain(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_plain(x) for x in v]
-    if isinstance(v, np.ndarray):
-        return _plain(v.tolist())
-    if isinstance(v, np.generic):
-        return v.item()
-    if isinstance(v, Path):
-        return str(v)
-    return v
-
-
 def config_values_sha256(name: str, path: Path) -> str | None:
     """SHA-256 (hex) of the validated values a config file loads to (``env.toml`` → ``EnvConfig``,
     ``robot.toml`` → ``RobotConfig``, ``curriculum_X.toml`` → ``Curriculum``), defaults filled in, as
@@ -226,7 +209,9 @@ def config_values_sha256(name: str, path: Path) -> str | None:
             return None
     except (KarlError, OSError, ValueError):
         return None
-    text = json.dumps(_plain(obj), sort_keys=True, separators=(",", ":"), default=repr)
+    from karl.jsonio import _default, _strict
+
+    text = json.dumps(_strict(dataclasses.asdict(obj)), sort_keys=True, separators=(",", ":"), default=_default)
     return hashlib.sha256(text.encode()).hexdigest()
 
 

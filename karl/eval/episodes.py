@@ -148,8 +148,12 @@ def run_episodes(
     reward_weights: RewardWeights | None = None,
     obj=None,
     on_progress: Callable[[int, int], None] | None = None,
+    on_finished: Callable[[BatchedEnv, np.ndarray], None] | None = None,
 ) -> EvalResult:
-    """Evaluate ``controller`` on episodes 0 … ``episodes``−1 of ``(seed, row)`` (module docstring)."""
+    """Evaluate ``controller`` on episodes 0 … ``episodes``−1 of ``(seed, row)`` (module docstring).
+
+    ``on_finished(sim, idx)`` sees the env slots ``idx`` whose episodes just ended, in their final state
+    (before they are reset)."""
     if episodes < 1:
         raise ValueError(f"episodes must be ≥ 1 (got {episodes})")
     t0 = time.perf_counter()
@@ -168,6 +172,8 @@ def run_episodes(
                 ep = sim.episode_index[fin]
                 for k in RECORDS:
                     rec[k][ep] = getattr(sim, k)[fin]
+                if on_finished:
+                    on_finished(sim, fin)
                 done += fin.size
                 more = fin[: max(0, episodes - sim._next_episode)]
                 stop = np.setdiff1d(fin, more)
