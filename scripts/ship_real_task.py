@@ -40,9 +40,9 @@ CURRICULA = ("karl", "earl", "karl_no_ekf", "earl_ekf")
 
 
 def finished_runs(runs: Path, curriculum: str) -> dict[int, Path]:
-    """``{training seed: run folder}`` of the runs whose every stage (and every stage's tail) finished."""
+    """``{training seed: run folder}`` of the runs whose every stage (and each of its tails) finished."""
     cur = load_curriculum(curriculum)
-    n_parts = len(cur.stages) + sum(st.tail is not None for st in cur.stages)
+    n_parts = len(cur.stages) + sum(len(st.tails) for st in cur.stages)
     out = {}
     for d in sorted(runs.glob(f"{curriculum}_s*")):
         if not d.is_dir():

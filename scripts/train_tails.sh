@@ -4,7 +4,9 @@
 # only what is missing, so this is scripts/train_real_task.sh for runs whose stages all finished before
 # the tails existed, in parallel.
 #
-#   bash scripts/train_tails.sh [SEEDS (default "0 1 2")]
+# Each pair of runs trains together; list the seeds of the shipped policies first to have them soonest.
+#
+#   bash scripts/train_tails.sh [SEEDS (default "0 1 2")]   (ABLATION_SEED, default 0: the ablations' run)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 SEEDS=${1:-0 1 2}
@@ -13,14 +15,14 @@ jobs_list=()
 for seed in $SEEDS; do
   for cur in karl earl; do jobs_list+=("$cur $seed"); done
 done
-first=${SEEDS%% *}
-jobs_list+=("karl_no_ekf $first" "earl_ekf $first")
+ab=${ABLATION_SEED:-0}
+jobs_list+=("karl_no_ekf $ab" "earl_ekf $ab")
 run() {
   local cur=$1 seed=$2 stages
   case $cur in karl|karl_no_ekf) stages=0..5 ;; *) stages=0..2 ;; esac
   local out=runs/real/${cur}_s${seed}
   [ -d "$out" ] || { echo "skip $out (no run)"; return 0; }
-  echo "== $cur seed $seed -> $out (tail)"
+  echo "== $cur seed $seed -> $out (tails)"
   .venv/bin/karl train --stage "$stages" --curriculum "$cur" --seed "$seed" --out "$out" --resume >> "$out.log" 2>&1 </dev/null
 }
 i=0

@@ -107,10 +107,13 @@ def test_ablation_variants_change_only_what_is_lost_with_the_ekf_and_keep_the_bu
             assert all(getattr(eb, k) == v for k, v in changed[b.name].items())
             assert eb.replace(**{k: getattr(ea, k) for k in changed[b.name]}) == ea  # nothing else differs
             assert sb.reward == sa.reward and sb.promote_success == sa.promote_success
-    # every method has the same total budget (20 M env steps at most, plus the last stage's 1 M-step tail)
-    assert {sum(s.steps + (s.tail.steps if s.tail else 0) for s in c.stages)
-            for c in (karl, no_ekf, earl, earl_ekf)} == {21_000_000}
-    assert all(c.stages[-1].tail.reward == {"collision": 60.0} for c in (karl, no_ekf, earl, earl_ekf))
+    # every method has the same total budget (20 M env steps at most, plus the last stage's 1.5 M of tails),
+    # and every one ends with the same tails: 1 M kinematic steps, then 0.5 M judged in physics
+    assert {sum(s.total_steps for s in c.stages) for c in (karl, no_ekf, earl, earl_ekf)} == {21_500_000}
+    for c in (karl, no_ekf, earl, earl_ekf):
+        assert [(t.steps, t.reward) for t in c.stages[-1].tails] == [(1_000_000, {"collision": 60.0})] + [
+            (500_000, {"collision": 60.0})]
+        assert [c.stages[-1].tail_stage(k).env_config().judge for k in (1, 2)] == ["kinematic", "physics"]
     bad = tmp_path / "v.toml"
     bad.write_text('version = 1\nbase = "karl"\nsteps = { "9" = 10 }\n')
     with pytest.raises(ConfigError, match="does not have"):

@@ -104,30 +104,40 @@ def test_corrupt_and_mismatched_policy_files_are_clear_errors(tmp_path: Path, ti
         KarlPolicy.load(tmp_path / "missing.pt")
 
 
-def test_a_stage_tail_trains_after_its_stage_and_ships_as_the_final_policy(tmp_path: Path):
-    """A stage with a tail: the tail trains next from the stage's policy with its overrides, its policy is
-    the run's final one, the shipped record lists it after its stage, and resuming retrains nothing."""
+def test_stage_tails_train_in_order_after_their_stage_and_ship_as_the_final_policy(tmp_path: Path):
+    """A stage with two tails: each trains next from the part before it with its own overrides of the
+    stage's settings, the last one's policy is the run's final one, the shipped record lists them after
+    their stage, and resuming retrains nothing."""
     import dataclasses
 
     from karl.control.curriculum import TailConfig
-    from karl.control.ship import ship_policy
+    from karl.control.ship import part_label, ship_policy
     from karl.control.train import final_policy
 
     cur = load_curriculum("karl")
-    st0 = dataclasses.replace(cur.stages[0], tail=TailConfig(1024, {"episode_time": 10.0}, {"move": 1.0}))
+    st0 = dataclasses.replace(cur.stages[0], tails=(TailConfig(1024, {"episode_time": 10.0}, {"move": 1.0}),
+                                                    TailConfig(512, {}, {"collision": 7.0})))
     cur = dataclasses.replace(cur, stages=(st0,))
+    assert st0.total_steps == st0.steps + 1536
     tail = st0.tail_stage()
     assert tail.reward.move == 1.0 and tail.reward.grasp == st0.reward.grasp
     assert tail.env_config().episode_time == 10.0 and tail.env_config().workspace == st0.env_config().workspace
+    second = st0.tail_stage(2)  # overrides the stage's settings, not the first tail's
+    assert second.reward.collision == 7.0 and second.reward.move == st0.reward.move
+    assert second.env_config().episode_time == st0.env_config().episode_time
+    with pytest.raises(KarlError, match="has 2 tail"):
+        st0.tail_stage(3)
     out = tmp_path / "run"
     assert final_policy(out, 0) == out / "stage0" / "policy.pt"  # no tail yet
     res = train_stages(cur, [0], out, steps=1024, n_envs=16, seed=0, tensorboard=False)
-    assert len(res) == 2 and res[1]["tail"] and res[1]["init_policy"].endswith("stage0/policy.pt")
-    assert final_policy(out, 0) == out / "stage0" / "tail" / "policy.pt"
+    assert [r.get("tail", 0) for r in res] == [0, 1, 2]
+    assert res[1]["init_policy"].endswith("stage0/policy.pt") and res[2]["init_policy"].endswith("stage0/tail/policy.pt")
+    assert second.steps == 512 and all(r["steps"] == 1024 for r in res)  # --steps sets every part's budget
+    assert final_policy(out, 0) == out / "stage0" / "tail2" / "policy.pt"
     shipped = ship_policy(out, "karl", tmp_path / "ship")
     rec = json.loads((tmp_path / "ship" / "karl.json").read_text())
-    assert [s.get("tail", False) for s in rec["stages"]] == [False, True]
-    assert rec["total_steps"] == res[0]["steps"] + res[1]["steps"]
+    assert [part_label(s) for s in rec["stages"]] == ["0", "0 (tail)", "0 (tail 2)"]
+    assert rec["total_steps"] == sum(r["steps"] for r in res)
     assert read_policy_file(shipped)["weights_sha256"] == read_policy_file(final_policy(out, 0))["weights_sha256"]
     again = train_stages(cur, [0], out, steps=1024, n_envs=16, seed=0, resume=True, tensorboard=False)
     assert [r["steps"] for r in again] == [r["steps"] for r in res]  # finished: nothing retrained
@@ -137,15 +147,19 @@ def test_stage_tail_tables_are_validated(tmp_path: Path):
     from karl.errors import ConfigError
 
     src = (Path(__file__).resolve().parents[1] / "karl/config/curriculum_earl.toml").read_text()
-    src = "\n".join(line for line in src.splitlines() if not line.startswith("tail =")) + "\n"  # the shipped tail
+    src = src[:src.index("\ntail = [")] + "\n"  # without the shipped tails
     good = tmp_path / "good.toml"
     good.write_text(src + 'tail = { steps = 1000, env = { judge = "physics" }, reward = { collision = 9.0 } }\n')
     last = load_curriculum(path=good).stages[-1]
-    assert last.tail.steps == 1000 and last.tail_stage().env_config().judge == "physics"
+    assert [t.steps for t in last.tails] == [1000] and last.tail_stage().env_config().judge == "physics"
     assert last.tail_stage().reward.collision == 9.0 and last.tail_stage().promote_success > 1
+    good.write_text(src + 'tail = [{ steps = 10 }, { steps = 20, env = { judge = "physics" } }]\n')
+    last = load_curriculum(path=good).stages[-1]
+    assert [t.steps for t in last.tails] == [10, 20] and last.tail_stage(2).env_config().judge == "physics"
     for tail, msg in (("{ steps = 0 }", "steps must be"), ("{ steps = 10, rewards = {} }", "unknown keys"),
                       ("{ steps = 10, reward = { speed = 1.0 } }", "unknown terms"),
-                      ('{ steps = 10, env = { judge = "oracle" } }', "oracle")):
+                      ('{ steps = 10, env = { judge = "oracle" } }', "oracle"), ("[]", "empty array"),
+                      ("[{ steps = 10 }, { steps = -1 }]", r"tail\[1\]\.steps must be"), ("3", "must be a table")):
         bad = tmp_path / "bad.toml"
         bad.write_text(src + f"tail = {tail}\n")
         with pytest.raises(KarlError, match=msg):

@@ -4,10 +4,12 @@ A stage is a set of env overrides (on top of ``config/env.toml``), the eight rew
 weights, a step budget and a promotion rule ("advance when the rolling success rate over
 the last ``window`` episodes reaches ``promote_success``, after ``min_steps``").
 
-A stage may end with a **tail** (``tail = { steps = …, env = {…}, reward = {…} }``): once the
-stage's own training is done, ``steps`` more env steps from its final policy, with some env keys
-and reward weights changed (e.g. the training judge, or a weight against needless motion near
-closure); its policy is then the stage's final one (:func:`karl.control.train.final_policy`).
+A stage may end with **tails** (``tail = { steps = …, env = {…}, reward = {…} }``, or an array of
+such tables run one after the other): once the stage's own training is done, ``steps`` more env
+steps from the previous part's policy, with some env keys and reward weights changed (e.g. the
+training judge, or a weight against needless motion near closure).  Each tail's overrides apply to
+the *stage's* settings (not to the previous tail's), so every tail states all it changes.  The last
+finished tail's policy is the stage's final one (:func:`karl.control.train.final_policy`).
 """
 
 from __future__ import annotations
@@ -68,22 +70,28 @@ class StageConfig:
     promote_success: float
     env: dict[str, Any] = field(default_factory=dict)
     reward: RewardWeights | None = None
-    tail: TailConfig | None = None
+    tails: tuple[TailConfig, ...] = ()
 
     def env_config(self, base: EnvConfig | None = None) -> EnvConfig:
         """The stage's validated env settings."""
         return (base or load_env_config()).replace(**self.env)
 
-    def tail_stage(self) -> "StageConfig":
-        """The stage's tail as a stage of its own: the tail's budget (no promotion: it runs its budget),
-        the stage's env and weights with the tail's overrides."""
-        if self.tail is None:
-            raise ConfigError(f"stage {self.index} has no tail")
+    @property
+    def total_steps(self) -> int:
+        """The stage's budget with its tails' (env steps)."""
+        return self.steps + sum(t.steps for t in self.tails)
+
+    def tail_stage(self, k: int = 1) -> "StageConfig":
+        """The stage's ``k``-th tail (1-based) as a stage of its own: the tail's budget (no promotion: it
+        runs its budget), the stage's env and weights with that tail's overrides."""
+        if not 1 <= k <= len(self.tails):
+            raise ConfigError(f"stage {self.index} has {len(self.tails)} tail(s); got tail {k}")
+        tail = self.tails[k - 1]
         weights = self.reward.as_dict() if self.reward is not None else {}
         return StageConfig(
-            index=self.index, steps=self.tail.steps, min_steps=self.tail.steps, window=self.window,
-            promote_success=1.1, env={**self.env, **self.tail.env},
-            reward=RewardWeights(**{**weights, **self.tail.reward}), tail=None,
+            index=self.index, steps=tail.steps, min_steps=tail.steps, window=self.window,
+            promote_success=1.1, env={**self.env, **tail.env},
+            reward=RewardWeights(**{**weights, **tail.reward}), tails=(),
         )
 
 
@@ -124,24 +132,34 @@ def load_curriculum(name: str = "karl", path: Path | None = None) -> Curriculum:
         where = f"{path}:stages[{i}]"
         st = dict(st)
         reward = from_dict(RewardWeights, st.pop("reward", {}), f"{where}.reward")
-        tail = _tail(st.pop("tail", None), f"{where}.tail")
+        tails = _tails(st.pop("tail", None), f"{where}.tail")
         stage = from_dict(StageConfig, {"index": i, **st, "reward": None}, where)
-        stage = StageConfig(**{**stage.__dict__, "reward": reward, "tail": tail})
+        stage = StageConfig(**{**stage.__dict__, "reward": reward, "tails": tails})
         stage.env_config()  # validate the overrides now, not mid-training
-        if tail is not None:
-            stage.tail_stage().env_config()
+        for k in range(1, len(tails) + 1):
+            stage.tail_stage(k).env_config()
         stages.append(stage)
     if not stages:
         raise ConfigError(f"{path}: needs at least one [[stages]] table")
     return Curriculum(data.get("name", name), data.get("description", ""), ppo, tuple(stages))
 
 
-def _tail(data: Any, where: str) -> TailConfig | None:
-    """A stage's ``tail`` table, validated (reward keys must be reward terms, steps ≥ 1)."""
+def _tails(data: Any, where: str) -> tuple[TailConfig, ...]:
+    """A stage's ``tail``: one table or an array of tables, each validated by :func:`_tail`."""
     if data is None:
-        return None
+        return ()
+    if isinstance(data, list):
+        if not data:
+            raise ConfigError(f"{where} is an empty array: give at least one tail table, or leave tail out")
+        return tuple(_tail(t, f"{where}[{i}]") for i, t in enumerate(data))
+    return (_tail(data, where),)
+
+
+def _tail(data: Any, where: str) -> TailConfig:
+    """One tail table, validated (reward keys must be reward terms, steps ≥ 1)."""
     if not isinstance(data, dict):
-        raise ConfigError(f"{where} must be a table: tail = {{ steps = N, env = {{...}}, reward = {{...}} }}")
+        raise ConfigError(f"{where} must be a table (or an array of tables): "
+                          f"tail = {{ steps = N, env = {{...}}, reward = {{...}} }}")
     unknown = set(data) - {"steps", "env", "reward"}
     if unknown:
         raise ConfigError(f"{where}: unknown keys {sorted(unknown)} (a tail has steps, env, reward)")

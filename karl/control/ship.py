@@ -22,15 +22,22 @@ def stage_summaries(run_dir: Path) -> list[dict[str, Any]]:
 
 
 def run_summaries(run_dir: Path) -> list[dict[str, Any]]:
-    """Every finished part of a run in training order: each stage, and its tail (``"tail": true``) right
-    after it when the tail has finished."""
+    """Every finished part of a run in training order: each stage, then its finished tails in order
+    (``"tail": k``, 1-based)."""
     out = []
     for k, summary in enumerate(stage_summaries(run_dir)):
         out.append(summary)
-        tail = stage_dir(run_dir, k, tail=True) / SUMMARY_FILE
-        if tail.is_file():
-            out.append({**json.loads(tail.read_text()), "tail": True})
+        t = 1
+        while (stage_dir(run_dir, k, t) / SUMMARY_FILE).is_file():
+            out.append({**json.loads((stage_dir(run_dir, k, t) / SUMMARY_FILE).read_text()), "tail": t})
+            t += 1
     return out
+
+
+def part_label(part: dict[str, Any]) -> str:
+    """``"5"`` for a stage, ``"5 (tail)"`` for its first tail, ``"5 (tail 2)"`` for the second, …"""
+    t = int(part.get("tail") or 0)
+    return f"{part['stage']}" + ("" if t == 0 else " (tail)" if t == 1 else f" (tail {t})")
 
 
 def ship_policy(run_dir: Path, curriculum: str, dest: Path, evaluation: dict[str, Any] | None = None) -> Path:
@@ -55,7 +62,7 @@ def ship_policy(run_dir: Path, curriculum: str, dest: Path, evaluation: dict[str
         "command": f"karl train --stage 0..{len(summaries) - 1} --curriculum {curriculum} --seed {summaries[0]['seed']}",
         "stages": [
             {**{k: s[k] for k in ("stage", "steps", "wall_s", "promoted", "success_rate", "episodes", "outcomes")},
-             **({"tail": True} if s.get("tail") else {})}
+             **({"tail": int(s["tail"])} if s.get("tail") else {})}
             for s in parts
         ],
         "total_steps": sum(s["steps"] for s in parts),
@@ -111,7 +118,7 @@ def write_readme(dest: Path, records: dict[str, dict[str, Any]], extra: str = ""
         lines += ["| stage | steps | wall (s) | promoted | rolling success (training, kinematic judge) |",
                   "| --- | --- | --- | --- | --- |"]
         for st in rec["stages"]:
-            label = f"{st['stage']} (tail)" if st.get("tail") else f"{st['stage']}"
+            label = part_label(st)
             lines.append(
                 f"| {label} | {st['steps']:,} | {st['wall_s']:.0f} | {'yes' if st['promoted'] else 'budget'} "
                 f"| {100 * st['success_rate']:.1f} % |"

@@ -13,8 +13,9 @@ from the previous stage's policy (``<out>/stage<N-1>/policy.pt``).  Per stage:
    episodes ≥ ``promote_success`` after ``min_steps``) or the step budget is spent;
 4. write ``policy.pt`` (plain weights) and ``summary.json`` (steps, wall time, rates).
 
-A stage with a tail (:class:`karl.control.curriculum.TailConfig`) trains it next, from the stage's
-final policy, in ``<out>/stage<N>/tail/`` (same files); :func:`final_policy` is then that policy.
+A stage with tails (:class:`karl.control.curriculum.TailConfig`) trains them next, each from the
+policy of the part before it, in ``<out>/stage<N>/tail/``, ``<out>/stage<N>/tail2/``, … (same files);
+:func:`final_policy` is then the last one's policy.
 """
 
 from __future__ import annotations
@@ -68,19 +69,26 @@ class StageProgress:
     terms: dict[str, float]
 
 
-def stage_dir(out: Path, stage: int, tail: bool = False) -> Path:
-    """``<out>/stage<N>`` (``<out>/stage<N>/tail`` for the stage's tail)."""
+def stage_dir(out: Path, stage: int, tail: int = 0) -> Path:
+    """``<out>/stage<N>``; for the stage's ``tail``-th tail ``<out>/stage<N>/tail`` (the first) or
+    ``<out>/stage<N>/tail<k>`` (the k-th, k ≥ 2).  ``tail=True`` is the first tail."""
     d = Path(out) / f"stage{stage}"
-    return d / "tail" if tail else d
+    k = int(tail)
+    return d if k == 0 else d / ("tail" if k == 1 else f"tail{k}")
+
+
+def finished(part_dir: Path) -> bool:
+    """Whether a stage's or tail's folder holds its summary and final policy."""
+    return (part_dir / SUMMARY_FILE).is_file() and (part_dir / POLICY_FILE).is_file()
 
 
 def final_policy(out: Path, stage: int) -> Path:
-    """The policy a run's stage ``stage`` ended with: its tail's when the tail has finished, else the
-    stage's own ``policy.pt``."""
-    tail = stage_dir(out, stage, tail=True)
-    if (tail / SUMMARY_FILE).is_file() and (tail / POLICY_FILE).is_file():
-        return tail / POLICY_FILE
-    return stage_dir(out, stage) / POLICY_FILE
+    """The policy a run's stage ``stage`` ended with: its last finished tail's (tails finish in order),
+    else the stage's own ``policy.pt``."""
+    k = 0
+    while finished(stage_dir(out, stage, k + 1)):
+        k += 1
+    return stage_dir(out, stage, k) / POLICY_FILE
 
 
 def _policy_payload(model: PPO, venv: VecNormalize, ppo_cfg, meta: dict, *, checkpoint: bool) -> dict[str, Any]:
@@ -249,11 +257,12 @@ def train_stage(
     checkpoint_every: int = 500_000,
     on_progress: Callable[[StageProgress], None] | None = None,
     tensorboard: bool = True,
-    tail: bool = False,
+    tail: int = 0,
 ) -> dict[str, Any]:
-    """Train one curriculum stage (with ``tail``: its tail, from the stage's final policy); returns the
-    stage summary (also written to ``summary.json``)."""
-    stage = curriculum.stage(stage_index).tail_stage() if tail else curriculum.stage(stage_index)
+    """Train one curriculum stage (with ``tail = k ≥ 1``: its k-th tail, from the policy of the part
+    before it; ``True`` is the first); returns the summary (also written to ``summary.json``)."""
+    tail = int(tail)
+    stage = curriculum.stage(stage_index).tail_stage(tail) if tail else curriculum.stage(stage_index)
     ppo_cfg = curriculum.ppo
     sdir = stage_dir(out, stage_index, tail)
     budget = int(steps if steps is not None else stage.steps)
@@ -264,11 +273,12 @@ def train_stage(
     if resume and not ckpt_path.is_file():
         raise KarlError(f"nothing to resume: {ckpt_path} does not exist (start without --resume)")
     if init_policy is None and tail and not resume:
-        init_policy = stage_dir(out, stage_index) / POLICY_FILE
+        init_policy = stage_dir(out, stage_index, tail - 1) / POLICY_FILE
         if not init_policy.is_file():
+            before = "the stage's policy" if tail == 1 else f"tail {tail - 1}'s policy"
             raise KarlError(
-                f"stage {stage_index}'s tail starts from the stage's policy, but {init_policy} is missing; "
-                f"run `karl train --stage {stage_index} --curriculum {curriculum.name} --out {out}` first"
+                f"stage {stage_index}'s tail {tail} starts from {before}, but {init_policy} is missing; "
+                f"run `karl train --stage {stage_index} --curriculum {curriculum.name} --out {out} --resume` first"
             )
     elif init_policy is None and stage_index > 0 and not resume:
         prev = final_policy(out, stage_index - 1)
@@ -278,7 +288,7 @@ def train_stage(
                 f"run `karl train --stage {stage_index - 1} --curriculum {curriculum.name} --out {out}` first"
             )
         init_policy = prev
-    offset = 500 if tail else 0  # the tail's own random streams
+    offset = 500 * tail  # each tail's own random streams
     _seed_everything(seed + stage_index + offset)
     # the collision worker overlaps MuJoCo with the rest of the step (same results, faster)
     env_cfg = stage.env_config().replace(collision_worker=n_envs >= 64)
@@ -306,7 +316,7 @@ def train_stage(
         prior_wall = float(json.loads((sdir / "wall.json").read_text())["wall_s"])
     meta = {
         "curriculum": curriculum.name, "stage": stage_index, "seed": seed, "n_envs": n_envs,
-        "init_policy": str(init_policy) if init_policy else "", **({"tail": True} if tail else {}),
+        "init_policy": str(init_policy) if init_policy else "", **({"tail": tail} if tail else {}),
         # code version, config hashes, observation layout and library versions (karl.control.provenance)
         "provenance": collect_provenance(curriculum.name, env_cfg.obs_layout),
     }
@@ -327,7 +337,7 @@ def train_stage(
     except KeyboardInterrupt:
         save(True)
         raise TrainingInterrupted(
-            f"interrupted at {model.num_timesteps} steps{' of the tail' if tail else ''}; checkpoint saved to "
+            f"interrupted at {model.num_timesteps} steps{f' of tail {tail}' if tail else ''}; checkpoint saved to "
             f"{ckpt_path}; continue with `karl train --stage {stage_index} --curriculum {curriculum.name} --out {out} "
             f"--resume`"
         ) from None
@@ -360,16 +370,15 @@ def parse_stage_range(text: str, n_stages: int) -> list[int]:
 
 
 def train_stages(curriculum: Curriculum, stages: list[int], out: Path, **kwargs: Any) -> list[dict[str, Any]]:
-    """Run ``stages`` in order, each starting from the previous one's final policy (a stage with a tail
-    trains the tail right after it; the tail's summary follows the stage's in the result).  With
+    """Run ``stages`` in order, each starting from the previous one's final policy (a stage with tails
+    trains them right after it, in order; their summaries follow the stage's in the result).  With
     ``resume``, finished stages and tails are skipped and an interrupted one continues from its
     checkpoint."""
     out = Path(out)
     results = []
     resume = kwargs.pop("resume", False)
     for s in stages:
-        parts = [False] + ([True] if curriculum.stage(s).tail is not None else [])
-        for tail in parts:
+        for tail in range(len(curriculum.stage(s).tails) + 1):
             sdir = stage_dir(out, s, tail)
             if resume and (sdir / SUMMARY_FILE).is_file():
                 done = json.loads((sdir / SUMMARY_FILE).read_text())

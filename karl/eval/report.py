@@ -156,7 +156,7 @@ def policy_records(tables: tuple[str, ...], seed_policies: dict[str, list[Path]]
         meta = pol.meta
         prov = meta.get("provenance") or {}
         out.append({"file": path, "methods": methods, "obs_layout": pol.obs_layout,
-                    "curriculum": meta.get("curriculum"), "stage": meta.get("stage"), "tail": bool(meta.get("tail")),
+                    "curriculum": meta.get("curriculum"), "stage": meta.get("stage"), "tail": int(meta.get("tail") or 0),
                     "training_seed": meta.get("seed"),
                     "stage_steps": meta.get("steps"), "recorded_at": prov.get("recorded_at"),
                     "git_commit": prov.get("git_commit"), "git_dirty": prov.get("git_dirty"), "weights_sha256": sha})
@@ -400,6 +400,8 @@ def write_report(out: Path) -> Path:
                   f"{run.get('python')}, {run.get('machine')}; started {run.get('started')}, finished "
                   f"{run.get('finished', '–')}.", ""]
     if run.get("policies"):
+        from karl.control.ship import part_label
+
         lines += ["## Policies", "", "Observation layout 1 marks a first-milestone policy (trained on the easier task "
                   "of docs/eval.md, before the real task); layout 2 policies were trained on the real task.", "",
                   "| file | methods | training seed | obs layout | curriculum, last stage | stage steps | provenance |",
@@ -407,7 +409,7 @@ def write_report(out: Path) -> Path:
         for r in run["policies"]:
             commit = (r.get("git_commit") or "?")[:10] + (" (dirty)" if r.get("git_dirty") else "")
             steps = "–" if r.get("stage_steps") is None else f"{r['stage_steps']:,}"
-            stage = f"{r.get('stage')}{' (tail)' if r.get('tail') else ''}"
+            stage = part_label(r)
             seed = "–" if r.get("training_seed") is None else r["training_seed"]
             lines.append(f"| `{r['file']}` | {', '.join(r['methods'])} | {seed} | {r['obs_layout']} "
                          f"| {r.get('curriculum')}, {stage} | {steps} | {r.get('recorded_at')} at {commit} |")
