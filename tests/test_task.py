@@ -280,6 +280,37 @@ def test_a_failed_closure_reopens_and_a_retry_on_the_grasp_succeeds():
     assert np.all(sim.attempts[ok] >= 1) and np.all(sim.closures[ok] >= 2)  # the failure, then the retry
 
 
+def test_a_grasp_event_in_progress_pauses_the_tracking_failure_clock():
+    """The arm swings away from a static object; envs 2 and 3 keep commanding a closure.  The tracking-failure
+    clock counts only steps begun with the gripper open or reopening (the object in a closing hand is
+    told by the fingers, not the camera), so the closing envs end as tracking failures later than the open
+    ones, by the time they spent closing."""
+    cfg = load_env_config().replace(motions={"static": 1.0}, tracking_failure_after=1.05, grasp_guard=False,
+                                    terminate_on_collision=False, episode_time=8.0, object_start="near")
+    sim = BatchedEnv(4, cfg, seed=0)
+    a = np.zeros((4, 7))
+    a[:, 0], a[:, 6] = 1.0, -1.0  # base joint at full speed, gripper open
+    a[2:, 6] = 1.0  # ... or closing, over and over (every closure far from the object fails and reopens)
+    t_end, first_blind, closing_s = np.full(4, np.nan), np.full(4, np.nan), np.zeros(4)
+    for k in range(cfg.max_steps):
+        before, clock = sim.phase.copy(), sim.lost_search_time.copy()
+        r = sim.step(a)
+        running = np.isnan(t_end)
+        searching = (before == PHASE_OPEN) | (before == PHASE_REOPENING)
+        blind = ~sim.has_pose & running & ~r.terminated
+        np.testing.assert_allclose(sim.lost_search_time[blind], clock[blind] + cfg.dt * searching[blind])
+        closing_s += cfg.dt * ((before == PHASE_CLOSING) & ~sim.has_pose & running)
+        first_blind = np.where(np.isnan(first_blind) & ~sim.has_pose, (k + 1) * cfg.dt, first_blind)
+        ends = r.terminated & running
+        assert np.all(sim.outcome[ends] == OUTCOME_TRACKING)
+        t_end[ends] = (k + 1) * cfg.dt
+        if not np.isnan(t_end).any():
+            break
+    assert np.all(closing_s[2:] >= 0.4) and np.all(closing_s[:2] == 0)
+    # blind time to the end = the limit (on the step grid) + the time paused while closing
+    np.testing.assert_allclose(t_end - first_blind + cfg.dt, np.ceil(1.05 / cfg.dt) * cfg.dt + closing_s, atol=1e-9)
+
+
 def test_losing_the_view_ends_the_episode_as_a_tracking_failure_after_the_limit():
     """The arm swings away from a static object: the object leaves the view and, with no pose for more
     than ``tracking_failure_after`` s, the episode terminates (not truncates) as a tracking failure.  (Limits

@@ -244,6 +244,11 @@ class BatchedEnv:
         self.premature = np.zeros(n, int)  # closures refused by the guard or started on a stale estimate
         self.steps = np.zeros(n, int)
         self.lost_time = np.zeros(n)  # s since the last fresh perception pose
+        #: s without a fresh pose counted while the gripper is open or reopening (searching, approaching):
+        #: the tracking-failure clock.  A grasp event in progress (closing, settle, lift, hold) pauses it:
+        #: the object is then in the hand, told by the fingers, not the camera (the fingers and the
+        #: object's nearness often hide it from the wrist camera then).
+        self.lost_search_time = np.zeros(n)
         self.blackout = np.zeros((n, 2))  # start, end (s)
         self.motion = ObjectMotion(n, self.workspace, self._rest_heights())
         self.motion_id = np.zeros(n, int)
@@ -578,6 +583,7 @@ class BatchedEnv:
         self.premature[idx] = 0
         self.steps[idx] = 0
         self.lost_time[idx] = 0.0
+        self.lost_search_time[idx] = 0.0
         self.outcome[idx] = OUTCOME_RUNNING
         self.collision_kind[idx] = 0
         self.collision_phase[idx] = -1
@@ -898,6 +904,8 @@ class BatchedEnv:
         self.visible = mask
         self.has_pose = has_pose
         self.lost_time = np.where(has_pose, 0.0, self.lost_time + self.cfg.dt)
+        searching = (self.phase == PHASE_OPEN) | (self.phase == PHASE_REOPENING)
+        self.lost_search_time = np.where(has_pose, 0.0, self.lost_search_time + self.cfg.dt * searching)
         self.ever_lost |= ~mask
         return T_meas, mask
 
@@ -1087,7 +1095,7 @@ class BatchedEnv:
         late = held & ~term & ~in_time
         self.success &= ~late
         if cfg.tracking_failure_after >= 0:
-            lost = (self.lost_time > cfg.tracking_failure_after) & ~term
+            lost = (self.lost_search_time > cfg.tracking_failure_after) & ~term
             outcome[lost] = OUTCOME_TRACKING
             term |= lost
         if cfg.max_grasp_attempts > 0:

@@ -25,7 +25,7 @@ from karl.task.rewards import RewardWeights
 #: Per-env arrays concatenated over the sub-envs (the attributes the views and evaluation read).
 _ARRAYS = (
     "outcome", "time_to_grasp", "ever_lost", "success", "visible", "has_pose", "collision", "dist", "rot_err",
-    "phase", "closed", "collision_kind", "collision_phase", "attempts", "closures", "premature", "peak_tcp_speed", "tcp_speed", "lost_time", "steps",
+    "phase", "closed", "collision_kind", "collision_phase", "attempts", "closures", "premature", "peak_tcp_speed", "tcp_speed", "lost_time", "lost_search_time", "steps",
     "episode_index", "q", "qvel", "_obs",
 )
 

@@ -8,8 +8,11 @@ The paper's metrics (KARL §V, percent of episodes) plus karl's grasp failure:
 * ``collision``: the robot touched the table, an obstacle, itself or the object with anything
   but the finger pads.  A collision on the same step as a success outranks it.
 * ``tracking_failure``: **the object was not recovered**: no fresh perception pose (tracker,
-  or a re-registration for KARL) arrived for longer than ``tracking_failure_after`` seconds.
-  EARL has no re-registration, so any loss its tracker cannot bridge ends here.
+  or a re-registration for KARL) arrived for longer than ``tracking_failure_after`` seconds
+  counted while the gripper is open or reopening.  A grasp event in progress (closing, settle,
+  lift, hold) pauses that clock: the object is then in the hand, where the fingers, not the
+  camera, tell where it is.  EARL has no re-registration, so any loss its tracker cannot bridge
+  ends here.
 * ``grasp_failure``: only with a cap on grasp attempts (``max_grasp_attempts > 0``, a training
   option); the paper has no cap, so failed grasps cost time and end as timeouts.
 """
