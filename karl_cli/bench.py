@@ -38,18 +38,23 @@ def sim_command(
     ppo: Annotated[bool, typer.Option(help="Also measure PPO throughput vs a zero-cost env.")] = True,
     ppo_1024: Annotated[bool, typer.Option("--ppo-1024/--no-ppo-1024",
                                            help="Also the PPO ratio at 1024 envs (a few minutes more).")] = False,
+    physics_tail: Annotated[bool, typer.Option(
+        "--physics-tail/--no-physics-tail",
+        help="Also the PPO ratio at the final stage's physics-judged tail (share of env-steps in physics, "
+             "judge disagreement) and over the stage's whole budget as trained (a few minutes more).")] = True,
     repeats: Annotated[int, typer.Option(help="Timed repeats of each figure (median, min, max).")] = 3,
     seed: Annotated[int, typer.Option(help="Random seed.")] = 0,
     json_out: JSON = False,
 ) -> None:
-    """Raw env-steps/s (random actions), PPO steps/s ratio vs a zero-cost env, memory, with the
-    spread over repeats and the machine's load during each timed window."""
+    """Raw env-steps/s (random actions), PPO steps/s ratio vs a zero-cost env (at the final stage, its
+    physics-judged tail, and over the stage's budget as trained), memory, with the spread over repeats
+    and the machine's load during each timed window."""
     from karl.bench.sim import bench_sim
 
     check_counts(envs=envs, steps=steps, repeats=repeats)
     check_seed(seed)
     with console.status("timing the batched env" + (" and PPO (about 5 minutes)" if ppo else ""), spinner="dots"):
-        res = bench_sim(envs, steps, ppo, seed, repeats=repeats, ppo_1024=ppo_1024)
+        res = bench_sim(envs, steps, ppo, seed, repeats=repeats, ppo_1024=ppo_1024, physics_tail=physics_tail)
     _show(res, json_out)
 
 

@@ -10,7 +10,8 @@ from rich.live import Live
 from rich.table import Table
 
 from karl.control.curriculum import load_curriculum
-from karl.control.train import StageProgress, parse_stage_range, train_stages
+from karl.control.ship import part_label
+from karl.control.train import POLICY_FILE, StageProgress, parse_stage_range, stage_dir, train_stages
 from karl_cli.common import check_counts, check_output_dir, check_seed, console, handle_errors, print_json
 
 
@@ -72,6 +73,6 @@ def train_command(
     else:
         for r in results:
             console.print(
-                f"stage {r['stage']}: {r['steps']:,} steps in {r['wall_s']:.0f} s, success {r['success_rate']:.1%}"
-                f"{' (promoted)' if r['promoted'] else ''} -> {out / ('stage%d' % r['stage']) / 'policy.pt'}"
+                f"stage {part_label(r)}: {r['steps']:,} steps in {r['wall_s']:.0f} s, success {r['success_rate']:.1%}"
+                f"{' (promoted)' if r['promoted'] else ''} -> {stage_dir(out, r['stage'], r.get('tail', 0)) / POLICY_FILE}"
             )

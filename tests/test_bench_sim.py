@@ -84,3 +84,21 @@ def test_ppo_ratio_runs_at_the_final_stages_training_setup():
     assert cfg.control_hz == final.env_config().control_hz and cfg.workspace == final.env_config().workspace
     with pytest.raises(Exception):
         training_setup(stage=99)
+    # the final stage's physics-judged tail, with its own judge and weights
+    cfg2, reward2, _, stage2 = training_setup(tail=2)
+    assert stage2 == final.index and cfg2.judge == "physics" and cfg2.collision_worker
+    assert reward2 == final.tail_stage(2).reward and reward2.collision == 60.0
+
+
+def test_final_stage_ratio_adds_up_wall_time_per_part():
+    """4 M steps at ratio 0.5 and 1 M steps at ratio 0.25 (same replay speed): karl's time is
+    4/0.5 + 1/0.25 = 12 units against the replay's 5, so the stage's ratio is 5/12."""
+    from karl.bench.sim import final_stage_as_trained
+
+    def part(karl: float, judge: str) -> dict:
+        return {"karl_steps_per_s": karl, "replay_steps_per_s": 1000.0, "ratio": karl / 1000.0,
+                "setup": {"judge": judge}}
+
+    res = final_stage_as_trained([(4_000_000, part(500.0, "kinematic")), (1_000_000, part(250.0, "physics"))])
+    assert res["ratio"] == pytest.approx(5 / 12) and res["env_steps"] == 5_000_000
+    assert [p["judge"] for p in res["parts"]] == ["kinematic", "physics"]

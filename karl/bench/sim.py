@@ -349,28 +349,37 @@ def bench_raw_pair(num_envs: int = 1024, steps: int = 100, seed: int = 0, repeat
 
 
 # ---------------------------------------------------------------- PPO ratio
-def training_setup(curriculum: str = "karl", stage: int | None = None):
-    """``(env config, reward weights, PPO config)`` of a curriculum stage as ``karl train`` builds
-    it (default: the final stage), with the kinematic judge and the collision worker."""
+def training_setup(curriculum: str = "karl", stage: int | None = None, tail: int = 0):
+    """``(env config, reward weights, PPO config, stage index)`` of a curriculum stage as ``karl train``
+    builds it (default: the final stage), with the collision worker.  ``tail = 0``: the stage itself,
+    with the kinematic judge; ``tail = k``: its k-th tail, with that tail's own judge."""
     from karl.control.curriculum import load_curriculum
 
     cur = load_curriculum(curriculum)
     st = cur.stages[-1] if stage is None else cur.stage(stage)
-    cfg = st.env_config().replace(judge="kinematic", collision_worker=True)
-    return cfg, st.reward, cur.ppo, st.index
+    part = st.tail_stage(tail) if tail else st
+    cfg = part.env_config().replace(collision_worker=True)
+    if not tail:
+        cfg = cfg.replace(judge="kinematic")
+    return cfg, part.reward, cur.ppo, st.index
 
 
-def _ppo_rate(venv: VecEnv, ppo_cfg, n_steps: int, iterations: int, seed: int, phase_threads: bool) -> float:
+def _ppo_rate(venv: VecEnv, ppo_cfg, n_steps: int, iterations: int, seed: int, phase_threads: bool,
+              init: dict[str, Any] | None = None) -> float:
     """SB3 PPO ``learn`` steps/s after one warm-up iteration, with the curriculum's PPO settings;
     ``phase_threads``: with :class:`~karl.control.train.PhaseThreads` (one torch thread during
-    rollouts), as ``karl train``."""
+    rollouts), as ``karl train``; ``init``: a policy file's contents to start from, with its
+    observation statistics in a ``VecNormalize`` wrapper, as a tail starts from a trained policy."""
     import torch
     from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import VecNormalize
     from torch import nn
 
-    from karl.control.train import PhaseThreads
+    from karl.control.train import PhaseThreads, _load_into
 
     threads = torch.get_num_threads()
+    if init is not None:
+        venv = VecNormalize(venv, norm_obs=True, norm_reward=True, clip_obs=10.0, gamma=ppo_cfg.gamma)
     arch = list(ppo_cfg.net_arch)
     model = PPO(
         "MlpPolicy", venv, n_steps=n_steps, batch_size=min(ppo_cfg.batch_size, n_steps * venv.num_envs),
@@ -381,6 +390,8 @@ def _ppo_rate(venv: VecEnv, ppo_cfg, n_steps: int, iterations: int, seed: int, p
                            log_std_init=ppo_cfg.log_std_init),
         device="cpu", seed=seed, verbose=0,
     )
+    if init is not None:
+        _load_into(model, venv, init, checkpoint=False)
     cb = (lambda: [PhaseThreads(train=threads)]) if phase_threads else (lambda: None)
     total = n_steps * venv.num_envs
     try:
@@ -416,30 +427,41 @@ def record_stream(num_envs: int, steps: int, seed: int, cfg: EnvConfig | None = 
 
 
 def bench_ppo(num_envs: int | None = None, iterations: int = 3, seed: int = 0, repeats: int = 3,
-              curriculum: str = "karl", stage: int | None = None) -> dict[str, Any]:
+              curriculum: str = "karl", stage: int | None = None, tail: int = 0,
+              init_policy: "os.PathLike | str | None" = None) -> dict[str, Any]:
     """PPO steps/s on karl's env (as ``karl train`` runs the curriculum's final stage, kinematic
-    judge) over PPO on zero-cost envs with the same spaces and PPO settings.
+    judge; with ``tail = k`` its k-th tail, with that tail's judge) over PPO on zero-cost envs with the
+    same spaces and PPO settings.
 
     Baselines, each at SB3's best here (timed with SB3's default threading and with karl's
     per-phase threads, the faster counts): ``replay`` — karl's own recorded stream replayed at
     zero cost (:class:`ZeroCostVecEnv` with a recording), the ratio the target is judged on;
     ``zeros`` — all-zero observations and fixed-length episodes, reported alongside.  The headline
     figure is the best of ``repeats`` runs (median, min, max in ``spread``); runs alternate, so a
-    slow spell on the machine hits every side.
+    slow spell on the machine hits every side.  With the physics judge the result also gives the
+    share of env-steps with a physics grasp session live and the kinematic judge's disagreement with
+    physics on the closures PPO's policy made (``physics``).  ``init_policy``: start every PPO run
+    (karl's and the baselines') from that policy file, as a tail starts from a trained policy, so the
+    closures, and with them the physics sessions, are a trained policy's.
     """
     import torch
 
-    cfg, reward, ppo_cfg, stage_index = training_setup(curriculum, stage)
+    from karl.control.policy import read_policy_file
+
+    cfg, reward, ppo_cfg, stage_index = training_setup(curriculum, stage, tail)
+    init = read_policy_file(init_policy) if init_policy is not None else None
     num_envs = int(num_envs or ppo_cfg.n_envs)
     n_steps = ppo_cfg.n_steps
     rec = record_stream(num_envs, n_steps * (iterations + 1), seed, cfg, reward, ppo_cfg.log_std_init)
     keys = ("zeros_sb3", "zeros_phase", "replay_sb3", "replay_phase", "karl")
     runs: dict[str, list[float]] = {k: [] for k in keys}
     other: dict[str, list[float]] = {k: [] for k in runs}  # cores other processes kept busy meanwhile
+    closure_log: list[tuple] = []
+    sessions = {"session_steps": 0, "env_steps": 0}
 
     def timed(key: str, venv: VecEnv, phase: bool, pids: tuple[int, ...] = ()) -> None:
         with MachineProbe(pids) as probe:
-            runs[key].append(_ppo_rate(venv, ppo_cfg, n_steps, iterations, seed, phase))
+            runs[key].append(_ppo_rate(venv, ppo_cfg, n_steps, iterations, seed, phase, init))
         other[key].append(round(probe.other_cores, 2))
 
     for _ in range(repeats):
@@ -448,9 +470,18 @@ def bench_ppo(num_envs: int | None = None, iterations: int = 3, seed: int = 0, r
         for key, phase in (("replay_sb3", False), ("replay_phase", True)):
             timed(key, ZeroCostVecEnv(num_envs, recording=rec), phase)
         env = KarlVecEnv(num_envs, cfg, reward, seed=seed)
+        meter = None
         try:
+            if env.sim.phys_judge is not None:
+                from karl.bench.judge import _SessionMeter
+
+                meter = _SessionMeter(env.sim.phys_judge, np.ones(num_envs, bool))
             worker = getattr(env.sim, "_worker", None)
             timed("karl", env, True, (worker.pid,) if worker is not None else ())
+            if meter is not None:
+                closure_log += env.sim.closure_log
+                sessions["session_steps"] += meter.steps
+                sessions["env_steps"] += n_steps * (iterations + 1) * num_envs  # warm-up + timed iterations
         finally:
             env.close()
     best = {k: max(v) for k, v in runs.items()}
@@ -458,8 +489,9 @@ def bench_ppo(num_envs: int | None = None, iterations: int = 3, seed: int = 0, r
     zeros = max(best["zeros_sb3"], best["zeros_phase"])
     # per repeat: karl over that repeat's best replay baseline
     ratios = [k / max(a, b) for k, a, b in zip(runs["karl"], runs["replay_sb3"], runs["replay_phase"])]
-    return {
-        "setup": {"curriculum": curriculum, "stage": stage_index, "judge": cfg.judge, "object": cfg.object,
+    out = {
+        "setup": {"curriculum": curriculum, "stage": stage_index, **({"tail": tail} if tail else {}),
+                  "judge": cfg.judge, "object": cfg.object,
                   "limit_profile": cfg.limit_profile, "control_hz": cfg.control_hz, "workspace": cfg.workspace,
                   "collision_worker": cfg.collision_worker},
         "num_envs": num_envs, "n_steps": n_steps, "batch_size": min(ppo_cfg.batch_size, n_steps * num_envs),
@@ -471,18 +503,74 @@ def bench_ppo(num_envs: int | None = None, iterations: int = 3, seed: int = 0, r
         "dones_per_step": float(rec["dones"].sum(1).mean()),
         "all_runs": runs, "other_processes_cores": other,
     }
+    if init_policy is not None:
+        out["setup"]["init_policy"] = str(init_policy)
+    if cfg.judge == "physics":
+        from karl.bench.judge import agreement
+
+        agree = agreement(closure_log)
+        out["physics"] = {
+            "env_steps_with_physics_session_pct": 100.0 * sessions["session_steps"] / max(sessions["env_steps"], 1),
+            "closures_judged": agree["closures"], "disagreement_pct": agree["disagreement_pct"],
+            "disagreement_ci95_pct": agree["disagreement_ci95_pct"], "confusion": agree["confusion"],
+            "closures_by": "the init policy under PPO's sampling" if init_policy is not None else
+                           "PPO's freshly initialised policy (near-random actions)",
+        }
+    return out
+
+
+def final_stage_as_trained(parts: list[tuple[int, dict[str, Any]]]) -> dict[str, Any]:
+    """The PPO ratio over the final stage's whole budget: ``parts`` are ``(env steps, bench_ppo result)``
+    for the stage and each tail; wall time adds up per part, so the ratio is the replay's time over
+    karl's for the same steps."""
+    steps = sum(n for n, _ in parts)
+    karl_s = sum(n / r["karl_steps_per_s"] for n, r in parts)
+    replay_s = sum(n / r["replay_steps_per_s"] for n, r in parts)
+    return {"env_steps": steps, "karl_steps_per_s": steps / karl_s, "replay_steps_per_s": steps / replay_s,
+            "ratio": replay_s / karl_s,
+            "parts": [{"env_steps": n, "judge": r["setup"]["judge"], "ratio": r["ratio"]} for n, r in parts]}
+
+
+def _physics_tail_figures(main: dict[str, Any], seed: int, repeats: int) -> dict[str, Any]:
+    """The PPO ratio at the final stage's physics-judged tail (when it has one) and over the stage's
+    whole budget as trained (``main``: :func:`bench_ppo` at the stage itself; kinematic tails cost what
+    the stage costs per step, they change reward weights only)."""
+    from karl.control.curriculum import load_curriculum
+
+    final = load_curriculum("karl").stages[-1]
+    parts: list[tuple[int, dict[str, Any]]] = [(final.steps, main)]
+    out: dict[str, Any] = {}
+    for k, t in enumerate(final.tails, 1):
+        cfg = final.tail_stage(k).env_config()
+        if cfg.judge == "physics":
+            # from the shipped KARL policy: the tail starts from a trained policy, whose closures (and
+            # physics sessions) are what the tail's training pays for
+            from karl.assets import policy_path
+
+            out[f"ppo_tail{k}_physics"] = res = bench_ppo(seed=seed, repeats=repeats, tail=k,
+                                                         init_policy=policy_path("karl"))
+            parts.append((t.steps, res))
+        else:
+            parts.append((t.steps, main))
+    if len(parts) > 1:
+        out["ppo_final_stage_as_trained"] = final_stage_as_trained(parts)
+    return out
 
 
 def bench_sim(num_envs: int = 1024, steps: int = 100, ppo: bool = True, seed: int = 0, repeats: int = 3,
-              ppo_1024: bool = False) -> dict[str, Any]:
+              ppo_1024: bool = False, physics_tail: bool = True) -> dict[str, Any]:
     """All sim figures in one run (JSON-able dict): raw throughput with and without the collision
-    worker (``repeats`` alternating windows: median, min, max), the machine's conditions, and
-    the PPO ratio at the final stage's training set-up (and at 1024 envs)."""
+    worker (``repeats`` alternating windows: median, min, max), the machine's conditions, the PPO
+    ratio at the final stage's training set-up (and at 1024 envs), and, with ``physics_tail``, at its
+    physics-judged tail (share of env-steps in physics, judge disagreement) and over the stage's whole
+    budget as trained."""
     out: dict[str, Any] = {"machine": machine_info()}
     out.update(bench_raw_pair(num_envs, steps, seed, repeats))
     out["targets"] = {"env_steps_per_s": 100_000, "ppo_ratio": 0.7, "rss_mib_for_1024_envs": 2048}
     if ppo:
         out["ppo"] = bench_ppo(seed=seed, repeats=repeats)  # the training set-up: 256 envs x 64 steps
+        if physics_tail:
+            out.update(_physics_tail_figures(out["ppo"], seed, repeats))
         if ppo_1024:
             out["ppo_1024_envs"] = bench_ppo(num_envs=1024, iterations=2, seed=seed, repeats=max(1, repeats - 1))
     out["machine"]["reference_ms_after"] = reference_ms()
