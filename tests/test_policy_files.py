@@ -204,6 +204,25 @@ def test_commit_and_dirty_flag_are_read_from_the_git_files(tmp_path):
     (root / "README.md").unlink()
     assert prov.git_dirty(root) is True
     assert prov.git_commit(tmp_path / "not-a-repo") is None and prov.git_dirty(tmp_path / "not-a-repo") is None
+    # a linked worktree (`git worktree add`): `.git` is a file naming its own git dir, whose `commondir`
+    # leads to the main repository's refs; its index is its own
+    wt = tmp_path / "wt"
+    wt_git = git / "worktrees" / "wt"
+    wt_git.mkdir(parents=True)
+    (wt / "karl").mkdir(parents=True)
+    (wt / "karl" / "a.py").write_text("x = 1\n")
+    (wt / "README.md").write_text("readme with a name long enough to need padding\n")
+    (wt / ".git").write_text(f"gitdir: {wt_git}\n")
+    (wt_git / "commondir").write_text("../..\n")
+    (wt_git / "HEAD").write_text("ref: refs/heads/wip\n")
+    assert prov.git_commit(wt) is None  # no such branch yet
+    (git / "refs" / "heads" / "wip").write_text("ef" * 20 + "\n")
+    assert prov.git_commit(wt) == "ef" * 20
+    (git / "refs" / "heads" / "wip").unlink()
+    (git / "packed-refs").write_text("# pack-refs\n" + "12" * 20 + " refs/heads/wip\n")
+    assert prov.git_commit(wt) == "12" * 20  # the main repository's packed refs
+    _write_index(wt_git, wt, ["README.md", "karl/a.py"])
+    assert prov.git_dirty(wt) is False
 
 
 def test_provenance_of_this_checkout():

@@ -108,12 +108,24 @@ def _git_dir(root: Path) -> Path | None:
     return None
 
 
+def _common_dir(git: Path) -> Path:
+    """Where a checkout's shared refs live: for a linked worktree (``git worktree add``) the main
+    repository's ``.git`` named by its ``commondir`` file, else ``git`` itself."""
+    common = git / "commondir"
+    if common.is_file():
+        p = Path(common.read_text().strip())
+        return p if p.is_absolute() else (git / p).resolve()
+    return git
+
+
 def _resolve_ref(git: Path, ref: str) -> str | None:
-    """Commit id of ``ref`` (``refs/heads/main``) from loose refs, else ``packed-refs``."""
-    loose = git / ref
-    if loose.is_file():
-        return loose.read_text().strip() or None
-    packed = git / "packed-refs"
+    """Commit id of ``ref`` (``refs/heads/main``) from loose refs, else ``packed-refs`` (in a linked
+    worktree, those of the main repository)."""
+    for d in dict.fromkeys((git, _common_dir(git))):
+        loose = d / ref
+        if loose.is_file():
+            return loose.read_text().strip() or None
+    packed = _common_dir(git) / "packed-refs"
     if packed.is_file():
         for line in packed.read_text().splitlines():
             parts = line.split()
