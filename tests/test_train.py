@@ -164,3 +164,13 @@ def test_stage_tail_tables_are_validated(tmp_path: Path):
         bad.write_text(src + f"tail = {tail}\n")
         with pytest.raises(KarlError, match=msg):
             load_curriculum(path=bad)
+
+
+def test_shipped_readme_names_each_parts_training_judge():
+    """The policies README says which judge each part trained with: KARL's final stage is kinematic, its
+    collision tail too, its last tail physics; a part this checkout's curricula do not have reads "?"."""
+    from karl.control.ship import _training_judge
+
+    assert [_training_judge("karl", {"stage": 5, "tail": t}) for t in (0, 1, 2)] == ["kinematic", "kinematic", "physics"]
+    assert _training_judge("earl", {"stage": 2, "tail": 2}) == "physics"
+    assert _training_judge("karl", {"stage": 0, "tail": 3}) == "?" and _training_judge("karl", {"stage": 9}) == "?"

@@ -34,6 +34,18 @@ def run_summaries(run_dir: Path) -> list[dict[str, Any]]:
     return out
 
 
+def _training_judge(curriculum: str, part: dict[str, Any]) -> str:
+    """The grasp judge a run's part trained with, from its curriculum (``?`` when it cannot be told)."""
+    from karl.control.curriculum import load_curriculum
+
+    try:
+        stage = load_curriculum(curriculum).stage(int(part["stage"]))
+        t = int(part.get("tail") or 0)
+        return (stage.tail_stage(t) if t else stage).env_config().judge
+    except (KarlError, KeyError, ValueError):  # a curriculum or stage this checkout no longer has
+        return "?"
+
+
 def part_label(part: dict[str, Any]) -> str:
     """``"5"`` for a stage, ``"5 (tail)"`` for its first tail, ``"5 (tail 2)"`` for the second, …"""
     t = int(part.get("tail") or 0)
@@ -115,13 +127,13 @@ def write_readme(dest: Path, records: dict[str, dict[str, Any]], extra: str = ""
         if seeds:
             lines += [f"Training seeds finished: {', '.join(sorted(seeds))}; shipped: seed {rec.get('shipped_seed')} "
                       f"({rec.get('shipped_because')}).", ""]
-        lines += ["| stage | steps | wall (s) | promoted | rolling success (training, kinematic judge) |",
-                  "| --- | --- | --- | --- | --- |"]
+        lines += ["| stage | steps | wall (s) | promoted | training judge | rolling success (training) |",
+                  "| --- | --- | --- | --- | --- | --- |"]
         for st in rec["stages"]:
             label = part_label(st)
             lines.append(
                 f"| {label} | {st['steps']:,} | {st['wall_s']:.0f} | {'yes' if st['promoted'] else 'budget'} "
-                f"| {100 * st['success_rate']:.1f} % |"
+                f"| {_training_judge(rec['curriculum'], st)} | {100 * st['success_rate']:.1f} % |"
             )
         ev = rec.get("evaluation") or {}
         if ev:
