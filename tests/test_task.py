@@ -469,17 +469,22 @@ def test_palm_on_an_object_the_fingers_hold_in_physics_is_no_collision():
 
 
 def test_a_failed_closure_hands_the_object_back_where_physics_left_it():
-    """After a failed closure that physics had taken, the scripted motion goes on from the physics x, y
-    (inside the motion's box), keeping the script's height; closed-form paths keep their path."""
+    """After a failed closure that physics had taken, the scripted motion goes on from the physics position
+    (inside the motion's box), keeping the script's orientation; closed-form paths keep their path."""
     cfg = load_env_config().replace(motions={"linear": 1.0}, object_start="near", judge="physics")
     sim = BatchedEnv(2, cfg, seed=0)
     p0 = sim.motion.p_world_obj.copy()
     sim._T_world_obj_phys[:, :3, 3] = p0 + np.array([0.03, -0.02, 0.05])
     sim._hand_back(np.array([0]))
-    np.testing.assert_allclose(sim.motion.p_world_obj[0], p0[0] + [0.03, -0.02, 0.0])
+    q0 = sim.motion.q_world_obj.copy()
+    np.testing.assert_allclose(sim.motion.p_world_obj[0], p0[0] + [0.03, -0.02, 0.05])
+    np.testing.assert_array_equal(sim.motion.q_world_obj, q0)
     np.testing.assert_array_equal(sim.motion.p_world_obj[1], p0[1])  # not handed back
     sim._T_world_obj_phys[0, :2, 3] = [50.0, -50.0]  # far outside: clipped to the motion's box
     sim._hand_back(np.array([0]))
-    assert np.all(sim.motion.p_world_obj[0, :2] <= sim.motion.upper_env[0, :2] + 1e-12)
-    assert np.all(sim.motion.p_world_obj[0, :2] >= sim.motion.lower_env[0, :2] - 1e-12)
+    sim._T_world_obj_phys[0, 2, 3] = -1.0  # below the table: clipped to the box's floor
+    sim._hand_back(np.array([0]))
+    assert np.all(sim.motion.p_world_obj[0] <= sim.motion.upper_env[0] + 1e-12)
+    assert np.all(sim.motion.p_world_obj[0] >= sim.motion.lower_env[0] - 1e-12)
+    assert sim.motion.p_world_obj[0, 2] == pytest.approx(sim.motion.lower_env[0, 2])
     sim.close()

@@ -1032,17 +1032,20 @@ class BatchedEnv:
 
     def _hand_back(self, idx: np.ndarray) -> None:
         """A closure that failed after physics took the object (envs ``idx``): the scripted motion goes on
-        from where physics left it on the table plane (its x, y, inside the motion's box), not from where
-        the script would have carried it meanwhile, so the object does not jump when the fingers open.
-        Height and orientation stay the script's (the object settles back onto its path's pose); motions
-        given as closed-form paths of time (arc, sinusoid, conveyor, B-spline, spin) keep their path."""
+        from where physics left it (its position, inside the motion's box), not from where the script
+        would have carried it meanwhile, so the object does not jump when the fingers open.  The
+        orientation stays the script's (SE(3) scripts tilt objects; a tipped physics pose would leave the
+        script's family).  Keeping the script's height as well put the object, on the first reopening
+        step, up to 21 cm from where physics had it, often inside the palm: a collision physics never had
+        (`docs/task.md`).  Motions given as closed-form paths of time (arc, sinusoid, conveyor, B-spline,
+        spin) keep their path."""
         from karl.sim import motion_families as mf
 
         m = self.motion
         idx = idx[m.family[idx] == mf.BOUNCE]
         if idx.size:
-            xy = self._T_world_obj_phys[idx, :2, 3]
-            m.p_world_obj[idx, :2] = np.clip(xy, m.lower_env[idx, :2], m.upper_env[idx, :2])
+            p = self._T_world_obj_phys[idx, :3, 3]
+            m.p_world_obj[idx] = np.clip(p, m.lower_env[idx], m.upper_env[idx])
 
     def _log_closures(self, idx: np.ndarray, physics_ok: bool) -> None:
         for i in idx.tolist():
