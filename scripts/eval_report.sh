@@ -21,12 +21,8 @@ for run in runs/real/karl_s* runs/real/earl_s*; do
   case $run in *.log) continue ;; esac
   cur=$(basename "$run" | sed 's/_s[0-9]*$//')
   case $cur in karl) last=5 ;; earl) last=2 ;; *) continue ;; esac
-  # the final stage's last finished part: the stage, then its tails in order (tail, tail2, ...)
-  pol="$run/stage$last/policy.pt"
-  for part in tail tail2 tail3 tail4; do
-    [ -f "$run/stage$last/$part/summary.json" ] || break
-    pol="$run/stage$last/$part/policy.pt"
-  done
+  # the final stage's last finished part (its last finished tail), as karl.control.train.final_policy says
+  pol=$(.venv/bin/python -c 'import sys; from karl.control.train import final_policy; print(final_policy(sys.argv[1], int(sys.argv[2])))' "$run" "$last")
   [ -f "$pol" ] && seeds+=(--seed-policy "$cur=$pol")
 done
 common=(--out "$OUT" --episodes "$EPISODES" --seed "$SEED")
