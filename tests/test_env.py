@@ -189,15 +189,18 @@ def test_malformed_config_file_is_a_clear_error(tmp_path: Path):
         load_env_config(missing)
 
 
-def test_collision_worker_process_gives_identical_steps():
-    """Worker + work sharing (the main process takes chunks from the back) = the in-process pass."""
+@pytest.mark.parametrize("objects", ["cylinder", "builtin"])
+def test_collision_worker_process_gives_identical_steps(objects):
+    """Worker + work sharing (the main process takes chunks from the back) = the in-process pass, for one
+    object and for a batch over the six built-ins (chunks that straddle object blocks)."""
     from karl.sim.collisions import CHUNK
 
     n = 5 * CHUNK + 7  # several chunks and a ragged one, so both processes compute some
-    cfg = load_env_config().replace(start="random", start_noise=1.0)
+    cfg = load_env_config().replace(start="random", start_noise=1.0, object=objects)
     a = KarlVecEnv(n, cfg, seed=5)
     b = KarlVecEnv(n, cfg.replace(collision_worker=True), seed=5)
     try:
+        assert b.sim._worker is not None and len(b.sim.objects) == (1 if objects == "cylinder" else 6)
         a.reset()
         b.reset()
         rng = np.random.default_rng(0)
@@ -211,13 +214,14 @@ def test_collision_worker_process_gives_identical_steps():
             n_coll += a.sim.collision.sum()
         # one pass where the main process joins at once: both halves computed, flags unchanged
         w, sim = b.sim._worker, b.sim
-        sim._write_states(w.qpos)
+        sim._write_worker_states()
         w.start()
-        here = w.help(sim.model, sim.data, sim._is_pad, sim._is_obj)
+        here = w.help(sim._worker_scenes)
         assert np.array_equal(w.wait(), sim._mujoco_pass())
         assert 0 < here < n
         assert n_coll > 0  # the comparison covered real collisions
     finally:
+        a.close()
         b.close()
 
 

@@ -488,3 +488,64 @@ def test_a_failed_closure_hands_the_object_back_where_physics_left_it():
     assert np.all(sim.motion.p_world_obj[0] >= sim.motion.lower_env[0] - 1e-12)
     assert sim.motion.p_world_obj[0, 2] == pytest.approx(sim.motion.lower_env[0, 2])
     sim.close()
+
+
+def _pad_contacts_reference(model, T, opening, pads):
+    """The contact rule's pad test written out over every surface sample (no cells), in numpy."""
+    from karl.task.grasp_event import PATCH_DEPTH, _pad_z
+
+    zp = _pad_z(pads, opening)
+    reach, align, patch = np.full((len(T), 2), -1.0), np.zeros((len(T), 2)), np.zeros((len(T), 2))
+    for e in range(len(T)):
+        X = (model.points - T[e, :3, 3]) @ T[e, :3, :3]  # samples in the TCP frame
+        nx = model.normals @ T[e, :3, 0]
+        sweep = (np.abs(X[:, 1]) <= pads.half_y) & (np.abs(X[:, 2] - zp[e]) <= pads.half_z)
+        for side, s in enumerate((1.0, -1.0)):
+            sx = s * X[:, 0]
+            if (sweep & (sx > 0)).any():
+                reach[e, side] = sx[sweep & (sx > 0)].max()
+            r = reach[e, side]
+            if r <= 0:
+                continue
+            p = sweep & (sx >= r - PATCH_DEPTH) & (sx > 0)
+            align[e, side] = (s * nx[p]).mean()
+            patch[e, side] = min(np.ptp(X[p, 1]), np.ptp(X[p, 2]))
+    return reach, align, patch
+
+
+def test_pad_contacts_over_cells_match_every_sample_for_several_objects_in_one_call():
+    """The kinematic judge's pad test skips whole cells of samples outside the pad's sweep and serves a
+    batch over several objects in one call; it must find exactly what a pass over every sample finds."""
+    from karl.grasping import load_target
+    from karl.task.grasp_event import ContactSet, contact_model, pad_contacts, pad_geometry
+
+    pads = pad_geometry()
+    objs = [load_target(n) for n in ("cereal_box", "coffee_cup", "bottle")]
+    models = [contact_model(o) for o in objs]
+    rng = np.random.default_rng(4)
+    m = 300
+    which = rng.integers(0, len(objs), m)
+    T = np.tile(np.eye(4), (m, 1, 1))
+    for e in range(m):  # TCPs around each object's grasps, up to 3 cm and 25° off
+        g = objs[which[e]].T_obj_grasp[rng.integers(len(objs[which[e]].T_obj_grasp))]
+        w = rng.normal(size=3)
+        w *= np.deg2rad(25) * rng.uniform() / np.linalg.norm(w)
+        K = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
+        th = np.linalg.norm(w)
+        R = np.eye(3) + np.sin(th) / th * K + (1 - np.cos(th)) / th**2 * K @ K
+        T[e, :3, :3] = g[:3, :3] @ R
+        T[e, :3, 3] = g[:3, 3] + rng.uniform(-0.03, 0.03, 3)
+    opening = rng.uniform(pads.min_opening, pads.stroke, m)
+    reach, align, patch = pad_contacts(ContactSet.of(models), T, opening, pads, which=which)
+    touched = 0
+    for k, model in enumerate(models):
+        rows = which == k
+        ref = _pad_contacts_reference(model, T[rows], opening[rows], pads)
+        np.testing.assert_allclose(reach[rows], ref[0], atol=1e-12)  # numpy sums in another order
+        np.testing.assert_allclose(align[rows], ref[1], atol=1e-12)
+        np.testing.assert_allclose(patch[rows], ref[2], atol=1e-12)
+        one = pad_contacts(model, T[rows], opening[rows], pads)  # one model, as karl.robot.sim calls it
+        for a, b in zip(one, (reach[rows], align[rows], patch[rows])):
+            np.testing.assert_array_equal(a, b)
+        touched += int((ref[0] > 0).all(axis=1).sum())
+    assert touched > 50  # the poses put both pads on the object often

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from karl.geometry.jit import njit
+from karl.geometry.jit import njit, njit_helper
 
 #: Rotation of π about the TCP z axis (the 2F-85's symmetry).
 FLIP_Z = np.diag([-1.0, -1.0, 1.0, 1.0])
@@ -165,6 +165,35 @@ def select_grasps(
     return idx, T
 
 
+@njit_helper
+def _grasp_cost(T_og, h, w00, w01, w02, w03, w10, w11, w12, w13, w20, w21, w22, w23, p0, p1, p2, R, scores,
+                score_weight, rot_weight, max_up_sin, min_tcp_z, min_palm_z, tcp_offset, b0, b1, b2, r2, bound):
+    """``(cost, flip)`` of pool row ``h`` for one env (see :func:`_select_kernel`): ``inf`` when the grasp is
+    unreachable or cannot cost less than ``bound``.  The checks run cheapest first: the position part of
+    the cost is a lower bound of the whole (the angle term is ≥ 0), so a grasp it rules out is not tested
+    for reach and its ``acos`` is not taken."""
+    # D = |p_ot − p_og| + w · min(angle, flipped angle) − score term
+    dx, dy, dz = p0 - T_og[h, 0, 3], p1 - T_og[h, 1, 3], p2 - T_og[h, 2, 3]
+    lo = math.sqrt(dx * dx + dy * dy + dz * dz) - score_weight * scores[h]
+    if not lo < bound:
+        return np.inf, False
+    # reachable: approach not from below, TCP and palm above the table, TCP within reach
+    zz = w20 * T_og[h, 0, 2] + w21 * T_og[h, 1, 2] + w22 * T_og[h, 2, 2]
+    pz = w20 * T_og[h, 0, 3] + w21 * T_og[h, 1, 3] + w22 * T_og[h, 2, 3] + w23
+    if not (zz <= max_up_sin and pz >= min_tcp_z and pz - tcp_offset * zz >= min_palm_z):
+        return np.inf, False
+    px = w00 * T_og[h, 0, 3] + w01 * T_og[h, 1, 3] + w02 * T_og[h, 2, 3] + w03
+    py = w10 * T_og[h, 0, 3] + w11 * T_og[h, 1, 3] + w12 * T_og[h, 2, 3] + w13
+    if (px - b0) ** 2 + (py - b1) ** 2 + (pz - b2) ** 2 > r2:
+        return np.inf, False
+    c0 = R[0, 0] * T_og[h, 0, 0] + R[1, 0] * T_og[h, 1, 0] + R[2, 0] * T_og[h, 2, 0]
+    c1 = R[0, 1] * T_og[h, 0, 1] + R[1, 1] * T_og[h, 1, 1] + R[2, 1] * T_og[h, 2, 1]
+    c2 = R[0, 2] * T_og[h, 0, 2] + R[1, 2] * T_og[h, 1, 2] + R[2, 2] * T_og[h, 2, 2]
+    tr, tr_flip = c0 + c1 + c2, c2 - c0 - c1  # traces of R_otᵀ R_og and of its flip
+    ang = math.acos(min(max((max(tr, tr_flip) - 1.0) / 2.0, -1.0), 1.0))
+    return lo + rot_weight * ang, tr_flip > tr
+
+
 @njit
 def _select_kernel(T_world_obj, T_world_tcp, T_og, start, count, cur, scores, score_weight, rot_weight,
                    hysteresis, max_up_sin, min_tcp_z, min_palm_z, tcp_offset, base, reach_radius):
@@ -180,8 +209,12 @@ def _select_kernel(T_world_obj, T_world_tcp, T_og, start, count, cur, scores, sc
     Same distance, flip, reachability, hysteresis and first-minimum tie rule as the world-pose
     path (``tests/test_grasps_select.py`` checks the two agree).  Returns ``(idx (N,), flip (N,))``:
     the selected grasp (-1: none reachable) and whether its flipped variant is the target.
-    (Written with scalar indexing throughout: array views inside the grasp loop cost more than
-    the arithmetic.)
+
+    Pruning, exact: the current grasp is scored first; only a grasp costing less than
+    ``d_cur − hysteresis`` can replace it, and none costing as much as the best so far can become the best,
+    so every other grasp is scored against ``min(best so far, d_cur − hysteresis)``
+    (:func:`_grasp_cost`, position part first).  (Scalar indexing throughout: array views inside the
+    grasp loop cost more than the arithmetic.)
     """
     N = T_world_obj.shape[0]
     idx_out = np.full(N, -1)
@@ -202,33 +235,21 @@ def _select_kernel(T_world_obj, T_world_tcp, T_og, start, count, cur, scores, sc
                 R[i, j] = (T_world_obj[n, 0, i] * T_world_tcp[n, 0, j] + T_world_obj[n, 1, i] * T_world_tcp[n, 1, j]
                            + T_world_obj[n, 2, i] * T_world_tcp[n, 2, j])
         c = cur[n]
-        best, d_best, f_best = -1, np.inf, False
-        d_cur, f_cur = np.inf, False
         s0 = start[n]
+        d_cur, f_cur = np.inf, False
+        if 0 <= c < count[n]:
+            d_cur, f_cur = _grasp_cost(T_og, s0 + c, w00, w01, w02, w03, w10, w11, w12, w13, w20, w21, w22, w23,
+                                       p0, p1, p2, R, scores, score_weight, rot_weight, max_up_sin, min_tcp_z,
+                                       min_palm_z, tcp_offset, b0, b1, b2, r2, np.inf)
+        beat = d_cur - hysteresis  # a grasp must cost less than this to replace the current one
+        best, d_best, f_best = -1, np.inf, False
         for g in range(count[n]):
-            h = s0 + g  # row of grasp g of this env's pool
-            # reachable: approach not from below, TCP and palm above the table, TCP within reach
-            zz = w20 * T_og[h, 0, 2] + w21 * T_og[h, 1, 2] + w22 * T_og[h, 2, 2]
-            pz = w20 * T_og[h, 0, 3] + w21 * T_og[h, 1, 3] + w22 * T_og[h, 2, 3] + w23
-            if not (zz <= max_up_sin and pz >= min_tcp_z and pz - tcp_offset * zz >= min_palm_z):
-                continue
-            px = w00 * T_og[h, 0, 3] + w01 * T_og[h, 1, 3] + w02 * T_og[h, 2, 3] + w03
-            py = w10 * T_og[h, 0, 3] + w11 * T_og[h, 1, 3] + w12 * T_og[h, 2, 3] + w13
-            if (px - b0) ** 2 + (py - b1) ** 2 + (pz - b2) ** 2 > r2:
-                continue
-            # D = |p_ot − p_og| + w · min(angle, flipped angle) − score term
-            dx, dy, dz = p0 - T_og[h, 0, 3], p1 - T_og[h, 1, 3], p2 - T_og[h, 2, 3]
-            c0 = R[0, 0] * T_og[h, 0, 0] + R[1, 0] * T_og[h, 1, 0] + R[2, 0] * T_og[h, 2, 0]
-            c1 = R[0, 1] * T_og[h, 0, 1] + R[1, 1] * T_og[h, 1, 1] + R[2, 1] * T_og[h, 2, 1]
-            c2 = R[0, 2] * T_og[h, 0, 2] + R[1, 2] * T_og[h, 1, 2] + R[2, 2] * T_og[h, 2, 2]
-            tr, tr_flip = c0 + c1 + c2, c2 - c0 - c1  # traces of R_otᵀ R_og and of its flip
-            ang = math.acos(min(max((max(tr, tr_flip) - 1.0) / 2.0, -1.0), 1.0))
-            d = math.sqrt(dx * dx + dy * dy + dz * dz) + rot_weight * ang - score_weight * scores[h]
-            if g == c:
-                d_cur, f_cur = d, tr_flip > tr
+            d, f = _grasp_cost(T_og, s0 + g, w00, w01, w02, w03, w10, w11, w12, w13, w20, w21, w22, w23,
+                               p0, p1, p2, R, scores, score_weight, rot_weight, max_up_sin, min_tcp_z,
+                               min_palm_z, tcp_offset, b0, b1, b2, r2, min(d_best, beat))
             if d < d_best:
-                best, d_best, f_best = g, d, tr_flip > tr
-        if d_cur < np.inf and d_best >= d_cur - hysteresis:  # hysteresis: keep the current grasp
+                best, d_best, f_best = g, d, f
+        if d_cur < np.inf and not d_best < beat:  # hysteresis: keep the current grasp
             idx_out[n], flip_out[n] = c, f_cur
         elif best >= 0:
             idx_out[n], flip_out[n] = best, f_best

@@ -138,12 +138,30 @@ def _ctl_offset(n: int) -> int:
     return (n + 7) // 8 * 8
 
 
-def _worker_main(conn, obj: ObjectSpec, scene: str, n: int, nq: int, shm_in: str, shm_out: str) -> None:
+#: One object's MuJoCo scene for a pass over its block of envs: ``(model, data, is_finger, is_obj)``.
+Scene = tuple  # (mujoco.MjModel, mujoco.MjData, np.ndarray, np.ndarray)
+
+
+def collide_rows(scenes: list[Scene], bounds: np.ndarray, qpos: np.ndarray, out: np.ndarray, lo: int, hi: int) -> None:
+    """:func:`collide_batch` for envs ``lo:hi`` of a batch over several objects: object ``k`` owns rows
+    ``bounds[k]:bounds[k + 1]`` and is tested on ``scenes[k]``, with the first ``model.nq`` columns of
+    ``qpos`` (N, nq_max) as its states."""
+    for k, (model, data, is_finger, is_obj) in enumerate(scenes):
+        a, b = max(lo, int(bounds[k])), min(hi, int(bounds[k + 1]))
+        if a < b:
+            collide_batch(model, data, qpos[a:b, : model.nq], is_finger, is_obj, out[a:b])
+
+
+def _worker_main(conn, objects: list[ObjectSpec], scene: str, bounds: np.ndarray, nq: int, shm_in: str,
+                 shm_out: str) -> None:
     from karl.sim.config import SceneConfig
     from karl.sim.scene import build_scene
 
-    model, info = build_scene(obj, SceneConfig(object=obj.name, scene=scene, visual=False), mode="kinematic")
-    data = mujoco.MjData(model)
+    scenes = []
+    for obj in objects:
+        model, info = build_scene(obj, SceneConfig(object=obj.name, scene=scene, visual=False), mode="kinematic")
+        scenes.append((model, mujoco.MjData(model), info.geom_is_pad, info.geom_is_object))
+    n = int(bounds[-1])
     a = shared_memory.SharedMemory(name=shm_in)
     b = shared_memory.SharedMemory(name=shm_out)
     qpos = np.ndarray((n, nq), np.float64, buffer=a.buf)
@@ -172,7 +190,7 @@ def _worker_main(conn, obj: ObjectSpec, scene: str, n: int, nq: int, shm_in: str
                 if w >= m:
                     break
                 e = min(w + CHUNK, m)
-                collide_batch(model, data, qpos[w:e], info.geom_is_pad, info.geom_is_object, out[w:e])
+                collide_rows(scenes, bounds, qpos, out, w, e)
                 w = e
                 ctl[_DONE_UPTO] = w
             seen = go
@@ -194,12 +212,22 @@ class CollisionWorker:
     collision flags.  Requests and completions are sequence numbers in shared memory (no
     system call per step); the worker spins for :data:`SPIN_S` after each pass, then sleeps
     between looks.
+
+    Over several objects (``objects`` a list, ``bounds`` their (K + 1,) row blocks) the worker builds
+    each object's kinematic scene and tests object ``k``'s rows on it (:func:`collide_rows`); ``nq`` is
+    then the widest scene's and a row's extra columns are ignored.
     """
 
-    def __init__(self, obj: ObjectSpec, scene: str, n: int, nq: int) -> None:
+    def __init__(self, objects: ObjectSpec | list[ObjectSpec], scene: str, n: int, nq: int,
+                 bounds: np.ndarray | None = None) -> None:
+        objects = [objects] if isinstance(objects, ObjectSpec) else list(objects)
+        bounds = np.array([0, n], np.int64) if bounds is None else np.asarray(bounds, np.int64)
+        if len(bounds) != len(objects) + 1 or bounds[0] != 0 or bounds[-1] != n or np.any(np.diff(bounds) < 0):
+            raise ValueError(f"bounds must split 0..{n} into {len(objects)} blocks, got {bounds.tolist()}")
         self._shm_in = shared_memory.SharedMemory(create=True, size=max(8, n * nq * 8))
         self._shm_out = shared_memory.SharedMemory(create=True, size=_ctl_offset(n) + 8 * 5)
         self.n = n
+        self.bounds = bounds
         self.qpos = np.ndarray((n, nq), np.float64, buffer=self._shm_in.buf)
         self.out = np.ndarray((n,), np.bool_, buffer=self._shm_out.buf)
         self._ctl = np.ndarray((5,), np.int64, buffer=self._shm_out.buf, offset=_ctl_offset(n))
@@ -207,12 +235,21 @@ class CollisionWorker:
         ctx = mp.get_context("spawn")
         self._conn, child = ctx.Pipe()
         self._proc = ctx.Process(
-            target=_worker_main, args=(child, obj, scene, n, nq, self._shm_in.name, self._shm_out.name), daemon=True
+            target=_worker_main, args=(child, objects, scene, bounds, nq, self._shm_in.name, self._shm_out.name),
+            daemon=True,
         )
         self._proc.start()
         child.close()
-        if self._conn.recv() != b"ready":  # pragma: no cover - startup failure raises in recv
-            raise RuntimeError("collision worker failed to start")
+        # the worker builds every object's scene first; it may also die on start (for instance when the
+        # main module cannot be imported again under ``spawn``): never wait on a dead one
+        while not self._conn.poll(0.1):
+            if not self._proc.is_alive():
+                self._release()
+                self._shm_in = None  # released: nothing left for __del__
+                raise RuntimeError(
+                    f"collision worker exited on start (exit code {self._proc.exitcode}); a script that builds "
+                    "envs with the collision worker needs an `if __name__ == \"__main__\":` guard")
+        self._conn.recv()
         self._busy = False
 
     @property
@@ -227,11 +264,11 @@ class CollisionWorker:
         ctl[_GO] += 1  # last: the worker starts when it sees the new sequence number
         self._busy = True
 
-    def help(self, model: mujoco.MjModel, data: mujoco.MjData, is_finger: np.ndarray, is_obj: np.ndarray) -> int:
+    def help(self, scenes: list[Scene]) -> int:
         """Compute chunks from the back of the batch in this process until the two halves meet.
 
-        ``model``/``data`` are this process's copy of the same scene.  Returns the number of envs
-        computed here.
+        ``scenes`` are this process's copies of the objects' scenes, ``(model, data, is_finger, is_obj)``
+        per object in block order.  Returns the number of envs computed here.
         """
         if not self._busy:
             return 0
@@ -241,7 +278,7 @@ class CollisionWorker:
             if lo < int(ctl[_DONE_UPTO]) + CHUNK:  # the worker may be on the chunk at done_upto
                 break
             ctl[_CLAIMED_FROM] = lo  # publish the claim first
-            collide_batch(model, data, self.qpos[lo:s], is_finger, is_obj, self.out[lo:s])
+            collide_rows(scenes, self.bounds, self.qpos, self.out, lo, s)
             s = lo
         return self.n - s
 
@@ -262,6 +299,9 @@ class CollisionWorker:
             self._proc.join(timeout=2)
             if self._proc.is_alive():
                 self._proc.terminate()
+        self._release()
+
+    def _release(self) -> None:
         self._conn.close()
         del self.qpos, self.out, self._ctl
         for shm in (self._shm_in, self._shm_out):

@@ -418,11 +418,13 @@ class BatchedEnv:
     def _init_collision_tables(self) -> None:
         self._has_obstacles = self._groups[0].info.obstacle_geoms.size > 0
         # A collision worker process overlaps MuJoCo with the numpy work (not with obstacles:
-        # their occlusion rays are cast inside this process's MuJoCo pass; one object only).
+        # their occlusion rays are cast inside this process's MuJoCo pass).
         self._worker: CollisionWorker | None = None
-        if self.cfg.collision_worker and not self._has_obstacles and len(self._groups) == 1:
-            g = self._groups[0]
-            self._worker = CollisionWorker(g.obj, self.cfg.scene, self.n, g.model.nq)
+        #: This process's share of the worker's pass: every group's scene, in block order.
+        self._worker_scenes = [(g.model, g.data, g.is_pad, g.is_obj) for g in self._groups]
+        if self.cfg.collision_worker and not self._has_obstacles:
+            nq = max(g.model.nq for g in self._groups)
+            self._worker = CollisionWorker(self.objects, self.cfg.scene, self.n, nq, bounds=self.bounds)
 
     def _physics_judge(self) -> PhysicsJudge | SlotPhysicsJudges:
         """The physics judge: the object's, or one per object made when its first slot closes."""
@@ -709,6 +711,16 @@ class BatchedEnv:
         for g in self._groups:
             self._write_states(g.qpos, g)
 
+    def _write_worker_states(self) -> None:
+        """Every slot's kinematic state into the collision worker's shared rows (group ``k`` in its first
+        ``nq_k`` columns)."""
+        qpos = self._worker.qpos
+        if self._qpos_all is not None and qpos.shape[1] == self._qpos_all.shape[1]:
+            self._fill_states(qpos, self._groups[0].info, slice(None))
+            return
+        for g in self._groups:
+            self._fill_states(qpos[g.rows, : g.model.nq], g.info, g.rows)
+
     def _classify_collisions(self, idx: np.ndarray) -> None:
         """``collision_kind`` of envs ``idx`` (:data:`karl.sim.collisions.COLLISION_KINDS`): what they hit."""
         from karl.sim.collisions import classify_collision
@@ -789,8 +801,7 @@ class BatchedEnv:
         phase = self.phase.copy()  # the phase the step's contacts happened in
         held, closure_failed = self._grasp_event(close_now, frames, dt, t)  # 8
         if self._worker is not None:
-            g = self._groups[0]
-            self._worker.help(g.model, g.data, g.is_pad, g.is_obj)
+            self._worker.help(self._worker_scenes)
             self.collision = self._worker.wait()
         if self._phys_released.any():  # held in physics while closing: test the pose physics has
             self._recheck_released(np.flatnonzero(self.collision & self._phys_released))
@@ -874,7 +885,7 @@ class BatchedEnv:
     def _start_collisions(self) -> np.ndarray | None:
         occluded = None
         if self._worker is not None:
-            self._write_states(self._worker.qpos)
+            self._write_worker_states()
             self._worker.start()
         elif self._has_obstacles:  # occlusion rays on the way through the MuJoCo pass
             occluded = np.zeros(self._kp_slot.shape[:2], bool)

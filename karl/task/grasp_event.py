@@ -33,6 +33,7 @@ Judges (``EnvConfig.judge``):
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -65,6 +66,29 @@ CLOSE_RULES = ("contact", "keypoints")
 CONTACT_SPACING = 0.003
 #: Depth (m) of a pad's contact patch: the object's samples within this of its outermost point on that side.
 PATCH_DEPTH = 0.003
+#: Edge (m) of the cubes the contact rule buckets surface samples in: a pad's sweep (22 × 37.5 mm) rules
+#: out whole cubes before their samples are looked at.
+CONTACT_CELL = 0.01
+
+
+def contact_cells(points: np.ndarray, cell: float = CONTACT_CELL):
+    """``(cell_start (C + 1,), cell_center (C, 3), cell_radius (C,), cell_points (M,))`` of samples
+    ``points`` (M, 3) bucketed in cubes of edge ``cell`` (m): cell ``c`` lists its samples' indices in
+    ascending order; its centre is their mean and its radius their largest distance from it."""
+    key = np.floor(points / cell).astype(np.int64)
+    key -= key.min(axis=0)
+    dims = key.max(axis=0) + 1
+    flat = (key[:, 0] * dims[1] + key[:, 1]) * dims[2] + key[:, 2]
+    order = np.argsort(flat, kind="stable")  # stable: ascending sample index inside a cell
+    _, first = np.unique(flat[order], return_index=True)
+    start = np.append(first, len(points)).astype(np.int64)
+    center = np.empty((len(first), 3))
+    radius = np.empty(len(first))
+    for c in range(len(first)):
+        pts = points[order[start[c] : start[c + 1]]]
+        center[c] = pts.mean(axis=0)
+        radius[c] = np.sqrt(((pts - center[c]) ** 2).sum(axis=1).max())
+    return start, center, radius, order.astype(np.int64)
 
 
 @dataclass(frozen=True)
@@ -78,6 +102,13 @@ class ContactModel:
     plane_n: np.ndarray
     plane_b: np.ndarray
     part_start: np.ndarray
+    #: The samples bucketed in cubes of :data:`CONTACT_CELL` (:func:`contact_cells`): cell ``c`` holds
+    #: samples ``cell_points[cell_start[c] : cell_start[c + 1]]`` (ascending), all within
+    #: ``cell_radius[c]`` of ``cell_center[c]``.
+    cell_start: np.ndarray | None = None
+    cell_center: np.ndarray | None = None
+    cell_radius: np.ndarray | None = None
+    cell_points: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -167,8 +198,8 @@ def contact_model(obj, spacing: float = CONTACT_SPACING) -> ContactModel:
         logging.getLogger("trimesh").setLevel(level)
     P, N = np.concatenate(pts), np.concatenate(nrm)
     keep = _inside_depth(P, plane_n, plane_b, part_start) < 1e-3  # faces between parts are not surface
-    model = ContactModel(np.ascontiguousarray(P[keep]), np.ascontiguousarray(N[keep]), plane_n, plane_b,
-                         part_start)
+    P, N = np.ascontiguousarray(P[keep]), np.ascontiguousarray(N[keep])
+    model = ContactModel(P, N, plane_n, plane_b, part_start, *contact_cells(P))
     _MODELS[key] = model
     return model
 
@@ -252,8 +283,9 @@ def finger_penetration(model: ContactModel, T_obj_tcp: np.ndarray,
     return d.reshape(len(T_obj_tcp), -1).max(axis=1)
 
 
-def pad_contacts(model: ContactModel, T_obj_tcp: np.ndarray, opening: np.ndarray,
-                 pads: PadGeometry | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def pad_contacts(model: "ContactModel | ContactSet", T_obj_tcp: np.ndarray, opening: np.ndarray,
+                 pads: PadGeometry | None = None, which: np.ndarray | None = None,
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Where the closing pads meet the object, for TCP poses ``T_obj_tcp`` (m, 4, 4) (object frame) and
     pad openings ``opening`` (m,).
 
@@ -262,40 +294,97 @@ def pad_contacts(model: ContactModel, T_obj_tcp: np.ndarray, opening: np.ndarray
     length; −1 when nothing lies there); ``align`` = mean ``n · (±x)`` of the surface normals of its contact
     patch (the samples within :data:`PATCH_DEPTH` of the reach; 1 = a face square to the closing axis);
     ``patch`` = the patch's smaller extent (m) across the pad (along y and z).
+
+    ``model`` may be a :class:`ContactSet` of several objects, with ``which`` (m,) each pose's object in it.
     """
     pads = pads or pad_geometry()
+    cs = model if isinstance(model, ContactSet) else ContactSet.of([model])
+    which = np.zeros(len(T_obj_tcp), np.int64) if which is None else np.asarray(which, np.int64)
     zp = _pad_z(pads, np.asarray(opening, float))
-    return _pad_contacts_kernel(model.points, model.normals, np.ascontiguousarray(T_obj_tcp, float), zp,
+    return _pad_contacts_kernel(cs.points, cs.normals, cs.cell_start, cs.cell_center, cs.cell_radius,
+                                cs.cell_points, cs.cells_of, which, np.ascontiguousarray(T_obj_tcp, float), zp,
                                 pads.half_y, pads.half_z, PATCH_DEPTH)
 
 
+@dataclass(frozen=True)
+class ContactSet:
+    """Several :class:`ContactModel` s concatenated, so one kernel call serves a batch over several objects:
+    object ``k`` owns cells ``cells_of[k] : cells_of[k + 1]``; cell and sample indices are global."""
+
+    points: np.ndarray
+    normals: np.ndarray
+    cell_start: np.ndarray
+    cell_center: np.ndarray
+    cell_radius: np.ndarray
+    cell_points: np.ndarray
+    cells_of: np.ndarray
+
+    @classmethod
+    def of(cls, models: Sequence[ContactModel]) -> "ContactSet":
+        key = tuple(id(m) for m in models)
+        if key in _SETS:
+            return _SETS[key][1]
+        n_pts = np.cumsum([0] + [len(m.points) for m in models])
+        n_cells = np.cumsum([0] + [len(m.cell_radius) for m in models])
+        out = cls(
+            np.ascontiguousarray(np.concatenate([m.points for m in models])),
+            np.ascontiguousarray(np.concatenate([m.normals for m in models])),
+            np.concatenate([m.cell_start[:-1] + n_pts[k] for k, m in enumerate(models)] + [[n_pts[-1]]]),
+            np.ascontiguousarray(np.concatenate([m.cell_center for m in models])),
+            np.concatenate([m.cell_radius for m in models]),
+            np.concatenate([m.cell_points + n_pts[k] for k, m in enumerate(models)]),
+            n_cells.astype(np.int64),
+        )
+        _SETS[key] = (models, out)  # the models are kept so their ids stay theirs
+        return out
+
+
+_SETS: dict[tuple[int, ...], tuple] = {}
+
+
 @njit
-def _pad_contacts_kernel(P, N, T, zp, hy, hz, depth):
-    m, M = T.shape[0], P.shape[0]
+def _pad_contacts_kernel(P, N, cell_start, cell_c, cell_r, cell_pts, cells_of, which, T, zp, hy, hz, depth):
+    """:func:`pad_contacts` for every pose ``e`` against object ``which[e]`` of the set.  Cells whose
+    bounding sphere lies outside the pad's sweep are skipped whole (the sweep test of their samples could
+    only fail); the samples kept are then visited in ascending order, so the sums are those of a pass over
+    every sample."""
+    m = T.shape[0]
     reach = np.full((m, 2), -1.0)
     align = np.zeros((m, 2))
     patch = np.zeros((m, 2))
-    xs = np.empty(M)
-    sel = np.empty(M, np.int64)
+    sel = np.empty(P.shape[0], np.int64)
     for e in range(m):
         px, py, pz = T[e, 0, 3], T[e, 1, 3], T[e, 2, 3]
         k = 0
-        for j in range(M):
-            dx, dy, dz = P[j, 0] - px, P[j, 1] - py, P[j, 2] - pz
+        ob = which[e]
+        for c in range(cells_of[ob], cells_of[ob + 1]):
+            dx, dy, dz = cell_c[c, 0] - px, cell_c[c, 1] - py, cell_c[c, 2] - pz
+            r = cell_r[c] + 1e-9
             y = dx * T[e, 0, 1] + dy * T[e, 1, 1] + dz * T[e, 2, 1]
-            if abs(y) > hy:
+            if abs(y) > hy + r:
                 continue
             z = dx * T[e, 0, 2] + dy * T[e, 1, 2] + dz * T[e, 2, 2]
-            if abs(z - zp[e]) > hz:
+            if abs(z - zp[e]) > hz + r:
                 continue
-            x = dx * T[e, 0, 0] + dy * T[e, 1, 0] + dz * T[e, 2, 0]
-            xs[k] = x
-            sel[k] = j
-            k += 1
-            if x > 0.0:
-                reach[e, 0] = max(reach[e, 0], x)
-            else:
-                reach[e, 1] = max(reach[e, 1], -x)
+            for q in range(cell_start[c], cell_start[c + 1]):
+                j = cell_pts[q]
+                dx, dy, dz = P[j, 0] - px, P[j, 1] - py, P[j, 2] - pz
+                y = dx * T[e, 0, 1] + dy * T[e, 1, 1] + dz * T[e, 2, 1]
+                if abs(y) > hy:
+                    continue
+                z = dx * T[e, 0, 2] + dy * T[e, 1, 2] + dz * T[e, 2, 2]
+                if abs(z - zp[e]) > hz:
+                    continue
+                x = dx * T[e, 0, 0] + dy * T[e, 1, 0] + dz * T[e, 2, 0]
+                sel[k] = j
+                k += 1
+                if x > 0.0:
+                    reach[e, 0] = max(reach[e, 0], x)
+                else:
+                    reach[e, 1] = max(reach[e, 1], -x)
+        if k == 0:
+            continue
+        chosen = np.sort(sel[:k])
         for side in range(2):
             s = 1.0 if side == 0 else -1.0
             r = reach[e, side]
@@ -306,11 +395,12 @@ def _pad_contacts_kernel(P, N, T, zp, hy, hz, depth):
             ylo = zlo = 1e9
             yhi = zhi = -1e9
             for i in range(k):
-                if s * xs[i] < r - depth or s * xs[i] <= 0.0:
-                    continue
-                j = sel[i]
-                acc += s * (N[j, 0] * T[e, 0, 0] + N[j, 1] * T[e, 1, 0] + N[j, 2] * T[e, 2, 0])
+                j = chosen[i]
                 dx, dy, dz = P[j, 0] - px, P[j, 1] - py, P[j, 2] - pz
+                x = dx * T[e, 0, 0] + dy * T[e, 1, 0] + dz * T[e, 2, 0]
+                if s * x < r - depth or s * x <= 0.0:
+                    continue
+                acc += s * (N[j, 0] * T[e, 0, 0] + N[j, 1] * T[e, 1, 0] + N[j, 2] * T[e, 2, 0])
                 y = dx * T[e, 0, 1] + dy * T[e, 1, 1] + dz * T[e, 2, 1]
                 z = dx * T[e, 0, 2] + dy * T[e, 1, 2] + dz * T[e, 2, 2]
                 ylo, yhi, zlo, zhi = min(ylo, y), max(yhi, y), min(zlo, z), max(zhi, z)
@@ -418,6 +508,7 @@ class KinematicJudge:
         self.touched = np.zeros((n, 2), bool)
         self.penetration = np.zeros(n)  # m, fingers inside the object at the first step
         self.contact_opening = np.full(n, np.nan)  # m, pad opening when both pads touched
+        self._contact_sets: dict[tuple[str, ...], ContactSet] = {}
 
     def begin(self, idx: np.ndarray) -> None:
         self.ok[idx] = True
@@ -471,10 +562,11 @@ class KinematicJudge:
             if e.size == 0:
                 return
         o = pad_opening(pads, np.asarray(phase_t, float)[e] + dt)
-        reach, align, patch = np.empty((e.size, 2)), np.empty((e.size, 2)), np.empty((e.size, 2))
-        for k, rows in _object_rows(k_of):
-            model = contact_model(objs[k])
-            reach[rows], align[rows], patch[rows] = pad_contacts(model, T[rows], o[rows], pads)
+        names = tuple(ob.name for ob in objs)
+        cset = self._contact_sets.get(names)
+        if cset is None:  # one kernel call over every object's closing envs
+            cset = self._contact_sets[names] = ContactSet.of([contact_model(ob) for ob in objs])
+        reach, align, patch = pad_contacts(cset, T, o, pads, which=k_of)
         touched = self.touched[e]
         decided, ok = contact_step(touched, reach, align, patch, o, th, pads.hold_min_opening)
         self.touched[e] = touched
