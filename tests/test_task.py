@@ -515,9 +515,10 @@ def _pad_contacts_reference(model, T, opening, pads):
 
 def test_pad_contacts_over_cells_match_every_sample_for_several_objects_in_one_call():
     """The kinematic judge's pad test skips whole cells of samples outside the pad's sweep and serves a
-    batch over several objects in one call; it must find exactly what a pass over every sample finds."""
+    batch over several objects in one call; it must find exactly what a pass over every sample finds
+    (and the fingers' penetration over the set what it finds per object)."""
     from karl.grasping import load_target
-    from karl.task.grasp_event import ContactSet, contact_model, pad_contacts, pad_geometry
+    from karl.task.grasp_event import ContactSet, contact_model, finger_penetration, pad_contacts, pad_geometry
 
     pads = pad_geometry()
     objs = [load_target(n) for n in ("cereal_box", "coffee_cup", "bottle")]
@@ -549,3 +550,8 @@ def test_pad_contacts_over_cells_match_every_sample_for_several_objects_in_one_c
             np.testing.assert_array_equal(a, b)
         touched += int((ref[0] > 0).all(axis=1).sum())
     assert touched > 50  # the poses put both pads on the object often
+    # the fingers' penetration, one call over the set = one call per object
+    pen = finger_penetration(ContactSet.of(models), T, pads, which=which)
+    for k, model in enumerate(models):
+        np.testing.assert_array_equal(pen[which == k], finger_penetration(model, T[which == k], pads))
+    assert 0.0 < (pen > 0).mean() < 1.0

@@ -39,7 +39,7 @@ from karl.estimation.adaptive import (
 )
 from karl.estimation.config import EKFConfig, load_ekf_config
 from karl.estimation.ekf import EstimatorStateError
-from karl.estimation.gating import grasp_allowed_for, valid_pose_measurements
+from karl.estimation.gating import grasp_allowed, grasp_allowed_for, valid_pose_measurements
 from karl.estimation.kernels import correct_rows, innovation_rows, predict_rows
 from karl.estimation.model import (
     DIM_DX,
@@ -485,7 +485,19 @@ class BatchedPoseEKF:
     @property
     def rot_sigma3(self) -> FloatArray:
         """3σ rotation bound along the worst axis, ``3 sqrt(λmax(P_θθ))`` (N,), rad."""
-        return 3.0 * np.sqrt(np.maximum(np.linalg.eigvalsh(self.P_ang[:, 0:3, 0:3])[:, -1], 0.0))
+        return self.rot_sigma3_of(slice(None))
+
+    def rot_sigma3_of(self, rows: np.ndarray | slice) -> FloatArray:
+        """:attr:`rot_sigma3` of envs ``rows`` only (an eigenvalue problem per env: worth sparing)."""
+        return 3.0 * np.sqrt(np.maximum(np.linalg.eigvalsh(self.P_ang[rows, 0:3, 0:3])[:, -1], 0.0))
+
+    def guard_of(self, rows: np.ndarray) -> NDArray[np.bool_]:
+        """:func:`~karl.estimation.gating.grasp_allowed_for` of envs ``rows`` (m,) only (the guard's test
+        alone: an uninitialised belief is not masked out here, unlike :meth:`grasp_allowed`)."""
+        cfg = self.cfg
+        trusted = cfg.loss.mode == "predict_only" or cfg.grasp_guard.trust_stale_covariance
+        return grasp_allowed(self.time_since_update[rows], self.pos_sigma3[rows], self.rot_sigma3_of(rows),
+                             cfg.grasp_guard, trusted)
 
     @property
     def is_lost(self) -> NDArray[np.bool_]:

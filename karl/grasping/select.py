@@ -171,7 +171,7 @@ def _grasp_cost(T_og, h, w00, w01, w02, w03, w10, w11, w12, w13, w20, w21, w22, 
     """``(cost, flip)`` of pool row ``h`` for one env (see :func:`_select_kernel`): ``inf`` when the grasp is
     unreachable or cannot cost less than ``bound``.  The checks run cheapest first: the position part of
     the cost is a lower bound of the whole (the angle term is ≥ 0), so a grasp it rules out is not tested
-    for reach and its ``acos`` is not taken."""
+    for reach; then the angle's chord, a lower bound of the angle, before its ``acos``."""
     # D = |p_ot − p_og| + w · min(angle, flipped angle) − score term
     dx, dy, dz = p0 - T_og[h, 0, 3], p1 - T_og[h, 1, 3], p2 - T_og[h, 2, 3]
     lo = math.sqrt(dx * dx + dy * dy + dz * dz) - score_weight * scores[h]
@@ -190,8 +190,12 @@ def _grasp_cost(T_og, h, w00, w01, w02, w03, w10, w11, w12, w13, w20, w21, w22, 
     c1 = R[0, 1] * T_og[h, 0, 1] + R[1, 1] * T_og[h, 1, 1] + R[2, 1] * T_og[h, 2, 1]
     c2 = R[0, 2] * T_og[h, 0, 2] + R[1, 2] * T_og[h, 1, 2] + R[2, 2] * T_og[h, 2, 2]
     tr, tr_flip = c0 + c1 + c2, c2 - c0 - c1  # traces of R_otᵀ R_og and of its flip
-    ang = math.acos(min(max((max(tr, tr_flip) - 1.0) / 2.0, -1.0), 1.0))
-    return lo + rot_weight * ang, tr_flip > tr
+    x = min(max((max(tr, tr_flip) - 1.0) / 2.0, -1.0), 1.0)  # cos of the angle
+    # the chord 2 sin(a / 2) = sqrt(2 (1 − cos a)) ≤ a bounds the angle from below for one sqrt
+    # (shrunk by 1e-12 so that rounding cannot lift it above the acos)
+    if not lo + rot_weight * (1.0 - 1e-12) * math.sqrt(2.0 * (1.0 - x)) < bound:
+        return np.inf, False
+    return lo + rot_weight * math.acos(x), tr_flip > tr
 
 
 @njit

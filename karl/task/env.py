@@ -282,9 +282,7 @@ class BatchedEnv:
         self.episode_term_sums = np.zeros((len(TERM_NAMES), n))
         self.episode_terms = dict(zip(TERM_NAMES, self.episode_term_sums))
         from karl.estimation.batched import BatchedPoseEKF
-        from karl.estimation.gating import grasp_allowed_for
 
-        self._grasp_allowed = grasp_allowed_for
         self.ekf = BatchedPoseEKF(n)
         self.seed(seed, row)
         self.oracle_noise = OracleNoise(n, np.random.default_rng(0))
@@ -855,11 +853,12 @@ class BatchedEnv:
         if not want.any():
             return want
         stale = self.lost_time > self.ekf.cfg.grasp_guard.fresh_s
-        if self.cfg.grasp_guard:
-            allowed = self._grasp_allowed(self.ekf) | ~stale
-            refused = want & ~allowed
-            self.premature += refused
-            want &= allowed
+        if self.cfg.grasp_guard:  # the guard judges closures on a stale estimate only
+            e = np.flatnonzero(want & stale)
+            if e.size:
+                refused = e[~self.ekf.guard_of(e)]
+                self.premature[refused] += 1
+                want[refused] = False
         else:
             self.premature += want & stale
         return want

@@ -249,16 +249,22 @@ def _pad_z(pads: PadGeometry, opening: np.ndarray) -> np.ndarray:
 def _inside_depth(X, plane_n, plane_b, part_start) -> np.ndarray:
     """Depth (m) of points ``X`` (k, 3) inside the object, clipped at 0:
     ``max(0, max_p min_{f ∈ p} (b_f − n_f · x))`` over the convex parts ``p`` (0 outside or on the surface)."""
-    return _inside_depth_kernel(np.ascontiguousarray(X, float), np.ascontiguousarray(plane_n, float),
-                                np.ascontiguousarray(plane_b, float), np.asarray(part_start, np.int64))
+    X = np.ascontiguousarray(X, float)
+    part_start = np.asarray(part_start, np.int64)
+    return _inside_depth_kernel(X, np.ascontiguousarray(plane_n, float), np.ascontiguousarray(plane_b, float),
+                                part_start, np.zeros(1, np.int64), np.array([len(part_start) - 1], np.int64),
+                                max(len(X), 1))
 
 
 @njit
-def _inside_depth_kernel(X, plane_n, plane_b, part_start):
+def _inside_depth_kernel(X, plane_n, plane_b, part_start, part_lo, part_hi, per):
+    """Point ``i`` is tested against parts ``part_lo[b] : part_hi[b]``, ``b = i // per`` (blocks of ``per``
+    points, one object each)."""
     out = np.empty(X.shape[0])
     for i in range(X.shape[0]):
+        b = i // per
         best = 0.0  # only depths inside count: a face the point lies outside of ends that part at once
-        for p in range(part_start.shape[0] - 1):
+        for p in range(part_lo[b], part_hi[b]):
             worst = np.inf
             for f in range(part_start[p], part_start[p + 1]):
                 d = plane_b[f] - (plane_n[f, 0] * X[i, 0] + plane_n[f, 1] * X[i, 1] + plane_n[f, 2] * X[i, 2])
@@ -272,14 +278,18 @@ def _inside_depth_kernel(X, plane_n, plane_b, part_start):
     return out
 
 
-def finger_penetration(model: ContactModel, T_obj_tcp: np.ndarray,
-                       pads: PadGeometry | None = None) -> np.ndarray:
+def finger_penetration(model: "ContactModel | ContactSet", T_obj_tcp: np.ndarray,
+                       pads: PadGeometry | None = None, which: np.ndarray | None = None) -> np.ndarray:
     """(m,) deepest point of either open finger inside the object for TCP poses ``T_obj_tcp`` (m, 4, 4)
-    in the object frame (0 when no finger touches it)."""
+    in the object frame (0 when no finger touches it).  ``model`` may be a :class:`ContactSet`, with
+    ``which`` (m,) each pose's object in it."""
     pads = pads or pad_geometry()
+    cs = model if isinstance(model, ContactSet) else ContactSet.of([model])
+    which = np.zeros(len(T_obj_tcp), np.int64) if which is None else np.asarray(which, np.int64)
     S = pads.finger_samples
     X = np.einsum("mij,sj->msi", T_obj_tcp[:, :3, :3], S) + T_obj_tcp[:, None, :3, 3]
-    d = _inside_depth(X.reshape(-1, 3), model.plane_n, model.plane_b, model.part_start)
+    d = _inside_depth_kernel(np.ascontiguousarray(X.reshape(-1, 3)), cs.plane_n, cs.plane_b, cs.part_start,
+                             cs.parts_of[which], cs.parts_of[which + 1], len(S))
     return d.reshape(len(T_obj_tcp), -1).max(axis=1)
 
 
@@ -318,6 +328,11 @@ class ContactSet:
     cell_radius: np.ndarray
     cell_points: np.ndarray
     cells_of: np.ndarray
+    #: Convex parts: object ``k`` owns parts ``parts_of[k] : parts_of[k + 1]`` (global plane rows).
+    plane_n: np.ndarray
+    plane_b: np.ndarray
+    part_start: np.ndarray
+    parts_of: np.ndarray
 
     @classmethod
     def of(cls, models: Sequence[ContactModel]) -> "ContactSet":
@@ -326,6 +341,7 @@ class ContactSet:
             return _SETS[key][1]
         n_pts = np.cumsum([0] + [len(m.points) for m in models])
         n_cells = np.cumsum([0] + [len(m.cell_radius) for m in models])
+        n_planes = np.cumsum([0] + [len(m.plane_b) for m in models])
         out = cls(
             np.ascontiguousarray(np.concatenate([m.points for m in models])),
             np.ascontiguousarray(np.concatenate([m.normals for m in models])),
@@ -334,6 +350,11 @@ class ContactSet:
             np.concatenate([m.cell_radius for m in models]),
             np.concatenate([m.cell_points + n_pts[k] for k, m in enumerate(models)]),
             n_cells.astype(np.int64),
+            np.ascontiguousarray(np.concatenate([m.plane_n for m in models]), float),
+            np.ascontiguousarray(np.concatenate([m.plane_b for m in models]), float),
+            np.concatenate([m.part_start[:-1] + n_planes[k] for k, m in enumerate(models)]
+                           + [[n_planes[-1]]]).astype(np.int64),
+            np.cumsum([0] + [len(m.part_start) - 1 for m in models]).astype(np.int64),
         )
         _SETS[key] = (models, out)  # the models are kept so their ids stay theirs
         return out
@@ -549,10 +570,12 @@ class KinematicJudge:
         objs, k_of = ([obj], None) if object_id is None else (obj, np.asarray(object_id)[e])
         T = np.linalg.inv(T_world_obj[e]) @ T_world_tcp[e]  # TCP poses in the object frame
         f = first[e]
+        names = tuple(ob.name for ob in objs)
+        cset = self._contact_sets.get(names)
+        if cset is None:  # one kernel call over every object's closing envs
+            cset = self._contact_sets[names] = ContactSet.of([contact_model(ob) for ob in objs])
         if f.any():
-            T_f, pen = T[f], np.empty(int(f.sum()))
-            for k, rows in _object_rows(None if k_of is None else k_of[f]):
-                pen[rows] = finger_penetration(contact_model(objs[k]), T_f[rows], pads)
+            pen = finger_penetration(cset, T[f], pads, which=None if k_of is None else k_of[f])
             self.penetration[e[f]] = pen
             inside = e[f][pen > th.max_penetration]
             self.decided[inside] = True  # fails: ok stays False
@@ -562,10 +585,6 @@ class KinematicJudge:
             if e.size == 0:
                 return
         o = pad_opening(pads, np.asarray(phase_t, float)[e] + dt)
-        names = tuple(ob.name for ob in objs)
-        cset = self._contact_sets.get(names)
-        if cset is None:  # one kernel call over every object's closing envs
-            cset = self._contact_sets[names] = ContactSet.of([contact_model(ob) for ob in objs])
         reach, align, patch = pad_contacts(cset, T, o, pads, which=k_of)
         touched = self.touched[e]
         decided, ok = contact_step(touched, reach, align, patch, o, th, pads.hold_min_opening)
@@ -573,14 +592,6 @@ class KinematicJudge:
         self.decided[e] = decided
         self.ok[e] = ok
         self.contact_opening[e[decided]] = o[decided]
-
-
-def _object_rows(k_of: np.ndarray | None) -> list[tuple[int, np.ndarray | slice]]:
-    """``[(object k, its rows)]`` of rows labelled ``k_of`` (m,) with their objects; None: one object,
-    all rows.  The contact rule runs each object's kernels once, on its rows."""
-    if k_of is None:
-        return [(0, slice(None))]
-    return [(k, np.flatnonzero(k_of == k)) for k in np.unique(k_of).tolist()]
 
 
 class PhysicsJudge:
