@@ -107,3 +107,34 @@ def test_object_frame_fast_path_equals_world_frame_path():
                                  reach_fn=lambda T: np.ones(T.shape[:2], bool))
     assert np.array_equal(fast, slow)
     assert np.allclose(T_fast, T_slow)
+
+
+def test_pruned_kernel_matches_the_full_numpy_scoring_near_the_grasps_with_hysteresis_and_scores():
+    """The compiled selector skips grasps that cannot win (position part, then the angle's chord, against
+    the current grasp's cost minus the hysteresis); with TCPs close to the grasps, where that pruning bites,
+    and the previous pick as the current grasp, it must choose exactly as the numpy path that scores every
+    grasp (world poses, reach tests by ``reach_fn``), step after step."""
+    from karl.geometry import make_T, random_quat, rotvec_to_quat
+    from karl.grasping.select import BatchedGraspSelector
+
+    rng = np.random.default_rng(11)
+    N, G = 96, 60
+    T_wo = make_T(rng.uniform([0.3, -0.3, 0.05], [0.6, 0.3, 0.2], (N, 3)), random_quat(rng, N))
+    T_og = make_T(rng.normal(0, 0.04, (G, 3)), random_quat(rng, G))
+    scores = rng.uniform(0, 1, G)
+    for cfg, sc in ((GraspSelectionConfig(hysteresis=0.01), None),
+                    (GraspSelectionConfig(hysteresis=0.02, score_weight=0.01), scores)):
+        fast_sel = BatchedGraspSelector(T_og, cfg, sc)
+        T_wt = T_wo @ T_og[rng.integers(0, G, N)]  # start on a grasp each
+        cur_fast = np.full(N, -1)
+        cur_slow = cur_fast.copy()
+        switches = 0
+        for _ in range(25):  # a random walk of the TCP among the grasps
+            T_wt = T_wt @ make_T(rng.normal(0, 0.01, (N, 3)), rotvec_to_quat(rng.normal(0, 0.15, (N, 3))))
+            fast, T_fast = fast_sel(T_wo, T_wt, cur_fast)
+            slow = select_grasps(T_wo, T_wt, T_og, cur_slow, cfg, scores=sc,
+                                 reach_fn=lambda T: np.ones(T.shape[:2], bool))
+            assert np.array_equal(fast, slow)
+            switches += int((fast != cur_fast).sum())
+            cur_fast, cur_slow = fast, slow
+        assert switches > N  # the picks moved: the hysteresis and the bound were both exercised
