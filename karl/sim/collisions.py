@@ -168,10 +168,12 @@ def _worker_main(conn, objects: list[ObjectSpec], scene: str, bounds: np.ndarray
     out = np.ndarray((n,), np.bool_, buffer=b.buf)
     ctl = np.ndarray((5,), np.int64, buffer=b.buf, offset=_ctl_offset(n))
     parent = os.getppid()
+    # the pass count is read before "ready": once the parent has it, its first start() may come at once,
+    # and a count read after that would take the first pass for one already done (both would then wait)
+    seen = int(ctl[_GO])
     conn.send(b"ready")
     clock = time.perf_counter
     try:
-        seen = int(ctl[_GO])
         last = clock()
         while not ctl[_STOP]:
             go = int(ctl[_GO])
