@@ -154,6 +154,8 @@ def main(argv: list[str] | None = None) -> int:
             p = args.dest / f"{cur}.json"
             if cur not in records and p.is_file():
                 records[cur] = json.loads(p.read_text())
+        # in the curricula's order (KARL, EARL, the ablations), whichever were shipped this time
+        records = {cur: records[cur] for cur in CURRICULA if cur in records}
         write_readme(args.dest, records)
     return 0
 
