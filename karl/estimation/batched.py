@@ -39,7 +39,9 @@ from karl.estimation.adaptive import (
 )
 from karl.estimation.config import EKFConfig, load_ekf_config
 from karl.estimation.ekf import EstimatorStateError
-from karl.estimation.gating import grasp_allowed, grasp_allowed_for, valid_pose_measurements
+from karl.estimation.gating import (
+    grasp_allowed, grasp_allowed_for, stale_covariance_trusted, valid_pose_measurements,
+)
 from karl.estimation.kernels import correct_rows, innovation_rows, predict_rows
 from karl.estimation.model import (
     DIM_DX,
@@ -495,9 +497,8 @@ class BatchedPoseEKF:
         """:func:`~karl.estimation.gating.grasp_allowed_for` of envs ``rows`` (m,) only (the guard's test
         alone: an uninitialised belief is not masked out here, unlike :meth:`grasp_allowed`)."""
         cfg = self.cfg
-        trusted = cfg.loss.mode == "predict_only" or cfg.grasp_guard.trust_stale_covariance
         return grasp_allowed(self.time_since_update[rows], self.pos_sigma3[rows], self.rot_sigma3_of(rows),
-                             cfg.grasp_guard, trusted)
+                             cfg.grasp_guard, stale_covariance_trusted(cfg))
 
     @property
     def is_lost(self) -> NDArray[np.bool_]:

@@ -95,8 +95,14 @@ class _Belief(Protocol):
     def rot_sigma3(self): ...  # noqa: D102
 
 
+def stale_covariance_trusted(cfg: EKFConfig) -> bool:
+    """Whether the guard may trust a covariance that has gone without updates (``covariance_trusted`` of
+    :func:`grasp_allowed`): in ``predict_only`` loss mode, or when the config says so."""
+    return cfg.loss.mode == "predict_only" or cfg.grasp_guard.trust_stale_covariance
+
+
 def grasp_allowed_for(ekf: _Belief) -> NDArray[np.bool_]:
     """:func:`grasp_allowed` for a :class:`PoseEKF` or :class:`BatchedPoseEKF` and its own config."""
     cfg = ekf.cfg
-    trusted = cfg.loss.mode == "predict_only" or cfg.grasp_guard.trust_stale_covariance
-    return grasp_allowed(ekf.time_since_update, ekf.pos_sigma3, ekf.rot_sigma3, cfg.grasp_guard, trusted)
+    return grasp_allowed(ekf.time_since_update, ekf.pos_sigma3, ekf.rot_sigma3, cfg.grasp_guard,
+                         stale_covariance_trusted(cfg))

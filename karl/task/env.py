@@ -713,7 +713,7 @@ class BatchedEnv:
         """Every slot's kinematic state into the collision worker's shared rows (group ``k`` in its first
         ``nq_k`` columns)."""
         qpos = self._worker.qpos
-        if self._qpos_all is not None and qpos.shape[1] == self._qpos_all.shape[1]:
+        if self._qpos_all is not None:  # one layout (so one nq): every slot in one go
             self._fill_states(qpos, self._groups[0].info, slice(None))
             return
         for g in self._groups:

@@ -105,10 +105,10 @@ class ContactModel:
     #: The samples bucketed in cubes of :data:`CONTACT_CELL` (:func:`contact_cells`): cell ``c`` holds
     #: samples ``cell_points[cell_start[c] : cell_start[c + 1]]`` (ascending), all within
     #: ``cell_radius[c]`` of ``cell_center[c]``.
-    cell_start: np.ndarray | None = None
-    cell_center: np.ndarray | None = None
-    cell_radius: np.ndarray | None = None
-    cell_points: np.ndarray | None = None
+    cell_start: np.ndarray
+    cell_center: np.ndarray
+    cell_radius: np.ndarray
+    cell_points: np.ndarray
 
 
 @dataclass(frozen=True)
