@@ -76,3 +76,33 @@ def test_ik_round_trip():
     q, err = solve_ik(dh_fk(q_goal[None])[0], q0)
     assert err < 1e-5
     assert np.allclose(dh_fk(q[None])[0], dh_fk(q_goal[None])[0], atol=1e-5)
+
+
+@pytest.mark.parametrize("scene", ["simple", "complex"])
+def test_pan_link_exclusion_changes_no_collision_verdict(scene):
+    """The world–shoulder exclusion is exact: over random arm configurations (full joint ranges, many
+    in collision) the collision flags with and without it are the same, and the premise check refuses
+    a table raised into the pan link's sweep."""
+    from karl.sim.collisions import collide_batch
+    from karl.sim.scene import PAN_LINK, build_spec, pan_link_clear_of_static
+
+    obj = primitive_object("cylinder")
+    model, info = build_scene(obj, SceneConfig(object="cylinder", scene=scene, visual=False))
+    spec, _ = build_spec(obj, SceneConfig(object="cylinder", scene=scene, visual=False))
+    plain = spec.compile()  # the scene without the exclusion
+    assert model.nexclude == plain.nexclude + 1 and pan_link_clear_of_static(plain)
+    rng = np.random.default_rng(0)
+    n = 3000
+    Q = np.tile(info.home_qpos, (n, 1))
+    Q[:, info.arm_qpos_adr] = rng.uniform(-np.pi, np.pi, (n, 6))
+    # half of them with the shoulder pan swept while the rest stays at home (the link's own sweep)
+    Q[: n // 2, info.arm_qpos_adr[1:]] = info.home_qpos[info.arm_qpos_adr[1:]]
+    flags = [collide_batch(m, mujoco.MjData(m), Q, info.geom_is_pad, info.geom_is_object, np.zeros(n, bool))
+             for m in (model, plain)]
+    assert flags[0].sum() > n // 10  # the random half collides often
+    np.testing.assert_array_equal(flags[0], flags[1])
+    # a table top raised to z = 0.15 m cuts the pan link's sweep (0.099-0.234 m): no exclusion then
+    table = mujoco.mj_name2id(plain, mujoco.mjtObj.mjOBJ_GEOM, "table")
+    plain.geom_pos[table, 2] = 0.15 - plain.geom_size[table, 2]
+    assert not pan_link_clear_of_static(plain)
+    assert mujoco.mj_name2id(plain, mujoco.mjtObj.mjOBJ_BODY, PAN_LINK) >= 0

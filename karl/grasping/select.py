@@ -165,30 +165,39 @@ def select_grasps(
     return idx, T
 
 
+def packed_grasps(T_obj_grasp: np.ndarray) -> np.ndarray:
+    """(G, 12) the grasps (G, 4, 4) as the selection kernel reads them, one row each: position, approach
+    axis (z), x axis, y axis (object frame).  Most grasps are ruled out by the first six values, which
+    then lie in 48 contiguous bytes instead of spread over a 128-byte matrix."""
+    T = np.asarray(T_obj_grasp, float).reshape(-1, 4, 4)
+    return np.ascontiguousarray(np.concatenate([T[:, :3, 3], T[:, :3, 2], T[:, :3, 0], T[:, :3, 1]], axis=1))
+
+
 @njit_helper
-def _grasp_cost(T_og, h, w00, w01, w02, w03, w10, w11, w12, w13, w20, w21, w22, w23, p0, p1, p2, R, scores,
+def _grasp_cost(P_og, h, w00, w01, w02, w03, w10, w11, w12, w13, w20, w21, w22, w23, p0, p1, p2, R, scores,
                 score_weight, rot_weight, max_up_sin, min_tcp_z, min_palm_z, tcp_offset, b0, b1, b2, r2, bound):
     """``(cost, flip)`` of pool row ``h`` for one env (see :func:`_select_kernel`): ``inf`` when the grasp is
     unreachable or cannot cost less than ``bound``.  The checks run cheapest first: the position part of
     the cost is a lower bound of the whole (the angle term is ≥ 0), so a grasp it rules out is not tested
     for reach; then the angle's chord, a lower bound of the angle, before its ``acos``."""
     # D = |p_ot − p_og| + w · min(angle, flipped angle) − score term
-    dx, dy, dz = p0 - T_og[h, 0, 3], p1 - T_og[h, 1, 3], p2 - T_og[h, 2, 3]
+    g0, g1, g2 = P_og[h, 0], P_og[h, 1], P_og[h, 2]
+    dx, dy, dz = p0 - g0, p1 - g1, p2 - g2
     lo = math.sqrt(dx * dx + dy * dy + dz * dz) - score_weight * scores[h]
     if not lo < bound:
         return np.inf, False
     # reachable: approach not from below, TCP and palm above the table, TCP within reach
-    zz = w20 * T_og[h, 0, 2] + w21 * T_og[h, 1, 2] + w22 * T_og[h, 2, 2]
-    pz = w20 * T_og[h, 0, 3] + w21 * T_og[h, 1, 3] + w22 * T_og[h, 2, 3] + w23
+    zz = w20 * P_og[h, 3] + w21 * P_og[h, 4] + w22 * P_og[h, 5]
+    pz = w20 * g0 + w21 * g1 + w22 * g2 + w23
     if not (zz <= max_up_sin and pz >= min_tcp_z and pz - tcp_offset * zz >= min_palm_z):
         return np.inf, False
-    px = w00 * T_og[h, 0, 3] + w01 * T_og[h, 1, 3] + w02 * T_og[h, 2, 3] + w03
-    py = w10 * T_og[h, 0, 3] + w11 * T_og[h, 1, 3] + w12 * T_og[h, 2, 3] + w13
+    px = w00 * g0 + w01 * g1 + w02 * g2 + w03
+    py = w10 * g0 + w11 * g1 + w12 * g2 + w13
     if (px - b0) ** 2 + (py - b1) ** 2 + (pz - b2) ** 2 > r2:
         return np.inf, False
-    c0 = R[0, 0] * T_og[h, 0, 0] + R[1, 0] * T_og[h, 1, 0] + R[2, 0] * T_og[h, 2, 0]
-    c1 = R[0, 1] * T_og[h, 0, 1] + R[1, 1] * T_og[h, 1, 1] + R[2, 1] * T_og[h, 2, 1]
-    c2 = R[0, 2] * T_og[h, 0, 2] + R[1, 2] * T_og[h, 1, 2] + R[2, 2] * T_og[h, 2, 2]
+    c0 = R[0, 0] * P_og[h, 6] + R[1, 0] * P_og[h, 7] + R[2, 0] * P_og[h, 8]
+    c1 = R[0, 1] * P_og[h, 9] + R[1, 1] * P_og[h, 10] + R[2, 1] * P_og[h, 11]
+    c2 = R[0, 2] * P_og[h, 3] + R[1, 2] * P_og[h, 4] + R[2, 2] * P_og[h, 5]
     tr, tr_flip = c0 + c1 + c2, c2 - c0 - c1  # traces of R_otᵀ R_og and of its flip
     x = min(max((max(tr, tr_flip) - 1.0) / 2.0, -1.0), 1.0)  # cos of the angle
     # the chord 2 sin(a / 2) = sqrt(2 (1 − cos a)) ≤ a bounds the angle from below for one sqrt
@@ -199,13 +208,13 @@ def _grasp_cost(T_og, h, w00, w01, w02, w03, w10, w11, w12, w13, w20, w21, w22, 
 
 
 @njit
-def _select_kernel(T_world_obj, T_world_tcp, T_og, start, count, cur, scores, score_weight, rot_weight,
+def _select_kernel(T_world_obj, T_world_tcp, P_og, start, count, cur, scores, score_weight, rot_weight,
                    hysteresis, max_up_sin, min_tcp_z, min_palm_z, tcp_offset, base, reach_radius):
     """:func:`select_grasps` without ``reach_fn``, one env at a time.
 
-    Env ``n`` chooses from its own pool: rows ``start[n] : start[n] + count[n]`` of ``T_og`` (pools of
+    Env ``n`` chooses from its own pool: rows ``start[n] : start[n] + count[n]`` of ``P_og`` (pools of
     several objects concatenated; one pool for every env is ``start = 0``, ``count = G``); ``cur``, the
-    result and the hysteresis use indices into that pool, ``scores`` is indexed like ``T_og``.
+    result and the hysteresis use indices into that pool, ``scores`` is indexed like ``P_og``.
 
     Distances are invariant under the rigid object transform, so they are computed with the TCP
     expressed in the object frame (``R_ot = R_woᵀ R_wt``, ``p_ot = R_woᵀ (p_wt − t_wo)``); the
@@ -242,13 +251,13 @@ def _select_kernel(T_world_obj, T_world_tcp, T_og, start, count, cur, scores, sc
         s0 = start[n]
         d_cur, f_cur = np.inf, False
         if 0 <= c < count[n]:
-            d_cur, f_cur = _grasp_cost(T_og, s0 + c, w00, w01, w02, w03, w10, w11, w12, w13, w20, w21, w22, w23,
+            d_cur, f_cur = _grasp_cost(P_og, s0 + c, w00, w01, w02, w03, w10, w11, w12, w13, w20, w21, w22, w23,
                                        p0, p1, p2, R, scores, score_weight, rot_weight, max_up_sin, min_tcp_z,
                                        min_palm_z, tcp_offset, b0, b1, b2, r2, np.inf)
         beat = d_cur - hysteresis  # a grasp must cost less than this to replace the current one
         best, d_best, f_best = -1, np.inf, False
         for g in range(count[n]):
-            d, f = _grasp_cost(T_og, s0 + g, w00, w01, w02, w03, w10, w11, w12, w13, w20, w21, w22, w23,
+            d, f = _grasp_cost(P_og, s0 + g, w00, w01, w02, w03, w10, w11, w12, w13, w20, w21, w22, w23,
                                p0, p1, p2, R, scores, score_weight, rot_weight, max_up_sin, min_tcp_z,
                                min_palm_z, tcp_offset, b0, b1, b2, r2, min(d_best, beat))
             if d < d_best:
@@ -280,6 +289,7 @@ class BatchedGraspSelector:
         cfg = cfg or GraspSelectionConfig()
         cfg.validate()
         self.T_obj_grasp = np.ascontiguousarray(_check_T("T_obj_grasp", T_obj_grasp))
+        self._P_og = packed_grasps(self.T_obj_grasp)
         G = len(self.T_obj_grasp)
         use_scores = scores is not None and cfg.score_weight
         self._scores = np.asarray(scores, float).reshape(G) if use_scores else np.zeros(G)
@@ -319,8 +329,7 @@ class BatchedGraspSelector:
 
     def _run(self, T_world_obj, T_world_tcp, current_idx, start: np.ndarray, count: np.ndarray):
         return _select_kernel(
-            np.ascontiguousarray(T_world_obj, float), np.ascontiguousarray(T_world_tcp, float), self.T_obj_grasp,
-            start, count, np.ascontiguousarray(current_idx, np.int64), self._scores, *self._consts,
+            np.ascontiguousarray(T_world_obj, float), np.ascontiguousarray(T_world_tcp, float), self._P_og, start, count, np.ascontiguousarray(current_idx, np.int64), self._scores, *self._consts,
             self._base, self._reach,
         )
 

@@ -187,11 +187,14 @@ def episode_key(seed: int, row: int, episode: int) -> np.uint64:
 def _draw(kernel, keys, counter, stream, size):
     keys = np.ascontiguousarray(_u64(keys, "keys")).reshape(-1)
     c = _u64(counter, "counters")
-    if c.ndim and c.shape != keys.shape:
+    if c.ndim == 0:
+        counters = np.full(keys.shape, c, np.uint64)
+    elif c.shape != keys.shape:
         raise ValueError(f"counter must be a scalar or ({keys.shape[0]},), got {c.shape}")
-    counters = np.array(np.broadcast_to(c, keys.shape), np.uint64)  # own, writeable copy
+    else:  # own, writeable and contiguous: the kernels compile for one array type only
+        counters = c.copy() if c is counter or not (c.flags.writeable and c.flags.c_contiguous) else c
     shape = (int(size),) if isinstance(size, (int, np.integer)) else tuple(int(v) for v in size)
-    m = int(np.prod(shape, dtype=np.int64))
+    m = math.prod(shape)
     out = np.empty((keys.shape[0], m))
     kernel(keys, counters, np.uint64(int(stream)), m, out)
     return out.reshape((keys.shape[0], *shape))

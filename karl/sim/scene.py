@@ -245,6 +245,10 @@ def build_scene(
     if decorate is not None:
         decorate(spec)
     model = spec.compile()
+    if mount == "arm" and pan_link_clear_of_static(model):
+        # the pan link can never touch the table or an obstacle (see the function): skip the pair's tests
+        spec.add_exclude(bodyname1="world", bodyname2=PAN_LINK)
+        model = spec.compile()
     robot_cfg = robot_cfg or load_robot_config()
     info = _scene_info(model, geo, obj, mode, "robot_base" if mount == "arm" else "gripper_base")
     # Home configuration.  (model.qpos0 stays untouched: MuJoCo measures hinge angles from it.)
@@ -252,6 +256,72 @@ def build_scene(
     if info.arm_qpos_adr.size:
         info.home_qpos[info.arm_qpos_adr] = robot_cfg.arm.home
     return model, info
+
+
+#: The UR5e link turned by the base (pan) joint alone: its pose is a rotation about a fixed vertical axis.
+PAN_LINK = "shoulder_link"
+#: Clearance (m) the pan link's sweep must keep from every static geom for the exclusion to apply.
+PAN_CLEARANCE = 0.001
+
+
+def _geom_points(model: mujoco.MjModel, g: int) -> np.ndarray:
+    """Points (k, 3), geom frame, whose convex hull contains geom ``g``: a mesh's vertices, else the
+    corners of its bounding box (``geom_aabb``)."""
+    if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH:
+        m = model.geom_dataid[g]
+        a = model.mesh_vertadr[m]
+        return np.array(model.mesh_vert[a: a + model.mesh_vertnum[m]], float)
+    c, h = model.geom_aabb[g, :3], model.geom_aabb[g, 3:]
+    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
+    return c + signs * h
+
+
+def pan_link_clear_of_static(model: mujoco.MjModel) -> bool:
+    """Whether the pan link (:data:`PAN_LINK`) can touch no static geom (table, obstacles) in any joint
+    configuration, so excluding the world–pan-link pair leaves every collision verdict unchanged.
+
+    The link's only freedom is a hinge about a vertical axis on a body welded to the world, so every
+    configuration turns its geoms about that axis: they stay inside the cylinder of radius
+    ``max horizontal distance from the axis`` between their lowest and highest point.  The pair is clear
+    when the box around that cylinder, grown by :data:`PAN_CLEARANCE` and the geoms' margins, meets no
+    static geom's world bounding box (checked at ``qpos0``: static geoms do not move).  False whenever a
+    premise fails (no such link, another joint, a tilted axis, a moving parent).
+    """
+    b = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, PAN_LINK)
+    if b < 0 or model.body_jntnum[b] != 1 or model.body_weldid[model.body_parentid[b]] != 0:
+        return False
+    j = model.body_jntadr[b]
+    if model.jnt_type[j] != mujoco.mjtJoint.mjJNT_HINGE:
+        return False
+    data = mujoco.MjData(model)
+    mujoco.mj_kinematics(model, data)
+    axis, anchor = data.xaxis[j], data.xanchor[j]
+    if abs(abs(axis[2]) - 1.0) > 1e-9:
+        return False
+    pts, margin = [], 0.0
+    for g in range(model.body_geomadr[b], model.body_geomadr[b] + model.body_geomnum[b]):
+        if not (model.geom_contype[g] or model.geom_conaffinity[g]):
+            continue
+        R = data.geom_xmat[g].reshape(3, 3)
+        pts.append(_geom_points(model, g) @ R.T + data.geom_xpos[g])
+        margin = max(margin, float(model.geom_margin[g] + model.geom_gap[g]))
+    if not pts:
+        return True
+    P = np.concatenate(pts)
+    r = float(np.max(np.hypot(P[:, 0] - anchor[0], P[:, 1] - anchor[1])))
+    grow = PAN_CLEARANCE + margin
+    lo = np.array([anchor[0] - r, anchor[1] - r, P[:, 2].min()]) - grow
+    hi = np.array([anchor[0] + r, anchor[1] + r, P[:, 2].max()]) + grow
+    for g in np.flatnonzero(model.geom_bodyid == 0):
+        if not (model.geom_contype[g] or model.geom_conaffinity[g]):
+            continue
+        if model.geom_type[g] in (mujoco.mjtGeom.mjGEOM_PLANE, mujoco.mjtGeom.mjGEOM_HFIELD):
+            return False  # unbounded, or not worth a special case
+        Q = _geom_points(model, g) @ data.geom_xmat[g].reshape(3, 3).T + data.geom_xpos[g]
+        gm = float(model.geom_margin[g] + model.geom_gap[g])
+        if np.all(Q.max(axis=0) + gm >= lo) and np.all(Q.min(axis=0) - gm <= hi):
+            return False
+    return True
 
 
 def _ids(model: mujoco.MjModel, kind: mujoco.mjtObj, names) -> np.ndarray:

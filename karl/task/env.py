@@ -795,7 +795,7 @@ class BatchedEnv:
         occluded = self._start_collisions()                            # 5
         T_meas, mask = self._perceive(perceive, frames, occluded, t)   # 6
         dist_prev, rot_prev = self._estimate(T_meas, frames)           # 7
-        lifted = np.isin(self.phase, (PHASE_SETTLE, PHASE_LIFT, PHASE_HOLD))
+        lifted = (self.phase == PHASE_SETTLE) | (self.phase == PHASE_LIFT) | (self.phase == PHASE_HOLD)
         phase = self.phase.copy()  # the phase the step's contacts happened in
         held, closure_failed = self._grasp_event(close_now, frames, dt, t)  # 8
         if self._worker is not None:

@@ -38,7 +38,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from karl.geometry.jit import njit
+from karl.geometry.jit import njit, njit_helper
+from karl.geometry.transforms import invert
 
 PHASE_OPEN = 0
 PHASE_CLOSING = 1
@@ -256,6 +257,24 @@ def _inside_depth(X, plane_n, plane_b, part_start) -> np.ndarray:
                                 max(len(X), 1))
 
 
+@njit_helper
+def _point_depth(x0, x1, x2, plane_n, plane_b, part_start, lo, hi):
+    """Depth (m, ≥ 0) of the point ``(x0, x1, x2)`` inside parts ``lo : hi``: the deepest part's
+    ``min_f (b_f − n_f · x)``, 0 outside them all."""
+    best = 0.0  # only depths inside count: a face the point lies outside of ends that part at once
+    for p in range(lo, hi):
+        worst = np.inf
+        for f in range(part_start[p], part_start[p + 1]):
+            d = plane_b[f] - (plane_n[f, 0] * x0 + plane_n[f, 1] * x1 + plane_n[f, 2] * x2)
+            if d < worst:
+                worst = d
+                if worst <= best:
+                    break  # this part cannot beat the best one
+        if worst > best:
+            best = worst
+    return best
+
+
 @njit
 def _inside_depth_kernel(X, plane_n, plane_b, part_start, part_lo, part_hi, per):
     """Point ``i`` is tested against parts ``part_lo[b] : part_hi[b]``, ``b = i // per`` (blocks of ``per``
@@ -263,18 +282,25 @@ def _inside_depth_kernel(X, plane_n, plane_b, part_start, part_lo, part_hi, per)
     out = np.empty(X.shape[0])
     for i in range(X.shape[0]):
         b = i // per
-        best = 0.0  # only depths inside count: a face the point lies outside of ends that part at once
-        for p in range(part_lo[b], part_hi[b]):
-            worst = np.inf
-            for f in range(part_start[p], part_start[p + 1]):
-                d = plane_b[f] - (plane_n[f, 0] * X[i, 0] + plane_n[f, 1] * X[i, 1] + plane_n[f, 2] * X[i, 2])
-                if d < worst:
-                    worst = d
-                    if worst <= best:
-                        break  # this part cannot beat the best one
-            if worst > best:
-                best = worst
-        out[i] = best
+        out[i] = _point_depth(X[i, 0], X[i, 1], X[i, 2], plane_n, plane_b, part_start, part_lo[b], part_hi[b])
+    return out
+
+
+@njit
+def _finger_depth_kernel(T, S, plane_n, plane_b, part_start, part_lo, part_hi):
+    """(m,) deepest of the samples ``S`` (s, 3) (TCP frame) inside the object for poses ``T`` (m, 4, 4)
+    (object frame); pose ``k`` is tested against parts ``part_lo[k] : part_hi[k]``."""
+    out = np.empty(T.shape[0])
+    for k in range(T.shape[0]):
+        best = 0.0
+        for s in range(S.shape[0]):
+            x = np.empty(3)
+            for i in range(3):
+                x[i] = (T[k, i, 0] * S[s, 0] + T[k, i, 1] * S[s, 1] + T[k, i, 2] * S[s, 2]) + T[k, i, 3]
+            d = _point_depth(x[0], x[1], x[2], plane_n, plane_b, part_start, part_lo[k], part_hi[k])
+            if d > best:
+                best = d
+        out[k] = best
     return out
 
 
@@ -286,11 +312,8 @@ def finger_penetration(model: "ContactModel | ContactSet", T_obj_tcp: np.ndarray
     pads = pads or pad_geometry()
     cs = model if isinstance(model, ContactSet) else ContactSet.of([model])
     which = np.zeros(len(T_obj_tcp), np.int64) if which is None else np.asarray(which, np.int64)
-    S = pads.finger_samples
-    X = np.einsum("mij,sj->msi", T_obj_tcp[:, :3, :3], S) + T_obj_tcp[:, None, :3, 3]
-    d = _inside_depth_kernel(np.ascontiguousarray(X.reshape(-1, 3)), cs.plane_n, cs.plane_b, cs.part_start,
-                             cs.parts_of[which], cs.parts_of[which + 1], len(S))
-    return d.reshape(len(T_obj_tcp), -1).max(axis=1)
+    return _finger_depth_kernel(np.ascontiguousarray(T_obj_tcp, float), np.ascontiguousarray(pads.finger_samples, float),
+                                cs.plane_n, cs.plane_b, cs.part_start, cs.parts_of[which], cs.parts_of[which + 1])
 
 
 def pad_contacts(model: "ContactModel | ContactSet", T_obj_tcp: np.ndarray, opening: np.ndarray,
@@ -568,7 +591,7 @@ class KinematicJudge:
         pads = pad_geometry()
         th = ContactThresholds.of(cfg)
         objs, k_of = ([obj], None) if object_id is None else (obj, np.asarray(object_id)[e])
-        T = np.linalg.inv(T_world_obj[e]) @ T_world_tcp[e]  # TCP poses in the object frame
+        T = invert(T_world_obj[e]) @ T_world_tcp[e]  # T_obj_tcp: TCP poses in the object frame
         f = first[e]
         names = tuple(ob.name for ob in objs)
         cset = self._contact_sets.get(names)
@@ -577,9 +600,10 @@ class KinematicJudge:
         if f.any():
             pen = finger_penetration(cset, T[f], pads, which=None if k_of is None else k_of[f])
             self.penetration[e[f]] = pen
-            inside = e[f][pen > th.max_penetration]
-            self.decided[inside] = True  # fails: ok stays False
-            keep = ~np.isin(e, inside)
+            deep = np.flatnonzero(f)[pen > th.max_penetration]  # positions in e
+            self.decided[e[deep]] = True  # fails: ok stays False
+            keep = np.ones(e.size, bool)
+            keep[deep] = False
             e, T = e[keep], T[keep]
             k_of = None if k_of is None else k_of[keep]
             if e.size == 0:

@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from karl.geometry.jit import njit
+from karl.geometry.jit import njit, njit_helper
 
 OBS_TERMS: tuple[tuple[str, int], ...] = (
     ("P_g", 12),
@@ -98,10 +98,32 @@ def build_observation(
     if layout == 2:
         if pos_sigma3 is None or lost_time is None:
             raise ValueError("observation layout 2 needs pos_sigma3 and lost_time")
-        sig = np.nan_to_num(np.asarray(pos_sigma3, float)[rows], nan=1.0, posinf=1.0)
-        out[rows, OBS_DIM] = np.clip(sig, 0.0, 1.0)
-        out[rows, OBS_DIM + 1] = np.clip(np.asarray(lost_time, float)[rows] / LOST_TIME_SCALE, 0.0, 1.0)
+        _uncertainty_rows(out, rows, np.ascontiguousarray(pos_sigma3, float), np.ascontiguousarray(lost_time, float),
+                          OBS_DIM, LOST_TIME_SCALE)
     return out
+
+
+@njit
+def _uncertainty_rows(out, rows, pos_sigma3, lost_time, col, lost_scale):
+    """Layout 2's two values: the EKF's 3σ radius (m; NaN or +inf → 1) and the time since the last fresh
+    pose / ``lost_scale``, each clipped to [0, 1]."""
+    for r in range(rows.shape[0]):
+        e = rows[r]
+        sig = pos_sigma3[e]
+        if np.isnan(sig) or sig == np.inf:
+            sig = 1.0
+        out[e, col] = _clip01(sig)
+        out[e, col + 1] = _clip01(lost_time[e] / lost_scale)
+
+
+@njit_helper
+def _clip01(v):
+    """``np.clip(v, 0, 1)`` of one float (NaN stays NaN)."""
+    if v < 0.0:
+        return 0.0
+    if v > 1.0:
+        return 1.0
+    return v
 
 
 @njit
