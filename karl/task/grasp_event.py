@@ -103,6 +103,9 @@ class ContactModel:
     plane_n: np.ndarray
     plane_b: np.ndarray
     part_start: np.ndarray
+    #: Each convex part's bounding sphere (centre (P, 3), radius (P,)): a point outside it is outside the part.
+    part_center: np.ndarray
+    part_radius: np.ndarray
     #: The samples bucketed in cubes of :data:`CONTACT_CELL` (:func:`contact_cells`): cell ``c`` holds
     #: samples ``cell_points[cell_start[c] : cell_start[c + 1]]`` (ascending), all within
     #: ``cell_radius[c]`` of ``cell_center[c]``.
@@ -178,14 +181,19 @@ def contact_model(obj, spacing: float = CONTACT_SPACING) -> ContactModel:
     if key in _MODELS:
         return _MODELS[key]
     meshes = _part_meshes(obj)
-    ns, bs, start = [], [], [0]
+    ns, bs, start, centers, radii = [], [], [0], [], []
     for m in meshes:
         h = m.convex_hull
         n = np.asarray(h.face_normals, float)
         ns.append(n)
         bs.append(np.einsum("ij,ij->i", n, h.vertices[h.faces[:, 0]]))
         start.append(start[-1] + len(n))
+        V = np.asarray(h.vertices, float)
+        c = 0.5 * (V.min(axis=0) + V.max(axis=0))
+        centers.append(c)
+        radii.append(float(np.linalg.norm(V - c, axis=1).max()) * (1.0 + 1e-9) + 1e-12)  # rounding-safe
     plane_n, plane_b, part_start = np.concatenate(ns), np.concatenate(bs), np.asarray(start, np.int64)
+    part_center, part_radius = np.ascontiguousarray(centers, float), np.asarray(radii, float)
     pts, nrm = [], []
     level = logging.getLogger("trimesh").level
     logging.getLogger("trimesh").setLevel(logging.ERROR)  # "only got k/n samples" is the spacing at work
@@ -198,9 +206,9 @@ def contact_model(obj, spacing: float = CONTACT_SPACING) -> ContactModel:
     finally:
         logging.getLogger("trimesh").setLevel(level)
     P, N = np.concatenate(pts), np.concatenate(nrm)
-    keep = _inside_depth(P, plane_n, plane_b, part_start) < 1e-3  # faces between parts are not surface
+    keep = _inside_depth(P, plane_n, plane_b, part_start, part_center, part_radius) < 1e-3  # not surface
     P, N = np.ascontiguousarray(P[keep]), np.ascontiguousarray(N[keep])
-    model = ContactModel(P, N, plane_n, plane_b, part_start, *contact_cells(P))
+    model = ContactModel(P, N, plane_n, plane_b, part_start, part_center, part_radius, *contact_cells(P))
     _MODELS[key] = model
     return model
 
@@ -247,22 +255,26 @@ def _pad_z(pads: PadGeometry, opening: np.ndarray) -> np.ndarray:
     return pads.z_open + (pads.z_closed - pads.z_open) * f
 
 
-def _inside_depth(X, plane_n, plane_b, part_start) -> np.ndarray:
+def _inside_depth(X, plane_n, plane_b, part_start, part_center, part_radius) -> np.ndarray:
     """Depth (m) of points ``X`` (k, 3) inside the object, clipped at 0:
     ``max(0, max_p min_{f ∈ p} (b_f − n_f · x))`` over the convex parts ``p`` (0 outside or on the surface)."""
     X = np.ascontiguousarray(X, float)
     part_start = np.asarray(part_start, np.int64)
     return _inside_depth_kernel(X, np.ascontiguousarray(plane_n, float), np.ascontiguousarray(plane_b, float),
-                                part_start, np.zeros(1, np.int64), np.array([len(part_start) - 1], np.int64),
-                                max(len(X), 1))
+                                part_start, np.ascontiguousarray(part_center, float), np.asarray(part_radius, float),
+                                np.zeros(1, np.int64), np.array([len(part_start) - 1], np.int64), max(len(X), 1))
 
 
 @njit_helper
-def _point_depth(x0, x1, x2, plane_n, plane_b, part_start, lo, hi):
+def _point_depth(x0, x1, x2, plane_n, plane_b, part_start, part_c, part_r, lo, hi):
     """Depth (m, ≥ 0) of the point ``(x0, x1, x2)`` inside parts ``lo : hi``: the deepest part's
-    ``min_f (b_f − n_f · x)``, 0 outside them all."""
+    ``min_f (b_f − n_f · x)``, 0 outside them all.  A part whose bounding sphere (``part_c``, ``part_r``)
+    the point lies outside of is skipped: its depth there is negative."""
     best = 0.0  # only depths inside count: a face the point lies outside of ends that part at once
     for p in range(lo, hi):
+        c0, c1, c2 = x0 - part_c[p, 0], x1 - part_c[p, 1], x2 - part_c[p, 2]
+        if c0 * c0 + c1 * c1 + c2 * c2 > part_r[p] * part_r[p]:
+            continue
         worst = np.inf
         for f in range(part_start[p], part_start[p + 1]):
             d = plane_b[f] - (plane_n[f, 0] * x0 + plane_n[f, 1] * x1 + plane_n[f, 2] * x2)
@@ -276,28 +288,30 @@ def _point_depth(x0, x1, x2, plane_n, plane_b, part_start, lo, hi):
 
 
 @njit
-def _inside_depth_kernel(X, plane_n, plane_b, part_start, part_lo, part_hi, per):
+def _inside_depth_kernel(X, plane_n, plane_b, part_start, part_c, part_r, part_lo, part_hi, per):
     """Point ``i`` is tested against parts ``part_lo[b] : part_hi[b]``, ``b = i // per`` (blocks of ``per``
     points, one object each)."""
     out = np.empty(X.shape[0])
     for i in range(X.shape[0]):
         b = i // per
-        out[i] = _point_depth(X[i, 0], X[i, 1], X[i, 2], plane_n, plane_b, part_start, part_lo[b], part_hi[b])
+        out[i] = _point_depth(X[i, 0], X[i, 1], X[i, 2], plane_n, plane_b, part_start, part_c, part_r, part_lo[b],
+                              part_hi[b])
     return out
 
 
 @njit
-def _finger_depth_kernel(T, S, plane_n, plane_b, part_start, part_lo, part_hi):
+def _finger_depth_kernel(T, S, plane_n, plane_b, part_start, part_c, part_r, part_lo, part_hi):
     """(m,) deepest of the samples ``S`` (s, 3) (TCP frame) inside the object for poses ``T`` (m, 4, 4)
     (object frame); pose ``k`` is tested against parts ``part_lo[k] : part_hi[k]``."""
     out = np.empty(T.shape[0])
     for k in range(T.shape[0]):
         best = 0.0
         for s in range(S.shape[0]):
-            x = np.empty(3)
-            for i in range(3):
-                x[i] = (T[k, i, 0] * S[s, 0] + T[k, i, 1] * S[s, 1] + T[k, i, 2] * S[s, 2]) + T[k, i, 3]
-            d = _point_depth(x[0], x[1], x[2], plane_n, plane_b, part_start, part_lo[k], part_hi[k])
+            s0, s1, s2 = S[s, 0], S[s, 1], S[s, 2]
+            x0 = (T[k, 0, 0] * s0 + T[k, 0, 1] * s1 + T[k, 0, 2] * s2) + T[k, 0, 3]
+            x1 = (T[k, 1, 0] * s0 + T[k, 1, 1] * s1 + T[k, 1, 2] * s2) + T[k, 1, 3]
+            x2 = (T[k, 2, 0] * s0 + T[k, 2, 1] * s1 + T[k, 2, 2] * s2) + T[k, 2, 3]
+            d = _point_depth(x0, x1, x2, plane_n, plane_b, part_start, part_c, part_r, part_lo[k], part_hi[k])
             if d > best:
                 best = d
         out[k] = best
@@ -313,7 +327,8 @@ def finger_penetration(model: "ContactModel | ContactSet", T_obj_tcp: np.ndarray
     cs = model if isinstance(model, ContactSet) else ContactSet.of([model])
     which = np.zeros(len(T_obj_tcp), np.int64) if which is None else np.asarray(which, np.int64)
     return _finger_depth_kernel(np.ascontiguousarray(T_obj_tcp, float), np.ascontiguousarray(pads.finger_samples, float),
-                                cs.plane_n, cs.plane_b, cs.part_start, cs.parts_of[which], cs.parts_of[which + 1])
+                                cs.plane_n, cs.plane_b, cs.part_start, cs.part_center, cs.part_radius,
+                                cs.parts_of[which], cs.parts_of[which + 1])
 
 
 def pad_contacts(model: "ContactModel | ContactSet", T_obj_tcp: np.ndarray, opening: np.ndarray,
@@ -356,6 +371,8 @@ class ContactSet:
     plane_b: np.ndarray
     part_start: np.ndarray
     parts_of: np.ndarray
+    part_center: np.ndarray
+    part_radius: np.ndarray
 
     @classmethod
     def of(cls, models: Sequence[ContactModel]) -> "ContactSet":
@@ -378,6 +395,8 @@ class ContactSet:
             np.concatenate([m.part_start[:-1] + n_planes[k] for k, m in enumerate(models)]
                            + [[n_planes[-1]]]).astype(np.int64),
             np.cumsum([0] + [len(m.part_start) - 1 for m in models]).astype(np.int64),
+            np.ascontiguousarray(np.concatenate([m.part_center for m in models]), float),
+            np.concatenate([m.part_radius for m in models]).astype(float),
         )
         _SETS[key] = (models, out)  # the models are kept so their ids stay theirs
         return out
