@@ -555,3 +555,11 @@ def test_pad_contacts_over_cells_match_every_sample_for_several_objects_in_one_c
     for k, model in enumerate(models):
         np.testing.assert_array_equal(pen[which == k], finger_penetration(model, T[which == k], pads))
     assert 0.0 < (pen > 0).mean() < 1.0
+    # ... and what every face of every part gives (the kernel skips parts by their bounding spheres)
+    for e in range(m):
+        model = models[which[e]]
+        X = pads.finger_samples @ T[e, :3, :3].T + T[e, :3, 3]
+        D = model.plane_b[None, :] - X @ model.plane_n.T  # (samples, faces)
+        ps = model.part_start
+        depth = np.max([D[:, ps[p]: ps[p + 1]].min(axis=1) for p in range(len(ps) - 1)], axis=0)
+        assert abs(pen[e] - max(0.0, depth.max())) < 1e-12
