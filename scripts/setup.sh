@@ -8,5 +8,6 @@ if [ ! -x .venv/bin/python ]; then
 fi
 .venv/bin/python -m pip install -q --upgrade pip
 # The CPU build of torch first: an unpinned torch would pull a multi-GB CUDA build.
-.venv/bin/python -m pip install -q "torch==2.13.0"
-.venv/bin/python -m pip install -q -e ".[test]"
+# Every other package at the version the shipped policies and tables were made with (scripts/constraints.txt).
+.venv/bin/python -m pip install -q -c scripts/constraints.txt "torch==2.13.0"
+.venv/bin/python -m pip install -q -c scripts/constraints.txt -e ".[test]"

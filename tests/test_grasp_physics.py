@@ -355,3 +355,21 @@ def test_grasp_judge_config_is_validated():
 
     with pytest.raises(ConfigError, match="missing key"):
         from_dict(GraspJudgeConfig, {"lift_height": 0.1, "min_rise": 0.07, "hold_time": 1.0})
+
+
+def test_finger_contact_summary_reads_pads_count_and_depth():
+    """The one-pass contact reader behind the release rule, the pad count and the start penetration:
+    only finger–object pairs count (either order), pads are told apart, depth = max(0, −dist), and a
+    non-finite depth reads as inf (a blown-up start fails the judge)."""
+    from karl.sim.grasp_physics import _finger_contact_summary
+
+    is_finger = np.array([False, True, True, True, False, False])  # geoms 1, 2 pads; 3 a finger back
+    is_obj = np.array([False, False, False, False, True, True])  # geoms 4, 5 the object
+    pad_of = np.array([-1, 0, 1, -1, -1, -1])
+    geom = np.array([[0, 4], [4, 1], [3, 5], [1, 2], [2, 5], [9, 9]], np.int32)  # last row beyond n
+    dist = np.array([-0.05, -0.002, 0.001, -0.03, -0.004, np.nan])
+    assert _finger_contact_summary(geom, dist, 5, is_finger, is_obj, pad_of) == (True, True, 3, 0.004)
+    assert _finger_contact_summary(geom, dist, 3, is_finger, is_obj, pad_of) == (True, False, 2, 0.002)
+    assert _finger_contact_summary(geom, dist, 1, is_finger, is_obj, pad_of) == (False, False, 0, 0.0)
+    dist[2] = np.inf
+    assert _finger_contact_summary(geom, dist, 3, is_finger, is_obj, pad_of) == (True, False, 2, np.inf)

@@ -234,3 +234,23 @@ def test_provenance_of_this_checkout():
     if (Path(prov.__file__).parents[2] / ".git").exists():
         assert len(p["git_commit"]) == 40 and isinstance(p["git_dirty"], bool)
     assert prov.check_provenance(p, 2) is None and "layout 2" in prov.check_provenance(p, 1)
+
+
+def test_actions_do_not_depend_on_the_callers_torch_thread_count():
+    """``act`` runs on one torch thread whatever the caller set, so a deterministic evaluation gives the
+    same actions on a 2-core and a 16-core machine (the matrix products split with the thread count)."""
+    from karl.control.policy import INFERENCE_THREADS
+
+    pol = KarlPolicy.load(policy_path("karl"))
+    obs = np.random.default_rng(3).normal(size=(300, pol.obs_mean.shape[0]))
+    before = torch.get_num_threads()
+    try:
+        acts = []
+        for threads in (2, 1, 3):
+            torch.set_num_threads(threads)
+            acts.append(pol.act(obs))
+            assert torch.get_num_threads() == INFERENCE_THREADS == 1
+        assert acts[0].shape == (300, 7) and np.abs(acts[0]).max() <= 1.0
+        assert np.array_equal(acts[0], acts[1]) and np.array_equal(acts[0], acts[2])
+    finally:
+        torch.set_num_threads(before)

@@ -194,6 +194,14 @@ def resave_policy_file(path: Path, dest: Path | None = None, *, recorded_at: str
     return dest
 
 
+#: torch intra-op threads for :meth:`KarlPolicy.act`.  One: the matrix products split differently with
+#: the thread count, so the same observations gave actions differing in their last bits between 1 and 2
+#: threads (5 of 30 random batches of 1–500 rows, this machine), and a deterministic evaluation would
+#: change with the machine's core count; one thread also keeps the small MLP from contending with the
+#: env's collision worker for the cores (2 threads under load: 8–13 ms per 128-row forward pass, 1: 1.4 ms).
+INFERENCE_THREADS = 1
+
+
 @dataclass
 class KarlPolicy:
     """A loaded policy: normalises observations and returns deterministic actions."""
@@ -241,7 +249,14 @@ class KarlPolicy:
         return np.clip(z, -self.clip_obs, self.clip_obs).astype(np.float32)
 
     def act(self, obs: np.ndarray) -> np.ndarray:
-        """Deterministic actions (N, 7) in [−1, 1] for raw observations (N, obs_dim)."""
+        """Deterministic actions (N, 7) in [−1, 1] for raw observations (N, obs_dim).
+
+        Runs on :data:`INFERENCE_THREADS` torch thread(s): the first call sets torch's intra-op thread
+        count process-wide (``torch.set_num_threads``; restoring it after every call costs more than
+        the forward pass), so the actions, and every evaluation built on them, do not depend on the
+        host's core count."""
+        if torch.get_num_threads() != INFERENCE_THREADS:
+            torch.set_num_threads(INFERENCE_THREADS)
         with torch.no_grad():
             x = torch.as_tensor(self.normalize(np.atleast_2d(obs)))
             a = self.net._predict(x, deterministic=True).numpy()

@@ -61,7 +61,7 @@ import numpy as np
 
 from karl.errors import UnknownNameError
 from karl.geometry import quat_to_mat
-from karl.geometry.jit import mat_to_quat_batch
+from karl.geometry.jit import mat_to_quat_batch, njit
 from karl.objects.spec import ObjectSpec
 from karl.sim.config import RobotConfig, SceneConfig, load_robot_config
 from karl.sim.kinematics import dh_fk
@@ -219,8 +219,6 @@ RELEASE_RULES = ("both_pads", "first_touch")
 #: What moves the gripper in physics (see :class:`GraspPhysics`).
 WORLDS = ("arm", "hand")
 
-_EMPTY_I = np.zeros(0, int)
-_EMPTY_F = np.zeros(0)
 
 
 def _as_slice(idx: np.ndarray) -> slice | np.ndarray:
@@ -231,8 +229,9 @@ def _as_slice(idx: np.ndarray) -> slice | np.ndarray:
     return idx
 
 
-#: One per-substep write of a drive: ``array[selector] = values[k]`` before substep ``k``.
-_Write = tuple[np.ndarray, "slice | np.ndarray", np.ndarray]
+#: One per-substep write of a drive: ``data.<field>[selector] = values[k]`` before substep ``k``
+#: (field ``"ctrl"``, ``"qpos"`` or ``"qvel"``).
+_Write = tuple[str, "slice | np.ndarray", np.ndarray]
 
 
 def _vee(M: np.ndarray) -> np.ndarray:
@@ -265,7 +264,7 @@ class _ArmDrive:
     def writes(self, d: mujoco.MjData, q0: np.ndarray, q1: np.ndarray, n: int, dt: float) -> list[_Write]:
         """The servo targets (n, 6) rad of ``n`` substeps of ``dt`` s from target ``q0`` to ``q1``."""
         dq = q1 - q0
-        return [(d.ctrl, self._ctrl, q0 + np.outer(np.arange(1, n + 1) / n, dq) + self._ff * dq / (n * dt))]
+        return [("ctrl", self._ctrl, q0 + np.outer(np.arange(1, n + 1) / n, dq) + self._ff * dq / (n * dt))]
 
     def joints(self, d: mujoco.MjData, q_cmd: np.ndarray) -> np.ndarray:
         """(6,) rad, the physics arm's joint angles."""
@@ -322,13 +321,13 @@ class _HandDrive:
         v = (T[1:, :3, 3] - T[:-1, :3, 3]) / dt
         w_body = _vee(np.swapaxes(R[:-1], 1, 2) @ R[1:]) / dt  # R_kᵀ R_{k+1}
         qpos = np.concatenate([T[:-1, :3, 3], mat_to_quat_batch(T[:-1])], axis=1)
-        return [(d.qpos, self._qpos, qpos), (d.qvel, self._qvel, np.concatenate([v, w_body], axis=1))]
+        return [("qpos", self._qpos, qpos), ("qvel", self._qvel, np.concatenate([v, w_body], axis=1))]
 
     def start(self, d: mujoco.MjData, q: np.ndarray, qvel: np.ndarray) -> None:
         """Hand on the flange pose of ``q`` (6,) rad, moving as the flange does at ``qvel`` (6,) rad/s."""
         h = 1e-4  # s, difference step of the velocity
-        for arr, sel, vals in self._hand_writes(d, self.flange_poses(np.stack([q, q + h * qvel])), h):
-            arr[sel] = vals[0]
+        for field, sel, vals in self._hand_writes(d, self.flange_poses(np.stack([q, q + h * qvel])), h):
+            getattr(d, field)[sel] = vals[0]
 
     def writes(self, d: mujoco.MjData, q0: np.ndarray, q1: np.ndarray, n: int, dt: float) -> list[_Write]:
         """The hand's free-joint state at the start of each of ``n`` substeps of ``dt`` s, the joints moving
@@ -394,6 +393,7 @@ class GraspPhysics:
         fj = np.array([mujoco.mj_name2id(m, J.mjOBJ_JOINT, j) for j in FINGER_JOINTS])
         m.jnt_range[fj, 0] = self.slide_open
         m.actuator_ctrlrange[info.gripper_actuators, 0] = self.slide_open
+        self._dt = float(m.opt.timestep)
         self._drive = _HandDrive(m, self.cfg) if hand else _ArmDrive(m, info)
         self._grip_ctrl = _as_slice(info.gripper_actuators)
         self._gripper_base = mujoco.mj_name2id(m, J.mjOBJ_BODY, "gripper_base")
@@ -406,7 +406,7 @@ class GraspPhysics:
     @property
     def dt(self) -> float:
         """Physics timestep (s)."""
-        return float(self.model.opt.timestep)
+        return self._dt
 
     @property
     def closing_time(self) -> float:
@@ -522,19 +522,30 @@ class GraspSession:
         slide = self._slide_cmd + sign * ph.slide_rate * dt * np.arange(1, n + 1)
         slide = np.clip(slide, ph.slide_open, ph.slide_closed)
         self._slide_cmd = float(slide[-1])
-        writes = [*ph._drive.writes(d, self._q_target, q_next, n, dt), (d.ctrl, ph._grip_ctrl, slide)]
+        # ctrl as whole rows (n, nu), one write per substep; mj_step never changes ctrl, so the entries no
+        # drive writes keep their values
+        ctrl = np.repeat(d.ctrl[None], n, axis=0)
+        ctrl[:, ph._grip_ctrl] = slide[:, None]
+        state_writes = []
+        for field, sel, vals in ph._drive.writes(d, self._q_target, q_next, n, dt):
+            if field == "ctrl":
+                ctrl[:, sel] = vals
+            else:
+                state_writes.append((getattr(d, field), sel, vals))
+        d_ctrl = d.ctrl
         obj_pos, obj_quat = d.qpos[oa : oa + 3], d.qpos[oa + 3 : oa + 7]
         obj_vel = d.qvel[od : od + 6]
         if carry:
             vel6 = np.concatenate([v_lin, w_body])
+            pos = p0 + (np.arange(n) / n)[:, None] * dp  # substep k starts at fraction k / n of the way
         for k in range(n):
-            for arr, sel, vals in writes:
+            d_ctrl[:] = ctrl[k]
+            for arr, sel, vals in state_writes:
                 arr[sel] = vals[k]
             if carry:
-                f = k / n
-                obj_pos[:] = p0 + f * dp
+                obj_pos[:] = pos[k]
                 qk[:] = q0
-                mujoco.mju_quatIntegrate(qk, r_local, f)
+                mujoco.mju_quatIntegrate(qk, r_local, k / n)
                 obj_quat[:] = qk
                 obj_vel[:] = vel6
             mujoco.mj_step(m, d)
@@ -556,7 +567,7 @@ class GraspSession:
         """The session's current :class:`GraspState`."""
         ph, d, info = self.physics, self.data, self.physics.info
         oa = info.object_qpos_adr
-        finite = bool(np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all() and np.isfinite(d.act).all())
+        finite = _all_finite(d.qpos, d.qvel, d.act)
         T_obj = np.full((4, 4), np.nan)
         if finite:
             quat = d.qpos[oa + 3 : oa + 7] / np.linalg.norm(d.qpos[oa + 3 : oa + 7])
@@ -595,38 +606,73 @@ class GraspSession:
     def _warnings(self) -> np.ndarray:
         return np.array(self.data.warning.number, copy=True)
 
-    def _finger_object_contacts(self) -> tuple[np.ndarray, np.ndarray]:
-        """Finger geom (pad or back) and depth (m, > 0 = penetration) of each finger–object contact."""
-        n = self.data.ncon
+    def _finger_contacts(self) -> tuple[bool, bool, int, float]:
+        """Of the finger–object contacts (a finger geom, pad or back, against an object geom): whether
+        pad 0 and pad 1 are among them, how many there are, and the deepest penetration (m; 0 when
+        there are none, inf when a depth is not finite)."""
+        d, ph = self.data, self.physics
+        n = d.ncon
         if n == 0:
-            return _EMPTY_I, _EMPTY_F
-        g = self.data.contact.geom[:n]
-        ph = self.physics
-        fin, obj = ph._geom_is_finger[g], ph._geom_is_obj[g]
-        a, b = fin[:, 0] & obj[:, 1], fin[:, 1] & obj[:, 0]
-        sel = a | b
-        if not sel.any():
-            return _EMPTY_I, _EMPTY_F
-        geom = np.where(a, g[:, 0], g[:, 1])[sel]
-        return geom, -self.data.contact.dist[:n][sel]
+            return False, False, 0, 0.0
+        c = d.contact
+        return _finger_contact_summary(c.geom, c.dist, n, ph._geom_is_finger, ph._geom_is_obj, ph._pad_of_geom)
 
     def _release_now(self) -> bool:
+        p0, p1, count, _ = self._finger_contacts()
         if self.physics.release == "first_touch":
-            return self._finger_object_contacts()[0].size > 0
-        return self._pad_count() == 2
+            return count > 0
+        return p0 and p1
 
     def _finger_penetration(self) -> float:
-        _, depth = self._finger_object_contacts()
-        if depth.size == 0:
-            return 0.0
-        return float(max(0.0, depth.max())) if np.isfinite(depth).all() else float("inf")
+        return self._finger_contacts()[3]
 
     def _pad_count(self) -> int:
-        geom, _ = self._finger_object_contacts()
-        if geom.size == 0:
-            return 0
-        pad = self.physics._pad_of_geom[geom]
-        return int((pad == 0).any()) + int((pad == 1).any())
+        p0, p1, _, _ = self._finger_contacts()
+        return int(p0) + int(p1)
+
+
+@njit
+def _all_finite(a, b, c) -> bool:
+    """Every entry of the 1-D arrays ``a``, ``b`` and ``c`` is finite."""
+    for x in (a, b, c):
+        for k in range(x.shape[0]):
+            if not np.isfinite(x[k]):
+                return False
+    return True
+
+
+@njit
+def _finger_contact_summary(geom, dist, n, is_finger, is_obj, pad_of_geom):
+    """One pass over the first ``n`` contacts (``geom`` (≥ n, 2) geom ids, ``dist`` (≥ n,) m, < 0 =
+    penetration) for the finger–object ones: ``(pad 0 touches, pad 1 touches, count, depth)`` with
+    ``depth`` = max(0, deepest penetration), or inf when a depth is not finite (see
+    :meth:`GraspSession._finger_contacts`)."""
+    p0 = False
+    p1 = False
+    count = 0
+    deep = 0.0
+    finite = True
+    for c in range(n):
+        g0 = geom[c, 0]
+        g1 = geom[c, 1]
+        if is_finger[g0] and is_obj[g1]:
+            f = g0
+        elif is_finger[g1] and is_obj[g0]:
+            f = g1
+        else:
+            continue
+        count += 1
+        depth = -dist[c]
+        if not np.isfinite(depth):
+            finite = False
+        elif depth > deep:
+            deep = depth
+        k = pad_of_geom[f]
+        if k == 0:
+            p0 = True
+        elif k == 1:
+            p1 = True
+    return p0, p1, count, deep if finite else np.inf
 
 
 __all__ = [
