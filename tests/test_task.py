@@ -563,3 +563,56 @@ def test_pad_contacts_over_cells_match_every_sample_for_several_objects_in_one_c
         ps = model.part_start
         depth = np.max([D[:, ps[p]: ps[p + 1]].min(axis=1) for p in range(len(ps) - 1)], axis=0)
         assert abs(pen[e] - max(0.0, depth.max())) < 1e-12
+
+
+def _blackout_starts(cfg, n: int = 12, steps: int = 60, controller=None):
+    """Step ``n`` envs (PBVS, or the arm still with the gripper open) and return each env's blackout as
+    it stands after ``steps`` steps, the visibility per step (steps, n) and each env's distance to its
+    grasp before every step (steps, n), m."""
+    sim = BatchedEnv(n, cfg, seed=5)
+    vis, dist = [], []
+    for _ in range(steps):
+        dist.append(sim.dist.copy())
+        if controller is None:
+            a = np.zeros((n, 7))
+            a[:, 6] = -1
+        else:
+            a = controller.act(sim)
+        sim.step(a)
+        vis.append(sim.visible.copy())
+    return sim, np.array(vis), np.array(dist)
+
+
+def test_approach_triggered_blackout_falls_in_the_approach():
+    """``blackout_trigger = "approach"``: the loss begins at the first step inside ``blackout_start`` at which
+    the open gripper is within the episode's trigger distance of its grasp, or at the window's end; it lasts
+    the episode's drawn time and hides the mask; the time trigger is unchanged."""
+    base = load_env_config().replace(motions={"static": 1.0}, blackout_prob=1.0, blackout_start=[1.0, 2.0],
+                                     blackout_time=[0.5, 0.5], terminate_on_collision=False, episode_time=6.0,
+                                     blackout_trigger="approach")
+    dt = base.dt
+    # always near: every blackout begins on the first step at or after 1 s; never near: at 2 s
+    for d, start in ((50.0, 1.0), (0.0, 2.0)):
+        sim, vis, _ = _blackout_starts(base.replace(blackout_approach=[d, d]))
+        np.testing.assert_allclose(sim.blackout[:, 0], start, atol=1e-9)
+        np.testing.assert_allclose(sim.blackout[:, 1] - sim.blackout[:, 0], 0.5, atol=1e-9)
+        k = int(round(start / dt)) - 1  # step index whose t = start
+        assert not vis[k : k + int(round(0.5 / dt))].any()  # blind for the whole blackout
+    # PBVS approaching: each blackout begins at the first step inside the window with the gripper within the
+    # episode's trigger distance (m) of its grasp, or at the window's end
+    cfg = base.replace(blackout_approach=[0.10, 0.25], blackout_start=[0.5, 4.0], episode_time=8.0)
+    sim, vis, dist = _blackout_starts(cfg, steps=int(round(4.0 / dt)), controller=PBVSController())
+    t0 = sim.blackout[:, 0]
+    assert np.all((t0 >= 0.5 - 1e-9) & (t0 <= 4.0 + 1e-9))
+    triggered = 0
+    for i in range(sim.n):
+        k = int(round(t0[i] / dt)) - 1
+        ks = np.arange(int(round(0.5 / dt)) - 1, k)
+        if t0[i] < 4.0 - 1e-9:
+            triggered += 1
+            assert dist[k, i] <= sim._blackout_dist[i] + 1e-12  # near on the step it began
+        assert np.all(dist[ks, i] > sim._blackout_dist[i])  # and not near on any step before it
+    assert triggered >= sim.n // 2  # PBVS gets within 10-25 cm of most grasps within 4 s
+    assert np.all((sim._blackout_dist >= 0.10) & (sim._blackout_dist <= 0.25))
+    with pytest.raises(Exception, match="blackout trigger"):
+        base.replace(blackout_trigger="sometimes")

@@ -201,5 +201,6 @@ def conditions(cfg: EnvConfig, object_name: str) -> dict[str, Any]:
         if cfg.reacquire == "reregister" else "oracle (calibrated noise), no re-registration",
         "control_hz": cfg.control_hz, "episode_time_s": cfg.episode_time, "workspace": cfg.workspace,
         "motions": dict(cfg.motions), "blackout_prob": cfg.blackout_prob,
+        **({"blackout_trigger": cfg.blackout_trigger} if cfg.blackout_prob > 0 else {}),
         **({"trajectory": cfg.trajectory} if cfg.trajectory else {}),
     }

@@ -76,12 +76,14 @@ def replay_episode(
         obs = sim._obs.copy()
         visible, phase, attempts, recoveries = True, 0, 0, 0
         n_logged = len(sim.closure_log)
-        blackout = sim.blackout[0].tolist()
-        if np.isfinite(blackout[0]):
-            events.append({"t": round(blackout[0], 3), "event": "blackout", "until": round(blackout[1], 3)})
+        blackout_logged = False
         for k in range(cfg.max_steps):
             r = sim.step(controller(sim, obs))
             t = round((k + 1) * cfg.dt, 3)
+            blackout = sim.blackout[0].tolist()  # known from the start, or once an approach triggers it
+            if not blackout_logged and np.isfinite(blackout[0]):
+                blackout_logged = True
+                events.append({"t": round(blackout[0], 3), "event": "blackout", "until": round(blackout[1], 3)})
             if bool(sim.visible[0]) != visible:
                 visible = bool(sim.visible[0])
                 events.append({"t": t, "event": "mask back" if visible else "mask lost"})

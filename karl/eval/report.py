@@ -89,6 +89,7 @@ def run_all(
         res = run_experiment(name, episodes=episodes, seed=seed, n_envs=n_envs, judge=judge, objects=objects,
                              on_progress=on_progress, record_failures=record_failures, max_failures=max_failures)
         res["wall_s"] = time.perf_counter() - t0
+        res["measured"] = measured_stamp()
         _write_json(out / f"{name}.json", res)
         write_csv(out / f"{name}.csv", res["rows"], name)
     if seed_policies:
@@ -174,6 +175,17 @@ def environment() -> dict[str, str]:
     return {"karl": getattr(karl, "__version__", "?"), "mujoco": mujoco.__version__, "torch": torch.__version__,
             "stable_baselines3": stable_baselines3.__version__, "python": platform.python_version(),
             "machine": f"{platform.machine()}, {_cpu_count()} CPU cores"}
+
+
+def measured_stamp() -> dict[str, Any]:
+    """When and from which code a table was measured (a report folder can hold tables of several runs):
+    finish time, git commit and whether the tree had uncommitted changes, MuJoCo's version."""
+    import mujoco
+
+    from karl.control.provenance import git_commit, git_dirty
+
+    return {"finished": time.strftime("%Y-%m-%d %H:%M:%S"), "git_commit": git_commit(), "git_dirty": git_dirty(),
+            "mujoco": mujoco.__version__}
 
 
 def _cpu_count() -> int:
@@ -300,7 +312,16 @@ def conditions_line(res: dict[str, Any]) -> str:
     eps = ", ".join(f"{k}: {v}" for k, v in per_row.items()) if per_row else str(res.get("episodes_per_policy", ""))
     return (f"MuJoCo, {res.get('judge', c.get('judge'))}-judged grasps; perception: {c.get('perception', 'oracle')}; "
             f"arm limits: {c.get('limit_profile', 'cell_safe')}; objects: {objs_s}; episodes per cell: {eps}; "
-            f"seed {res.get('seed')}")
+            f"seed {res.get('seed')}{_measured_note(res)}")
+
+
+def _measured_note(res: dict[str, Any]) -> str:
+    """``; measured <date> at <commit>`` for a table that records it (tables run before the stamp: nothing)."""
+    m = res.get("measured") or {}
+    if not m.get("finished"):
+        return ""
+    commit = (m.get("git_commit") or "?")[:7] + (" + uncommitted changes" if m.get("git_dirty") else "")
+    return f"; measured {m['finished'][:10]} at {commit}"
 
 
 def table_markdown(res: dict[str, Any]) -> list[str]:

@@ -22,6 +22,7 @@ JUDGE_WORLDS = ("arm", "hand")
 CLOSE_RULES = ("contact", "keypoints")
 REACQUIRE = ("reregister", "none")
 LOST_TARGETS = ("grasp", "view")
+BLACKOUT_TRIGGERS = ("time", "approach")
 OBS_LAYOUTS = (1, 2)
 
 
@@ -66,6 +67,12 @@ class EnvConfig:
     blackout_prob: float = 0.0
     blackout_time: tuple[float, float] = (1.0, 3.0)
     blackout_start: tuple[float, float] = (1.0, 4.0)
+    #: When a forced blackout begins: ``"time"``, at a time drawn from ``blackout_start``; ``"approach"``,
+    #: at the first step inside ``blackout_start`` at which the gripper is open and its keypoints are within
+    #: ``d`` m of the selected grasp's (``d`` drawn per episode from ``blackout_approach``), and at
+    #: ``blackout_start[1]`` at the latest, so the loss falls in the approach whatever the method's speed.
+    blackout_trigger: str = "time"
+    blackout_approach: tuple[float, float] = (0.10, 0.25)
     oracle_noise: bool = True
     lost_pose_source: str = "ekf"
     lost_target: str = "grasp"
@@ -128,10 +135,13 @@ class EnvConfig:
         for name in ("settle_time", "hold_time", "tracker_bridge_s"):
             if not getattr(self, name) >= 0:
                 raise ConfigError(f"{name} must be ≥ 0 s (got {getattr(self, name)})")
-        for name in ("blackout_time", "blackout_start"):
+        if self.blackout_trigger not in BLACKOUT_TRIGGERS:
+            raise UnknownNameError("blackout trigger", self.blackout_trigger, BLACKOUT_TRIGGERS)
+        for name in ("blackout_time", "blackout_start", "blackout_approach"):
             lo, hi = getattr(self, name)
             if not 0 <= lo <= hi:
-                raise ConfigError(f"{name} must be an increasing pair of times ≥ 0 s (got {[lo, hi]})")
+                what = "distances ≥ 0 m" if name == "blackout_approach" else "times ≥ 0 s"
+                raise ConfigError(f"{name} must be an increasing pair of {what} (got {[lo, hi]})")
         from karl.sim.config import load_robot_config
 
         load_robot_config().limits(self.limit_profile)  # unknown profile: one-line error

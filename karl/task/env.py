@@ -249,7 +249,10 @@ class BatchedEnv:
         #: the object is then in the hand, told by the fingers, not the camera (the fingers and the
         #: object's nearness often hide it from the wrist camera then).
         self.lost_search_time = np.zeros(n)
-        self.blackout = np.zeros((n, 2))  # start, end (s)
+        self.blackout = np.zeros((n, 2))  # start, end (s); inf while an approach-triggered one is pending
+        self._blackout_pending = np.zeros(n, bool)  # blackout_trigger = "approach": not begun yet
+        self._blackout_dur = np.zeros(n)  # s, its length
+        self._blackout_dist = np.zeros(n)  # m, its trigger distance
         self.motion = ObjectMotion(n, self.workspace, self._rest_heights())
         self.motion_id = np.zeros(n, int)
         self.grasp_idx = np.full(n, -1)
@@ -601,8 +604,15 @@ class BatchedEnv:
         has_bo = b[:, 0] < cfg.blackout_prob
         start = cfg.blackout_start[0] + b[:, 1] * (cfg.blackout_start[1] - cfg.blackout_start[0])
         dur = cfg.blackout_time[0] + b[:, 2] * (cfg.blackout_time[1] - cfg.blackout_time[0])
-        self.blackout[idx, 0] = np.where(has_bo, start, np.inf)
-        self.blackout[idx, 1] = np.where(has_bo, start + dur, np.inf)
+        if cfg.blackout_trigger == "approach":  # begins in the approach (_trigger_blackouts)
+            lo, hi = cfg.blackout_approach
+            self._blackout_pending[idx] = has_bo
+            self._blackout_dur[idx] = dur
+            self._blackout_dist[idx] = lo + b[:, 1] * (hi - lo)
+            self.blackout[idx] = np.inf
+        else:
+            self.blackout[idx, 0] = np.where(has_bo, start, np.inf)
+            self.blackout[idx, 1] = np.where(has_bo, start + dur, np.inf)
         # kinematics + initial registration (oracle; Algorithm 1 starts with the object registered)
         frames = self._frames(idx)
         self.p_tcp_prev[idx] = frames[1][:, :3, 3]
@@ -896,6 +906,8 @@ class BatchedEnv:
     # -- 6. perception
     def _perceive(self, perceive: Perceive | None, frames: tuple, occluded, t: float):
         T_world_cam = frames[2]
+        if self._blackout_pending.any():
+            self._trigger_blackouts(t)
         in_blackout = (t >= self.blackout[:, 0]) & (t < self.blackout[:, 1])
         self.oracle_noise.sample(steps=self.steps)
         if perceive is None:
@@ -918,6 +930,18 @@ class BatchedEnv:
         self.lost_search_time = np.where(has_pose, 0.0, self.lost_search_time + self.cfg.dt * searching)
         self.ever_lost |= ~mask
         return T_meas, mask
+
+    def _trigger_blackouts(self, t: np.ndarray) -> None:
+        """``blackout_trigger = "approach"``: a pending blackout begins now (at ``t`` s) once the episode is
+        inside ``blackout_start`` and the gripper is open with its keypoints within the episode's trigger
+        distance of the selected grasp's (``dist`` of the step before, m), or at ``blackout_start[1]`` s."""
+        lo, hi = self.cfg.blackout_start
+        near = (self.phase == PHASE_OPEN) & (self.dist <= self._blackout_dist)
+        go = self._blackout_pending & (t >= lo - 1e-9) & (near | (t >= hi - 1e-9))
+        if go.any():
+            self.blackout[go, 0] = t[go]
+            self.blackout[go, 1] = t[go] + self._blackout_dur[go]
+            self._blackout_pending[go] = False
 
     # -- 7. estimate
     def _estimate(self, T_meas: np.ndarray, frames: tuple) -> tuple[np.ndarray, np.ndarray]:
