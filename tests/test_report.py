@@ -44,6 +44,11 @@ def test_report_files_tables_and_paper_numbers(report: Path) -> None:
     assert len(rows) == 21 and float(rows[0]["success_ci95_hi"]) >= float(rows[0]["success_pct"])
     md = (report / "report.md").read_text()
     assert "B: success within a time limit" in md and "96.89" in md and "soda can" in md and "kinematic" in md
+    # when and from which code the table was measured (a folder can hold tables of several runs)
+    m = res["measured"]
+    assert m["started"] <= m["finished"] and m["mujoco"] and m["git_dirty"] in (True, False, None)
+    if m["git_commit"]:
+        assert f"; measured {m['finished'][:10]} at {m['git_commit'][:7]}" in md
     png = report / "success_within_time.png"
     assert png.read_bytes()[:8] == PNG and png.stat().st_size > 5000
 

@@ -86,10 +86,12 @@ def run_all(
     _merge_run(out / "run.json", meta)  # conditions that differ from earlier tables in ``out`` fail now
     for name in tables:
         t0 = time.perf_counter()
+        stamp = measured_stamp()  # the code that runs: its commit when the table starts
         res = run_experiment(name, episodes=episodes, seed=seed, n_envs=n_envs, judge=judge, objects=objects,
                              on_progress=on_progress, record_failures=record_failures, max_failures=max_failures)
         res["wall_s"] = time.perf_counter() - t0
-        res["measured"] = measured_stamp()
+        started = stamp.pop("finished")
+        res["measured"] = {**stamp, "started": started, "finished": time.strftime("%Y-%m-%d %H:%M:%S")}
         _write_json(out / f"{name}.json", res)
         write_csv(out / f"{name}.csv", res["rows"], name)
     if seed_policies:
@@ -179,7 +181,8 @@ def environment() -> dict[str, str]:
 
 def measured_stamp() -> dict[str, Any]:
     """When and from which code a table was measured (a report folder can hold tables of several runs):
-    finish time, git commit and whether the tree had uncommitted changes, MuJoCo's version."""
+    the time now (``finished``), git commit and whether the tree had uncommitted changes, MuJoCo's version.
+    :func:`run_all` takes it as a table starts and renames the time ``started``."""
     import mujoco
 
     from karl.control.provenance import git_commit, git_dirty
