@@ -58,6 +58,21 @@ def test_report_rebuilds_from_json_alone(report: Path) -> None:
     (report / "success_within_time.png").unlink()
     write_report(report)
     assert (report / "report.md").is_file() and (report / "success_within_time.png").is_file()
+    assert "measured in more than one run" not in (report / "report.md").read_text()
+
+
+def test_report_says_which_tables_came_from_another_run(report: Path, tmp_path: Path) -> None:
+    """A folder holding tables of two runs (one re-run later) says so, naming the re-run table's date."""
+    import shutil
+
+    mixed = tmp_path / "mixed"
+    shutil.copytree(report, mixed)
+    old = json.loads((mixed / "time-limit.json").read_text())
+    m = old.pop("measured")
+    (mixed / "time-limit-before.json").write_text(json.dumps(old))  # a table of the earlier run: no stamp
+    write_report(mixed)
+    md = (mixed / "report.md").read_text()
+    assert f"measured in more than one run: time-limit {m['finished'][:10]}" in md
 
 
 def test_eval_all_refuses_bad_inputs_before_work(tmp_path: Path) -> None:

@@ -423,6 +423,11 @@ def write_report(out: Path) -> Path:
                   f"{run.get('mujoco')}, torch {run.get('torch')}, SB3 {run.get('stable_baselines3')}, Python "
                   f"{run.get('python')}, {run.get('machine')}; started {run.get('started')}, finished "
                   f"{run.get('finished', '–')}.", ""]
+        restamped = [t for t in order if (tables[t].get("measured") or {}).get("finished")]
+        if restamped and len(restamped) < len(order):
+            lines += ["The tables were measured in more than one run: "
+                      + ", ".join(_measured_note(tables[t])[2:].replace("measured", t, 1) for t in restamped)
+                      + "; the others in the run that started " + str(run.get("started")) + ".", ""]
     if run.get("policies"):
         from karl.control.ship import part_label
 
