@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from karl.control.pbvs import PBVSController
+from karl.errors import UnknownNameError
 from karl.eval.episodes import run_episodes
 from karl.task.config import load_env_config
 from karl.task.env import BatchedEnv
@@ -614,5 +615,10 @@ def test_approach_triggered_blackout_falls_in_the_approach():
         assert np.all(dist[ks, i] > sim._blackout_dist[i])  # and not near on any step before it
     assert triggered >= sim.n // 2  # PBVS gets within 10-25 cm of most grasps within 4 s
     assert np.all((sim._blackout_dist >= 0.10) & (sim._blackout_dist <= 0.25))
-    with pytest.raises(Exception, match="blackout trigger"):
+    # the time trigger: drawn inside blackout_start at reset, whatever the gripper does
+    timed = BatchedEnv(12, cfg.replace(blackout_trigger="time"), seed=5)
+    assert np.all((timed.blackout[:, 0] >= 0.5) & (timed.blackout[:, 0] <= 4.0))
+    np.testing.assert_allclose(timed.blackout[:, 1] - timed.blackout[:, 0], 0.5)
+    assert not timed._blackout_pending.any()
+    with pytest.raises(UnknownNameError, match="blackout trigger"):
         base.replace(blackout_trigger="sometimes")

@@ -318,13 +318,19 @@ def conditions_line(res: dict[str, Any]) -> str:
             f"seed {res.get('seed')}{_measured_note(res)}")
 
 
-def _measured_note(res: dict[str, Any]) -> str:
-    """``; measured <date> at <commit>`` for a table that records it (tables run before the stamp: nothing)."""
+def _measured_when(res: dict[str, Any]) -> str:
+    """``<date> at <commit>`` of a table that records when it was measured; "" for tables run before the stamp."""
     m = res.get("measured") or {}
     if not m.get("finished"):
         return ""
     commit = (m.get("git_commit") or "?")[:7] + (" + uncommitted changes" if m.get("git_dirty") else "")
-    return f"; measured {m['finished'][:10]} at {commit}"
+    return f"{m['finished'][:10]} at {commit}"
+
+
+def _measured_note(res: dict[str, Any]) -> str:
+    """``; measured <date> at <commit>`` for a table that records it, else ""."""
+    when = _measured_when(res)
+    return f"; measured {when}" if when else ""
 
 
 def table_markdown(res: dict[str, Any]) -> list[str]:
@@ -423,11 +429,11 @@ def write_report(out: Path) -> Path:
                   f"{run.get('mujoco')}, torch {run.get('torch')}, SB3 {run.get('stable_baselines3')}, Python "
                   f"{run.get('python')}, {run.get('machine')}; started {run.get('started')}, finished "
                   f"{run.get('finished', '–')}.", ""]
-        restamped = [t for t in order if (tables[t].get("measured") or {}).get("finished")]
+        restamped = [t for t in order if _measured_when(tables[t])]
         if restamped and len(restamped) < len(order):
             lines += ["The tables were measured in more than one run: "
-                      + ", ".join(_measured_note(tables[t])[2:].replace("measured", t, 1) for t in restamped)
-                      + "; the others in the run that started " + str(run.get("started")) + ".", ""]
+                      + ", ".join(f"{t} {_measured_when(tables[t])}" for t in restamped)
+                      + f"; the others in the run that started {run.get('started')}.", ""]
     if run.get("policies"):
         from karl.control.ship import part_label
 

@@ -220,7 +220,6 @@ RELEASE_RULES = ("both_pads", "first_touch")
 WORLDS = ("arm", "hand")
 
 
-
 def _as_slice(idx: np.ndarray) -> slice | np.ndarray:
     """A slice for consecutive indices (cheaper to assign through), else the indices."""
     idx = np.asarray(idx, int)
