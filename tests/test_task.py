@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from karl.control.pbvs import PBVSController
-from karl.errors import UnknownNameError
+from karl.errors import ConfigError, UnknownNameError
 from karl.eval.episodes import run_episodes
 from karl.task.config import load_env_config
 from karl.task.env import BatchedEnv
@@ -584,6 +584,36 @@ def _blackout_starts(cfg, n: int = 12, steps: int = 60, controller=None):
     return sim, np.array(vis), np.array(dist)
 
 
+def test_a_forced_blackout_pauses_the_tracking_failure_clock():
+    """A forced blackout is the experiment's stimulus, not the method's failure: while it hides a static object
+    in view, ``lost_time`` grows but the tracking-failure clock does not, so a 2 s blackout under a 1 s
+    failure rule ends in a re-registration (KARL) and in a tracking failure 1 s after the blackout (EARL)."""
+    base = load_env_config().replace(motions={"static": 1.0}, tracking_failure_after=1.0, object_start="near",
+                                     blackout_prob=1.0, blackout_start=[1.0, 1.0], blackout_time=[2.0, 2.0],
+                                     terminate_on_collision=False, episode_time=6.0)
+    a = np.zeros((4, 7))
+    a[:, 6] = -1.0  # the arm holds still, the gripper open
+    for reacquire, end in (("reregister", None), ("none", 4.0)):
+        sim = BatchedEnv(4, base.replace(reacquire=reacquire), seed=0)
+        t_end = np.full(4, np.nan)
+        for k in range(base.max_steps):
+            r = sim.step(a)
+            t = (k + 1) * base.dt
+            if k == 0:
+                assert sim.has_pose.all()  # in view before the blackout
+            if 1.0 + base.dt < t < 3.0 - 1e-9:
+                assert not sim.visible.any() and np.all(sim.lost_search_time == 0.0)
+                assert np.all(sim.lost_time > 0.0)
+            t_end = np.where(np.isnan(t_end) & r.terminated, t, t_end)
+            if not np.isnan(t_end).any():
+                break
+        if end is None:  # back within the measured re-registration latency, never a tracking failure
+            assert np.all(np.isnan(t_end)) and sim.has_pose.all() and np.all(sim.reacq.recoveries >= 1)
+        else:  # EARL: no re-registration, so the failure comes 1 s after the blackout ended
+            assert np.all(sim.outcome == OUTCOME_TRACKING)
+            np.testing.assert_allclose(t_end, end + base.dt, atol=base.dt + 1e-9)
+
+
 def test_approach_triggered_blackout_falls_in_the_approach():
     """``blackout_trigger = "approach"``: the loss begins at the first step inside ``blackout_start`` at which
     the open gripper is within the episode's trigger distance of its grasp, or at the window's end; it lasts
@@ -622,3 +652,22 @@ def test_approach_triggered_blackout_falls_in_the_approach():
     assert not timed._blackout_pending.any()
     with pytest.raises(UnknownNameError, match="blackout trigger"):
         base.replace(blackout_trigger="sometimes")
+
+
+def test_view_backoff_is_validated_and_moves_the_recovery_view():
+    """``view_backoff`` is checked at load, and while lost the observation's target follows it."""
+    with pytest.raises(ConfigError, match="view_backoff"):
+        load_env_config().replace(view_backoff=[0.3, 2.0, 0.2])
+    base = load_env_config().replace(motions={"static": 1.0}, object_start="near", lost_target="view",
+                                     blackout_prob=1.0, blackout_start=[0.5, 0.5], blackout_time=[2.0, 2.0],
+                                     terminate_on_collision=False, episode_time=2.0)
+    a = np.zeros((3, 7))
+    a[:, 6] = -1.0
+    target = {}
+    for b in (0.1, 0.3):  # 10 and 30 cm, whatever the uncertainty
+        sim = BatchedEnv(3, base.replace(view_backoff=[b, 0.0, b]), seed=0)
+        for _ in range(int(round(1.2 / base.dt))):  # 0.7 s into the blackout, past the tracker's bridge
+            sim.step(a)
+        target[b] = sim.P_o.copy()  # the target's keypoints (world frame, m)
+    shift = np.linalg.norm(target[0.3] - target[0.1], axis=-1)
+    np.testing.assert_allclose(shift, 0.2, atol=1e-6)  # every target keypoint backed off 20 cm further

@@ -76,6 +76,9 @@ class EnvConfig:
     oracle_noise: bool = True
     lost_pose_source: str = "ekf"
     lost_target: str = "grasp"
+    #: ``lost_target = "view"``: the view pose backs off from the selected grasp along its approach axis by
+    #: ``view_backoff[0] + view_backoff[1] · 3σ`` m (3σ: the EKF's position radius), at most ``view_backoff[2]``.
+    view_backoff: tuple[float, float, float] = (0.08, 2.0, 0.25)
     reacquire: str = "reregister"
     tracker_bridge_s: float = 0.3
     max_seeded_attempts: int = 3
@@ -125,6 +128,10 @@ class EnvConfig:
                 f"close_min_alignment is a cosine: it must be in [-1, 1] (got {self.close_min_alignment})")
         if self.lost_target not in LOST_TARGETS:
             raise UnknownNameError("lost target", self.lost_target, LOST_TARGETS)
+        b0, gain, bmax = self.view_backoff
+        if not (0 <= b0 <= bmax <= 1.0 and gain >= 0):
+            raise ConfigError("view_backoff must be [base m, gain on 3σ, max m] with 0 ≤ base ≤ max ≤ 1 and "
+                              f"gain ≥ 0 (got {list(self.view_backoff)})")
         if self.reacquire not in REACQUIRE:
             raise UnknownNameError("re-acquisition mode", self.reacquire, REACQUIRE)
         if self.obs_layout not in OBS_LAYOUTS:

@@ -926,7 +926,9 @@ class BatchedEnv:
         self.visible = mask
         self.has_pose = has_pose
         self.lost_time = np.where(has_pose, 0.0, self.lost_time + self.cfg.dt)
-        searching = (self.phase == PHASE_OPEN) | (self.phase == PHASE_REOPENING)
+        # the tracking-failure clock (karl.task.outcomes): open or reopening, and the object not hidden by a
+        # forced blackout, so the clock measures how long a method takes to get the object back once it can
+        searching = ((self.phase == PHASE_OPEN) | (self.phase == PHASE_REOPENING)) & ~in_blackout
         self.lost_search_time = np.where(has_pose, 0.0, self.lost_search_time + self.cfg.dt * searching)
         self.ever_lost |= ~mask
         return T_meas, mask
@@ -960,15 +962,17 @@ class BatchedEnv:
 
     def _recovery_view(self, P_g: np.ndarray, T_world_tcp: np.ndarray) -> None:
         """While the pose is lost beyond the tracker's bridge, aim the observation at a view pose: the
-        selected grasp backed off along its approach axis (TCP z) by ``b = 8 cm + 2 · 3σ``, ≤ 25 cm, so the
-        wrist camera (looking along the approach) takes in the EKF's uncertain region (KARL §IV-B)."""
+        selected grasp backed off along its approach axis (TCP z) by ``b = b₀ + k · 3σ`` ≤ ``b_max``
+        (``EnvConfig.view_backoff``, by default 8 cm + 2 · 3σ ≤ 25 cm), so the wrist camera (looking along
+        the approach) takes in the EKF's uncertain region (KARL §IV-B)."""
         lost = ~self.has_pose & (self.lost_time > self.cfg.tracker_bridge_s)
         if not lost.any():
             return
         e = np.flatnonzero(lost)
         sigma = np.nan_to_num(self.ekf.pos_sigma3[e], nan=0.25, posinf=0.25)
         T_back = np.tile(np.eye(4), (e.size, 1, 1))
-        T_back[:, 2, 3] = -np.clip(0.08 + 2.0 * sigma, 0.08, 0.25)
+        b0, gain, bmax = self.cfg.view_backoff
+        T_back[:, 2, 3] = -np.clip(b0 + gain * sigma, b0, bmax)
         self.P_o[e], self.dist[e], self.rot_err[e] = grasp_errors(
             self.T_world_obj_est[e], self.T_obj_target[e] @ T_back, self.kp_tcp, P_g[e], T_world_tcp[e]
         )
