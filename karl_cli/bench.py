@@ -131,3 +131,41 @@ def perception_command(
 
     check_seed(seed)
     _show(bench_perception(seed=seed, mask=mask, compare=compare), json_out)  # a bad --mask fails before any work
+
+
+@app.command("losses")
+@handle_errors
+def losses_command(
+    method: Annotated[str, typer.Option(help="Method of the experiment (karl, earl, pbvs, ...).")] = "karl",
+    experiment: Annotated[str, typer.Option(help="Experiment (config/experiments.toml).")] = "tracking-loss",
+    row: Annotated[str, typer.Option(help="Row of the experiment.")] = "tracking loss",
+    name: Annotated[str, typer.Option("--object", help="Object name or set, split evenly (the row's own "
+                                                      "objects if it names them).")] = "builtin",
+    episodes: Annotated[int, typer.Option(help="Episodes per object.")] = 40,
+    seed: Annotated[int, typer.Option(help="Evaluation seed (a tuning seed by default: the tables use "
+                                           "9000).")] = 5000,
+    judge: Annotated[str, typer.Option(help="Grasp judge: physics (as every table) or kinematic.")] = "physics",
+    policy: Annotated[str | None, typer.Option(help="Policy file to run instead of the method's shipped "
+                                                    "one.")] = None,
+    envs: Annotated[int, typer.Option(help="Envs stepped together.")] = 64,
+    json_out: JSON = False,
+) -> None:
+    """Why episodes with a forced tracking loss fail: tracking failures by cause (re-registration under way,
+    object out of view with the estimate off or on), collisions before / during / after the blackout,
+    success per blackout length, motion and object (--json adds one record per episode)."""
+    from pathlib import Path
+
+    from karl.bench.losses import bench_losses
+    from karl.errors import KarlError
+
+    check_counts(episodes=episodes, envs=envs)
+    check_seed(seed)
+    if policy is not None and not Path(policy).is_file():
+        raise KarlError(f"--policy {policy}: no such file (give a policy .pt, e.g. assets/policies/karl.pt)")
+    with console.status(f"running {experiment} / {row} ({method})", spinner="dots") as status:
+        res = bench_losses(method=method, experiment=experiment, row=row, objects=name, episodes=episodes,
+                           seed=seed, judge=judge, policy=Path(policy) if policy else None, n_envs=envs,
+                           on_progress=lambda obj: status.update(f"running {experiment} / {row} ({method}, {obj})"))
+    if not json_out:
+        res.pop("records")
+    _show(res, json_out)

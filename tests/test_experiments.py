@@ -1,6 +1,5 @@
 """The paper's experiments as data (`config/experiments.toml`) and their tables."""
 
-import numpy as np
 import pytest
 
 from karl.errors import ConfigError, UnknownNameError

@@ -14,7 +14,6 @@ from karl.eval.episodes import run_episodes
 from karl.eval.experiments import get_experiment, method_controller
 from karl.eval.failures import failed_episodes, replay_episode
 from karl.eval.report import run_all, write_report
-from karl.task.config import load_env_config
 from karl_cli.main import app
 
 PNG = b"\x89PNG\r\n\x1a\n"

@@ -144,7 +144,6 @@ def test_stage_tails_train_in_order_after_their_stage_and_ship_as_the_final_poli
 
 
 def test_stage_tail_tables_are_validated(tmp_path: Path):
-    from karl.errors import ConfigError
 
     src = (Path(__file__).resolve().parents[1] / "karl/config/curriculum_earl.toml").read_text()
     src = src[:src.index("\ntail = [")] + "\n"  # without the shipped tails

@@ -144,7 +144,6 @@ def write_readme(dest: Path, records: dict[str, dict[str, Any]], extra: str = ""
             for label, e in ev.items():
                 ci = e.get("success_ci95") or [None, None]
                 ci_s = f" [{ci[0]:.1f}, {ci[1]:.1f}]" if ci[0] is not None else ""
-                c = e.get("conditions") or {}
                 med = e.get("median_time_to_grasp_s")
                 lines.append(
                     f"| {label} | {e.get('episodes', '–')} | {e['success_pct']:.1f} %{ci_s} | {e['timeout_pct']:.1f} % "

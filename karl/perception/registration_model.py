@@ -57,7 +57,6 @@ from pathlib import Path
 import numpy as np
 
 from karl.config.schema import builtin_path, check_version, from_dict, read_toml
-from karl.errors import ConfigError
 from karl.geometry.jit import njit
 
 log = logging.getLogger(__name__)

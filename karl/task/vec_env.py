@@ -28,7 +28,7 @@ from karl.sim.collisions import COLLISION_KINDS
 from karl.task.observation import OBS_BOUND, OBS_LAYOUT, obs_dim
 from karl.task.rewards import TERM_NAMES, RewardWeights
 from karl.objects.spec import ObjectSpec
-from karl.task.env import OUTCOME_NAMES, OUTCOME_SUCCESS, BatchedEnv
+from karl.task.env import OUTCOME_NAMES, OUTCOME_SUCCESS
 from karl.task.grasp_event import PHASE_NAMES
 from karl.task.config import EnvConfig
 

@@ -1,0 +1,87 @@
+"""`karl bench losses`: the per-episode records of a tracking-loss row, their causes and tables."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from karl.assets import policy_path
+from karl.bench.losses import CAUSES, bench_losses, collision_timing, summarise_records, tracking_failure_cause
+from karl.control.policy import KarlPolicy
+from karl.eval.episodes import run_episodes
+from karl.eval.experiments import get_experiment, method_controller
+from karl.task.outcomes import OUTCOME_NAMES
+from karl_cli.main import app
+
+
+def _rec(**kw):
+    base = {"object": "soda can", "episode": 0, "outcome": "tracking_failure", "t_end_s": 5.0,
+            "blackout_start_s": 1.0, "blackout_end_s": 3.0, "blackout_length_s": 2.0, "visible": False,
+            "reregistering": False, "registrations": 0, "recoveries": 0, "lost_search_s": 3.05,
+            "ekf_pos_err_m": 0.2, "ekf_sigma3_m": 0.08, "disruptive": False, "spikes": 0, "phase_at_end": 0,
+            "collision_phase": -1}
+    return {**base, **kw}
+
+
+def test_causes_and_collision_timing_follow_their_definitions():
+    assert tracking_failure_cause(_rec(visible=True, reregistering=True)) == "reregistering"
+    assert tracking_failure_cause(_rec(visible=True)) == "in_view_unregistered"
+    assert tracking_failure_cause(_rec(ekf_pos_err_m=0.06)) == "out_of_view_estimate_off"
+    assert tracking_failure_cause(_rec(ekf_pos_err_m=0.04)) == "out_of_view_estimate_on"
+    assert collision_timing(_rec(t_end_s=0.5)) == "before_blackout"
+    assert collision_timing(_rec(t_end_s=2.0)) == "during_blackout"
+    assert collision_timing(_rec(t_end_s=3.0)) == "after_blackout"  # the window is [start, end)
+    assert collision_timing(_rec(blackout_start_s=math.inf, blackout_end_s=math.inf)) == "no_blackout"
+    recs = [_rec(), _rec(outcome="success", blackout_length_s=1.2), _rec(outcome="collision", t_end_s=3.5),
+            _rec(outcome="success", blackout_length_s=2.9, disruptive=True)]
+    s = summarise_records(recs)
+    assert s["episodes"] == 4 and s["outcomes"]["success"]["k"] == 2
+    assert s["tracking_failure_causes"] == {**{c: 0 for c in CAUSES}, "out_of_view_estimate_off": 1}
+    assert s["collision_timing"] == {"after_blackout": 1}
+    assert s["collision_after_blackout_s"]["p50"] == pytest.approx(0.5)
+    assert s["by_blackout_length"]["1-1.5 s"]["success"]["k"] == 1
+    assert s["by_blackout_length"]["2.5-3 s"]["success"]["k"] == 1  # 3 s itself falls in the last bin
+    assert s["by_motion"]["disruptive"]["success"]["n"] == 1
+
+
+def test_a_row_runs_the_tables_episodes_and_records_each_one():
+    """Four KARL episodes of D's loss row on the soda can: the same outcomes as ``run_episodes`` gives for that
+    cell's keys, one record each, every blackout 1–3 s long and begun by 4 s."""
+    res = bench_losses(method="karl", objects="soda can", episodes=4, seed=5000, n_envs=4)
+    recs = res["records"]
+    assert [r["episode"] for r in recs] == [0, 1, 2, 3]
+    exp = get_experiment("tracking-loss")
+    r_i = [r.name for r in exp.rows].index("tracking loss")
+    m = next(m for m in exp.methods if m.name == "karl")
+    ctrl, cfg = method_controller(m, KarlPolicy.load(policy_path("karl")), exp.env_config(exp.rows[r_i], m))
+    direct = run_episodes(ctrl, cfg.replace(judge="physics", object="soda can"), 4, n_envs=4, seed=5000,
+                          row=100 * r_i)
+    assert [r["outcome"] for r in recs] == [OUTCOME_NAMES[int(c)] for c in direct.outcome_codes]
+    for r in recs:
+        if r["t_end_s"] >= 4.0:
+            assert 1.0 - 1e-9 <= r["blackout_start_s"] <= 4.0 + 1e-9
+            assert 1.0 - 1e-9 <= r["blackout_length_s"] <= 3.0 + 1e-9
+            np.testing.assert_allclose(r["blackout_end_s"] - r["blackout_start_s"], r["blackout_length_s"])
+        assert r["ekf_pos_err_m"] >= 0.0 and r["registrations"] >= r["recoveries"] >= 0
+    assert sum(v["k"] for v in res["summary"]["outcomes"].values()) == 4
+
+
+def test_cli_rejects_a_bad_row_and_a_missing_policy_in_one_line():
+    runner = CliRunner()
+    r = runner.invoke(app, ["bench", "losses", "--row", "nope", "--episodes", "1"])
+    assert r.exit_code != 0 and "no row 'nope'" in r.output and "tracking loss" in r.output
+    r = runner.invoke(app, ["bench", "losses", "--policy", "/nonexistent.pt", "--json"])
+    assert r.exit_code != 0 and "no such file" in r.output
+    r = runner.invoke(app, ["bench", "losses", "--episodes", "0"])
+    assert r.exit_code != 0 and "--episodes must be ≥ 1" in r.output
+    assert not any(line.startswith("{") for line in r.output.splitlines())  # nothing half-written
+
+
+def test_cli_json_is_strict_and_holds_one_record_per_episode():
+    r = CliRunner().invoke(app, ["bench", "losses", "--object", "soda can", "--episodes", "2", "--envs", "2",
+                                 "--judge", "kinematic", "--json"])
+    assert r.exit_code == 0, r.output
+    res = json.loads(r.output, parse_constant=lambda c: pytest.fail(f"non-strict JSON constant {c}"))
+    assert len(res["records"]) == 2 and res["summary"]["episodes"] == 2 and res["judge"] == "kinematic"
