@@ -173,3 +173,34 @@ def test_shipped_readme_names_each_parts_training_judge():
     assert [_training_judge("karl", {"stage": 5, "tail": t}) for t in (0, 1, 2)] == ["kinematic", "kinematic", "physics"]
     assert _training_judge("earl", {"stage": 2, "tail": 2}) == "physics"
     assert _training_judge("karl", {"stage": 0, "tail": 3}) == "?" and _training_judge("karl", {"stage": 9}) == "?"
+
+
+def test_archived_runs_keep_every_summary_and_only_the_final_policy(tmp_path: Path):
+    """scripts/archive_runs.sh: the archive holds each part's summary and wall time and the run's final policy
+    alone, and ``final_policy`` names that file in the archive as it does in the run; an unfinished run is
+    skipped."""
+    import subprocess
+
+    from karl.control.train import final_policy
+
+    src = tmp_path / "src"
+    parts = [f"stage{k}" for k in range(6)] + ["stage5/tail", "stage5/tail2"]
+    for run, n in (("karl_s0", len(parts)), ("karl_s1", 3)):  # karl_s1 stopped in stage 2
+        for i, part in enumerate(parts[:n]):
+            d = src / run / part
+            d.mkdir(parents=True)
+            (d / "policy.pt").write_bytes(f"{run} {part}".encode())
+            (d / "summary.json").write_text(json.dumps({"part": i}))
+            (d / "wall.json").write_text("{}")
+            (d / "checkpoint.pt").write_bytes(b"big")
+    root = Path(__file__).resolve().parents[1]
+    r = subprocess.run(["bash", str(root / "scripts" / "archive_runs.sh"), str(src), str(tmp_path / "arch")],
+                       capture_output=True, text=True, cwd=root)
+    assert r.returncode == 0, r.stderr
+    arch = tmp_path / "arch" / "karl_s0"
+    assert sorted(p.relative_to(arch).as_posix() for p in arch.rglob("policy.pt")) == ["stage5/tail2/policy.pt"]
+    assert len(list(arch.rglob("summary.json"))) == len(parts) == len(list(arch.rglob("wall.json")))
+    assert not list(arch.rglob("checkpoint.pt"))
+    assert final_policy(arch, 5) == arch / "stage5" / "tail2" / "policy.pt"
+    assert final_policy(arch, 5).read_bytes() == final_policy(src / "karl_s0", 5).read_bytes()
+    assert not (tmp_path / "arch" / "karl_s1").exists() and "karl_s1 has not finished" in r.stderr

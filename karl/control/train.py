@@ -83,10 +83,12 @@ def finished(part_dir: Path) -> bool:
 
 
 def final_policy(out: Path, stage: int) -> Path:
-    """The policy a run's stage ``stage`` ended with: its last finished tail's (tails finish in order),
-    else the stage's own ``policy.pt``."""
+    """The policy a run's stage ``stage`` ended with: its last finished tail's (tails finish in order, and a
+    part's summary is written after its policy), else the stage's own ``policy.pt``.  Tails are followed by
+    their summaries, so an archive of the run that keeps only the final part's policy
+    (``scripts/archive_runs.sh``) names the same file."""
     k = 0
-    while finished(stage_dir(out, stage, k + 1)):
+    while (stage_dir(out, stage, k + 1) / SUMMARY_FILE).is_file():
         k += 1
     return stage_dir(out, stage, k) / POLICY_FILE
 
