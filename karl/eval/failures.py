@@ -29,7 +29,7 @@ import numpy as np
 
 from karl.task.config import EnvConfig
 from karl.task.env import BatchedEnv
-from karl.task.grasp_event import PHASE_CLOSING, PHASE_NAMES
+from karl.task.grasp_event import PHASE_CLOSING, PHASE_NAMES, PHASE_OPEN, PHASE_REOPENING
 from karl.task.outcomes import OUTCOME_NAMES, OUTCOME_SUCCESS
 
 
@@ -93,10 +93,18 @@ def replay_episode(
             if int(sim.reacq.recoveries[0]) > recoveries:
                 recoveries = int(sim.reacq.recoveries[0])
                 events.append({"t": t, "event": "re-registration succeeded"})
+            was_closing = phase == PHASE_CLOSING
             if int(sim.phase[0]) != phase:
                 phase = int(sim.phase[0])
                 events.append({"t": t, "event": "closure started" if phase == PHASE_CLOSING
                                else f"grasp phase: {PHASE_NAMES[phase]}"})
+            if sim.phys_judge is None and was_closing and phase != PHASE_CLOSING:
+                # the kinematic judge logs no verdicts: read it off the end of closing (held, or reopening;
+                # a closure cut short by the episode's end has none)
+                held = bool(r.terminated[0]) and int(sim.outcome[0]) == OUTCOME_SUCCESS
+                if held or phase != PHASE_OPEN:
+                    events.append({"t": t, "event": "closure judged", "kinematic_ok": phase != PHASE_REOPENING,
+                                   "physics_ok": None})
             for _obj, _ep, kin_ok, phys_ok, reason in sim.closure_log[n_logged:]:
                 events.append({"t": t, "event": "closure judged", "kinematic_ok": kin_ok, "physics_ok": phys_ok,
                                **({"reason": reason} if reason else {})})
