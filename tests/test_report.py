@@ -60,6 +60,31 @@ def test_report_rebuilds_from_json_alone(report: Path) -> None:
     assert "measured in more than one run" not in (report / "report.md").read_text()
 
 
+def test_readme_block_carries_rows_seed_spread_and_shipped_seeds(report: Path, tmp_path: Path) -> None:
+    """The README's generated block: one line per row, the seed spread when the folder has one, and the
+    training seed of every evaluated policy; the text around the markers is kept."""
+    import shutil
+
+    from karl.eval.report import README_BEGIN, README_END, update_readme
+
+    folder = tmp_path / "rep"
+    shutil.copytree(report, folder)
+    spread = {m: {"success_pct": {"mean": mean, "std": std, "n": 3}} for m, mean, std in
+              (("karl", 91.6, 1.04), ("earl", 64.67, 4.83))}
+    (folder / "seeds.json").write_text(json.dumps({"spread": spread}))
+    readme = tmp_path / "README.md"
+    readme.write_text(f"head\n{README_BEGIN}\nold\n{README_END}\ntail\n")
+    update_readme(readme, folder, "rep")
+    text = readme.read_text()
+    assert text.startswith("head\n") and text.endswith("tail\n") and "\nold\n" not in text
+    block = text.split(README_BEGIN)[1].split(README_END)[0]
+    assert block.count("| B | ") == 7
+    assert "| 91.6 ± 1.0 (3 seeds) | 64.7 ± 4.8 (3 seeds) |" in block
+    run = json.loads((folder / "run.json").read_text())
+    karl = next(p for p in run["policies"] if "karl" in p["methods"])
+    assert f"`{Path(karl['file']).name}` training seed {karl['training_seed']}" in block
+
+
 def test_report_says_which_tables_came_from_another_run(report: Path, tmp_path: Path) -> None:
     """A folder holding tables of two runs (one re-run later) says so, naming the re-run table's date."""
     import shutil

@@ -494,6 +494,22 @@ def summary_markdown(out: Path, link: str) -> list[str]:
             paper_s = " / ".join("–" if v is None else f"{v:.1f}" for v in paper) if any(
                 v is not None for v in paper) else "–"
             lines.append(f"| {res['title'].split(':')[0]} | {row} | {s('karl')} | {s('earl')} | {s('pbvs')} | {paper_s} |")
+    if (out / "seeds.json").is_file():
+        spread = json.loads((out / "seeds.json").read_text())["spread"]
+
+        def ms(m: str) -> str:
+            v = spread.get(m, {}).get("success_pct")
+            if not v or v["mean"] is None:
+                return "–"
+            return f"{v['mean']:.1f}" + ("" if v["std"] is None else f" ± {v['std']:.1f}") + f" ({v['n']} seeds)"
+
+        lines.append(f"| seed spread | final-stage distribution, built-in objects: mean ± std over training seeds "
+                     f"| {ms('karl')} | {ms('earl')} | – | – |")
+    shipped = [f"`{Path(p['file']).name}` training seed {p['training_seed']}" for p in run.get("policies", [])
+               if p.get("training_seed") is not None
+               and any(not m.endswith("(seed spread)") for m in p.get("methods", []))]
+    if shipped:
+        lines += ["", "Policies evaluated: " + ", ".join(shipped) + "."]
     lines.append("")
     lines += [f"![{p.stem}]({link}/{p.name})" for p in sorted(out.glob("*.png"))]
     return lines
