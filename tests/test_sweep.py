@@ -23,7 +23,7 @@ def _extra(module: str):
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(300)
+@pytest.mark.timeout(600)  # ran past 300 s beside a two-process evaluation on the 2-core machine
 def test_tiny_sweep_on_a_local_ray_then_resume(tmp_path):
     ray = _extra("ray")
     out = tmp_path / "sweep"
