@@ -386,6 +386,13 @@ def collisions_markdown(cells: list[dict[str, Any]]) -> list[str]:
     return lines
 
 
+def _mean_std(v: dict[str, Any]) -> str:
+    """A seed-spread entry (``mean``, ``std`` in percentage points) as "m ± s"; "–" without a mean."""
+    if v["mean"] is None:
+        return "–"
+    return f"{v['mean']:.1f}" + ("" if v["std"] is None else f" ± {v['std']:.1f}")
+
+
 def seeds_markdown(res: dict[str, Any]) -> list[str]:
     lines = [f"### {res['title']}", "", conditions_line(res), "",
              "| method | policy | success % [95 % CI] | timeout | collision | tracking failure | grasp failure |",
@@ -397,10 +404,7 @@ def seeds_markdown(res: dict[str, Any]) -> list[str]:
               "| method | seeds | success | timeout | collision | tracking failure |", "| --- | --- | --- | --- | --- | --- |"]
     for m, s in res["spread"].items():
         def ms(k: str) -> str:
-            v = s[f"{k}_pct"]
-            if v["mean"] is None:
-                return "–"
-            return f"{v['mean']:.1f}" + ("" if v["std"] is None else f" ± {v['std']:.1f}")
+            return _mean_std(s[f"{k}_pct"])
         lines.append(f"| {m} | {s['success_pct']['n']} | {ms('success')} | {ms('timeout')} | {ms('collision')} "
                      f"| {ms('tracking_failure')} |")
     return lines + [""]
@@ -499,9 +503,7 @@ def summary_markdown(out: Path, link: str) -> list[str]:
 
         def ms(m: str) -> str:
             v = spread.get(m, {}).get("success_pct")
-            if not v or v["mean"] is None:
-                return "–"
-            return f"{v['mean']:.1f}" + ("" if v["std"] is None else f" ± {v['std']:.1f}") + f" ({v['n']} seeds)"
+            return "–" if not v or v["mean"] is None else f"{_mean_std(v)} ({v['n']} seeds)"
 
         lines.append(f"| seed spread | final-stage distribution, built-in objects: mean ± std over training seeds "
                      f"| {ms('karl')} | {ms('earl')} | – | – |")
