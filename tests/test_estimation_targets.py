@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -66,8 +67,12 @@ def test_imm_follows_a_speed_change_better_and_matches_on_steady_motion():
 
 @pytest.mark.parametrize("adaptive", [False, True])
 def test_nees_consistency(adaptive):
-    """Noise matching the configuration: NEES (12 dof) inside the 95 % χ² band on ≥ 90 % of steps."""
+    """Noise matching the configuration: NEES (12 dof) inside the 95 % χ² band on ≥ 90 % of steps.
+
+    The tracks follow the filter's own constant-velocity model (speeds up to about 0.6 m/s), so the
+    coasting prior, which departs from that model on purpose after a gated pose, is switched off."""
     cfg = variant_config(BASE, adaptive, "predict_only")
+    cfg = dataclasses.replace(cfg, loss=dataclasses.replace(cfg.loss, max_speed=math.inf, bound_to_workspace=False))
     rng = np.random.default_rng(11)
     n, steps = 100, 80
     tr, p0, q0 = model_tracks(n, steps, DT, cfg, rng)

@@ -51,6 +51,8 @@ from karl.estimation.model import (
     STATUS_NONE,
     STATUS_REINIT,
     STATUS_STALE,
+    clamp_to_box,
+    decay_excess_speed,
     gate_threshold,
     initial_covariance,
     measurement_noise_diag,
@@ -133,6 +135,12 @@ class BatchedPoseEKF:
         self._z_rej_p = np.zeros((N, 3))  # last gated measurement of the current streak
         self._z_rej_q = np.tile([1.0, 0.0, 0.0, 0.0], (N, 1))
         self._t_rej = np.full(N, np.inf)  # s since it
+        #: Per-env box (N, 3) m, world frame, the coasting mean is kept in (``[loss] bound_to_workspace``,
+        #: :meth:`set_bounds`); unbounded until set.
+        self.lower = np.full((N, 3), -np.inf)
+        self.upper = np.full((N, 3), np.inf)
+        loss = self.cfg.loss
+        self._max_speed, self._excess_tau, self._bounded = loss.max_speed, loss.excess_speed_tau, loss.bound_to_workspace
         self._combined = None
 
     # ------------------------------------------------------------------ helpers
@@ -230,6 +238,16 @@ class BatchedPoseEKF:
         self._has_last[idx] = True
         self._combined = None
 
+    def set_bounds(self, mask_or_indices: ArrayLike | None, lower: ArrayLike, upper: ArrayLike) -> None:
+        """The box (K, 3) or (3,) m, world frame, the selected envs' object moves in: while coasting the
+        predicted position is kept inside it (``[loss] bound_to_workspace``; no effect when False)."""
+        idx = self._index(mask_or_indices)
+        lo = np.broadcast_to(np.asarray(lower, float), (idx.size, 3))
+        hi = np.broadcast_to(np.asarray(upper, float), (idx.size, 3))
+        if np.isnan(lo).any() or np.isnan(hi).any() or (lo > hi).any():
+            raise EstimatorStateError("set_bounds needs lower <= upper (no NaN)")
+        self.lower[idx], self.upper[idx] = lo, hi
+
     def invalidate(self, mask_or_indices: ArrayLike | None) -> None:
         """Mark envs uninitialised (e.g. a new episode with an unknown object pose)."""
         idx = self._index(mask_or_indices)
@@ -262,13 +280,19 @@ class BatchedPoseEKF:
     def predict(self, dt: float) -> None:
         """Propagate all envs by ``dt`` s: ``p ← p + v dt``, ``q ← exp(w dt) ⊗ q``, ``P ← F P Fᵀ + Q``.
 
-        For the IMM the models are mixed first and the mode probabilities propagated.
+        For the IMM the models are mixed first and the mode probabilities propagated.  Envs that fused
+        no fresh pose since their last prediction get the coasting prior of ``[loss]``
+        (:mod:`karl.estimation.model`): the speed above ``max_speed`` decays, and the position stays in
+        the box of :meth:`set_bounds`.
         """
         if not (dt > 0.0 and np.isfinite(dt)):
             raise EstimatorStateError(f"dt must be positive and finite, got {dt!r}")
         self._model_for(dt)
         if self.adaptive:
             self._mix()
+        # coasting: no fresh pose fused since the last prediction (karl.estimation.model, coasting prior)
+        coast = np.tile(self.initialized & (self.time_since_update > 0.0), self.M)
+        decay_excess_speed(self._v, coast, self._max_speed, self._excess_tau, float(dt))
         # p ← p + v dt, q ← exp(w dt) ⊗ q; translational C' = F C Fᵀ + q_a [dt³/3, dt²/2, dt] with
         # F = [[1, dt], [0, 1]] per axis; rotational Pa' = F Pa Fᵀ + q_α Q with
         # F = [[R(w dt), dt J_l(w dt)], [0, I]]  (compiled row loop, karl.estimation.kernels)
@@ -276,6 +300,9 @@ class BatchedPoseEKF:
             self._p, self._q, self._v, self._w, self._C, self._Pa, float(dt), self._q_unit_lin,
             self.accel_density, self.ang_accel_density, self._Q_unit,
         )
+        if self._bounded:
+            M = self.M
+            clamp_to_box(self._p, self._v, coast, np.tile(self.lower, (M, 1)), np.tile(self.upper, (M, 1)))
         self.time_since_update = np.where(self.initialized, self.time_since_update + dt, np.inf)
         self._t_rej += dt
         self._combined = None

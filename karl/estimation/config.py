@@ -96,10 +96,22 @@ class LossConfig:
     """Multiplier on R when re-using the last observation (``last_observation`` mode), 1."""
     lost_pos_sigma3: float
     """The belief counts as lost when the 3σ position radius exceeds this, m."""
+    max_speed: float = math.inf
+    """Sustained object speed while coasting (no fresh pose fused since the last prediction), m/s: the
+    part of the predicted speed above it decays with time constant :attr:`excess_speed_tau`, so a velocity
+    spike seen just before a loss is not extrapolated for seconds.  ``inf`` = plain constant velocity."""
+    excess_speed_tau: float = 0.5
+    """Time constant of that decay, s (the disruptive motion's spikes last 0.5 s)."""
+    bound_to_workspace: bool = False
+    """While coasting, keep the predicted position inside the box the caller sets with ``set_bounds``
+    (the object's motion box in the workspace) and drop the velocity component pointing out of it."""
 
     def validate(self) -> None:
         _positive("stale_r_scale", self.stale_r_scale)
         _positive("lost_pos_sigma3", self.lost_pos_sigma3)
+        if not self.max_speed > 0.0:
+            raise ValueError(f"max_speed must be positive or inf (got {self.max_speed!r})")
+        _positive("excess_speed_tau", self.excess_speed_tau)
 
 
 @dataclass(frozen=True)

@@ -36,6 +36,8 @@ from karl.estimation.model import (
     STATUS_NONE,
     STATUS_REINIT,
     STATUS_STALE,
+    clamp_to_box,
+    decay_excess_speed,
     gate_threshold,
     initial_covariance,
     measurement_noise_diag,
@@ -184,6 +186,9 @@ class PoseEKF:
         self._z_rej: list[float] | None = None  # last gated measurement of the current streak
         self._t_rej = math.inf  # s since it
         self._z_last: tuple[float, ...] | None = None
+        #: Box (3,) m, world frame, the coasting mean is kept in (:meth:`set_bounds`); unbounded until set.
+        self.lower = np.full(3, -np.inf)
+        self.upper = np.full(3, np.inf)
         self._snapshot_prior()
         self._snapshot_post()
 
@@ -245,16 +250,31 @@ class PoseEKF:
             F[0:3, 6:9] = dt * np.eye(3)
             self._F_base = F
 
+    def set_bounds(self, lower: ArrayLike, upper: ArrayLike) -> None:
+        """The box (3,) m, world frame, the object moves in: while coasting the predicted position is
+        kept inside it (``[loss] bound_to_workspace``; no effect when False)."""
+        lo, hi = np.asarray(lower, float).reshape(3), np.asarray(upper, float).reshape(3)
+        if np.isnan(lo).any() or np.isnan(hi).any() or (lo > hi).any():
+            raise EstimatorStateError("set_bounds needs lower <= upper (no NaN)")
+        self.lower, self.upper = lo.copy(), hi.copy()
+
     def predict(self, dt: float) -> None:
         """Propagate by ``dt`` s with the constant-velocity model (prior).
 
-        ``p ← p + v dt``, ``q ← exp(w dt) ⊗ q``;  ``P ← F P Fᵀ + Q``.
+        ``p ← p + v dt``, ``q ← exp(w dt) ⊗ q``;  ``P ← F P Fᵀ + Q``.  When no fresh pose was fused
+        since the last prediction, the coasting prior of ``[loss]`` applies (:mod:`karl.estimation.model`).
         """
         if not self.initialized:
             raise EstimatorStateError("predict() before the filter was initialised (reset or first update)")
         if not (dt > 0.0 and math.isfinite(dt)):
             raise EstimatorStateError(f"dt must be positive and finite, got {dt!r}")
         self._model_for(dt)
+        loss = self.cfg.loss
+        coast = np.array([self.time_since_update > 0.0])
+        if coast[0]:
+            v = self.x[None, 7:10].copy()
+            decay_excess_speed(v, coast, loss.max_speed, loss.excess_speed_tau, float(dt))
+            self.x[7:10] = v[0]
         px, py, pz, qw, qx, qy, qz, vx, vy, vz, wx, wy, wz = self.x.tolist()
         # q ← exp(w dt) ⊗ q, renormalised
         ew, ex, ey, ez = _exp(wx * dt, wy * dt, wz * dt)
@@ -272,6 +292,10 @@ class PoseEKF:
         self.Q = self._Q_base
         P = F @ self.P @ F.T + self.Q  # P⁻ = F P Fᵀ + Q
         self.P = 0.5 * (P + P.T)
+        if coast[0] and loss.bound_to_workspace:
+            p, v = self.x[None, 0:3].copy(), self.x[None, 7:10].copy()
+            clamp_to_box(p, v, coast, self.lower[None], self.upper[None])
+            self.x[0:3], self.x[7:10] = p[0], v[0]
         self.time_since_update += dt
         self._t_rej += dt
         self._snapshot_prior()

@@ -43,6 +43,10 @@ class AdaptivePoseEKF:
         self._b.reset([0], T_world_obj, p_world_obj=one(p_world_obj), q_world_obj=one(q_world_obj),
                       v_world=one(v_world), w_world=one(w_world))
 
+    def set_bounds(self, lower: ArrayLike, upper: ArrayLike) -> None:
+        """The box (3,) m, world frame, the coasting mean is kept in (:meth:`PoseEKF.set_bounds`)."""
+        self._b.set_bounds(None, np.asarray(lower, float).reshape(1, 3), np.asarray(upper, float).reshape(1, 3))
+
     def predict(self, dt: float) -> None:
         """Propagate by ``dt`` s (IMM mixing, then both models)."""
         if not self.initialized:

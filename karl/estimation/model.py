@@ -32,6 +32,15 @@ and white angular acceleration of density ``q_α`` (rad²/s³), per axis, integr
 
     Q[p,p] = q_a dt³/3 I   Q[p,v] = q_a dt²/2 I   Q[v,v] = q_a dt I     (same for θ, ω with q_α)
 
+Coasting prior (``[loss] max_speed``, ``excess_speed_tau``, ``bound_to_workspace``; only for filters that
+fused no fresh pose since their last prediction, :func:`coast_prior`), before and after the step above::
+
+    s = |v|;  if s > v_max:  v ← v (v_max + (s − v_max) e^(−dt/τ)) / s        (a spike is transient)
+    p ← clip(p, lower, upper);  v_i ← 0 where p_i sits on a face and v_i points out of the box
+
+a projection of the mean onto what the task allows (the covariance is left as predicted, so the
+belief stays at least as uncertain as the unconstrained one).
+
 Measurement: pose ``z = (p_meas, q_meas)`` (``T_world_obj`` from perception); residual
 ``y = [p_meas − p, log(q_meas ⊗ q⁻¹)]`` (6,), Jacobian ``H = [I₆ 0]`` (6×12), noise
 ``R = diag(σ_p² I₃, σ_θ² I₃)`` (m², rad²).
@@ -168,3 +177,33 @@ def rot_and_left_jacobian(phi: NDArray[np.float64]) -> tuple[NDArray[np.float64]
     R = eye + A[..., None, None] * K + B[..., None, None] * K2
     J = eye + B[..., None, None] * K + C[..., None, None] * K2
     return R, J
+
+
+def decay_excess_speed(v: NDArray[np.float64], rows: NDArray[np.bool_], max_speed: float, tau: float,
+                       dt: float) -> None:
+    """In place on ``v`` (K, 3) m/s, world frame, for the rows ``rows`` (K,) bool: the speed above
+    ``max_speed`` (m/s) decays by ``exp(-dt / tau)`` (``tau`` s), the direction kept."""
+    if not np.isfinite(max_speed) or not rows.any():
+        return
+    s = np.linalg.norm(v, axis=1)
+    fast = rows & (s > max_speed)
+    if fast.any():
+        scale = (max_speed + (s[fast] - max_speed) * np.exp(-dt / tau)) / s[fast]
+        v[fast] *= scale[:, None]
+
+
+def clamp_to_box(p: NDArray[np.float64], v: NDArray[np.float64], rows: NDArray[np.bool_],
+                 lower: NDArray[np.float64], upper: NDArray[np.float64]) -> None:
+    """In place on ``p`` (K, 3) m and ``v`` (K, 3) m/s, world frame, for the rows ``rows`` (K,) bool:
+    the position clipped into ``[lower, upper]`` (K, 3) m and, on a face it was clipped to, the velocity
+    component pointing out of the box set to zero."""
+    if not rows.any():
+        return
+    below = rows[:, None] & (p < lower)
+    above = rows[:, None] & (p > upper)
+    if not (below.any() or above.any()):
+        return
+    p[below] = lower[below]
+    p[above] = upper[above]
+    v[below & (v < 0.0)] = 0.0
+    v[above & (v > 0.0)] = 0.0

@@ -302,9 +302,18 @@ class LiveAgent:
             float(self.dist[0]),
         )
 
+    def _motion_box(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(lower (3,), upper (3,))`` m, world frame: where the object can be (the config's workspace,
+        floor raised by the object's rest height), the box the EKF keeps its coasting mean in."""
+        from karl.sim.config import load_workspaces
+        from karl.sim.motion import motion_box
+
+        return motion_box(load_workspaces()[self.cfg.workspace], self.obj.rest_height)
+
     def _register(self, T_world_obj: np.ndarray) -> None:
         """First pose: EKF, estimate, grasp, keypoints (the env's initial registration)."""
         self.ekf.reset(np.arange(1), T_world_obj)
+        self.ekf.set_bounds(None, *self._motion_box())
         self.T_world_obj_est = T_world_obj.copy()
         self._select_grasp()
         self._update_errors()

@@ -638,6 +638,7 @@ class BatchedEnv:
     def _register(self, idx: np.ndarray, T_world_obj: np.ndarray, frames: tuple) -> None:
         _, T_world_tcp, _, P_g = frames
         self.ekf.reset(idx, T_world_obj)
+        self.ekf.set_bounds(idx, self.motion.lower_env[idx], self.motion.upper_env[idx])  # the coasting mean's box
         self.T_world_obj_est[idx] = T_world_obj
         self.grasp_idx[idx] = -1
         self.T_obj_target[idx] = self._first_grasp[self.object_id[idx]]  # until a reachable grasp exists
