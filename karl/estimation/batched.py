@@ -291,7 +291,9 @@ class BatchedPoseEKF:
         if self.adaptive:
             self._mix()
         # coasting: no fresh pose fused since the last prediction (karl.estimation.model, coasting prior)
-        coast = np.tile(self.initialized & (self.time_since_update > 0.0), self.M)
+        coast = self.initialized & (self.time_since_update > 0.0)
+        if self.M > 1:
+            coast = np.tile(coast, self.M)
         decay_excess_speed(self._v, coast, self._max_speed, self._excess_tau, float(dt))
         # p ← p + v dt, q ← exp(w dt) ⊗ q; translational C' = F C Fᵀ + q_a [dt³/3, dt²/2, dt] with
         # F = [[1, dt], [0, 1]] per axis; rotational Pa' = F Pa Fᵀ + q_α Q with
@@ -302,7 +304,8 @@ class BatchedPoseEKF:
         )
         if self._bounded:
             M = self.M
-            clamp_to_box(self._p, self._v, coast, np.tile(self.lower, (M, 1)), np.tile(self.upper, (M, 1)))
+            lo, hi = (self.lower, self.upper) if M == 1 else (np.tile(self.lower, (M, 1)), np.tile(self.upper, (M, 1)))
+            clamp_to_box(self._p, self._v, coast, lo, hi)
         self.time_since_update = np.where(self.initialized, self.time_since_update + dt, np.inf)
         self._t_rej += dt
         self._combined = None
