@@ -165,3 +165,28 @@ def test_collision_phases_say_when_each_collision_happened() -> None:
     md = collisions_markdown([{"row": "15 cm/s", "label": "KARL", **s}])
     assert md[3] == "| row | method | hand object | in approach | in closing | in reopening |"
     assert md[-1] == "| 15 cm/s | KARL | 50.0 | 10.0 | 30.0 | 10.0 |"
+
+
+def test_seed_spread_runs_each_seed_policy_and_gives_mean_and_std(report: Path, tmp_path: Path) -> None:
+    """The seed spread: one row per seed policy on the final-stage distribution, and per method the
+    mean ± sample std of each rate (two copies of one policy: std 0; one policy: no std); run_all adds it
+    to a report folder that holds tables."""
+    import shutil
+
+    from karl.assets import policy_path
+    from karl.eval.report import seed_spread
+
+    karl, earl = policy_path("karl"), policy_path("earl")
+    res = seed_spread({"karl": [karl, karl], "earl": [earl]}, episodes=6, n_envs=6, judge="kinematic")
+    assert [r["method"] for r in res["rows"]] == ["karl", "karl", "earl"]
+    assert all(r["episodes"] == 6 for r in res["rows"]) and len(res["objects"]) == 6
+    k = res["spread"]["karl"]["success_pct"]
+    assert k["n"] == 2 and k["std"] == 0.0 and k["mean"] == res["rows"][0]["success_pct"]
+    e = res["spread"]["earl"]["success_pct"]
+    assert e["n"] == 1 and e["std"] is None and e["mean"] == res["rows"][2]["success_pct"]
+    out = tmp_path / "rep"
+    shutil.copytree(report, out)
+    run_all(out, tables=(), episodes=6, n_envs=6, judge="kinematic", objects="soda can",
+            seed_policies={"karl": [karl, karl]})
+    assert json.loads((out / "seeds.json").read_text())["spread"]["karl"]["success_pct"]["n"] == 2
+    assert "± 0.0" in (out / "report.md").read_text()

@@ -386,7 +386,7 @@ def collisions_markdown(cells: list[dict[str, Any]]) -> list[str]:
     return lines
 
 
-def _mean_std(v: dict[str, Any]) -> str:
+def format_mean_std(v: dict[str, Any]) -> str:
     """A seed-spread entry (``mean``, ``std`` in percentage points) as "m ± s"; "–" without a mean."""
     if v["mean"] is None:
         return "–"
@@ -404,7 +404,7 @@ def seeds_markdown(res: dict[str, Any]) -> list[str]:
               "| method | seeds | success | timeout | collision | tracking failure |", "| --- | --- | --- | --- | --- | --- |"]
     for m, s in res["spread"].items():
         def ms(k: str) -> str:
-            return _mean_std(s[f"{k}_pct"])
+            return format_mean_std(s[f"{k}_pct"])
         lines.append(f"| {m} | {s['success_pct']['n']} | {ms('success')} | {ms('timeout')} | {ms('collision')} "
                      f"| {ms('tracking_failure')} |")
     return lines + [""]
@@ -503,7 +503,7 @@ def summary_markdown(out: Path, link: str) -> list[str]:
 
         def ms(m: str) -> str:
             v = spread.get(m, {}).get("success_pct")
-            return "–" if not v or v["mean"] is None else f"{_mean_std(v)} ({v['n']} seeds)"
+            return "–" if not v or v["mean"] is None else f"{format_mean_std(v)} ({v['n']} seeds)"
 
         lines.append(f"| seed spread | final-stage distribution, built-in objects: mean ± std over training seeds "
                      f"| {ms('karl')} | {ms('earl')} | – | – |")
