@@ -190,3 +190,17 @@ def test_seed_spread_runs_each_seed_policy_and_gives_mean_and_std(report: Path, 
             seed_policies={"karl": [karl, karl]})
     assert json.loads((out / "seeds.json").read_text())["spread"]["karl"]["success_pct"]["n"] == 2
     assert "± 0.0" in (out / "report.md").read_text()
+
+
+def test_run_json_records_each_table_as_it_lands(tmp_path: Path) -> None:
+    """A run that fails after a table (here the seed spread, on a method the table has not) leaves a
+    run.json naming that table and its conditions."""
+    from karl.assets import policy_path
+    from karl.errors import KarlError
+
+    out = tmp_path / "rep"
+    with pytest.raises(KarlError, match="not a method"):
+        run_all(out, tables=("time-limit",), episodes=2, n_envs=2, judge="kinematic", objects="soda can",
+                seed_policies={"nope": [policy_path("karl")]})
+    run = json.loads((out / "run.json").read_text())
+    assert run["tables"] == ["time-limit"] and run["seed"] == 0 and "finished" not in run

@@ -94,6 +94,8 @@ def run_all(
         res["measured"] = {**stamp, "started": started, "finished": time.strftime("%Y-%m-%d %H:%M:%S")}
         _write_json(out / f"{name}.json", res)
         write_csv(out / f"{name}.csv", res["rows"], name)
+        # recorded as each table lands, so a run that stops later still says what its tables were run with
+        _write_json(out / "run.json", _merge_run(out / "run.json", {**meta, "tables": [name]}))
     if seed_policies:
         res = seed_spread(seed_policies, episodes=seed_episodes or episodes or 1000, seed=seed, n_envs=n_envs,
                           judge=judge, on_progress=on_progress)
