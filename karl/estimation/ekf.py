@@ -50,6 +50,7 @@ FloatArray = NDArray[np.float64]
 #: Error-state indices of the translational (δp, δv) and rotational (δθ, δω) blocks.
 _IDX_LIN = np.r_[0:3, 6:9]
 _IDX_ANG = np.r_[3:6, 9:12]
+_ONE_ROW = np.ones(1, dtype=bool)  # the row mask of the single filter for the coasting prior (karl.estimation.model)
 
 
 class EstimatorStateError(KarlError):
@@ -270,11 +271,9 @@ class PoseEKF:
             raise EstimatorStateError(f"dt must be positive and finite, got {dt!r}")
         self._model_for(dt)
         loss = self.cfg.loss
-        coast = np.array([self.time_since_update > 0.0])
-        if coast[0]:
-            v = self.x[None, 7:10].copy()
-            decay_excess_speed(v, coast, loss.max_speed, loss.excess_speed_tau, float(dt))
-            self.x[7:10] = v[0]
+        coast = self.time_since_update > 0.0  # no fresh pose fused since the last prediction
+        if coast:
+            decay_excess_speed(self.x[None, 7:10], _ONE_ROW, loss.max_speed, loss.excess_speed_tau, float(dt))
         px, py, pz, qw, qx, qy, qz, vx, vy, vz, wx, wy, wz = self.x.tolist()
         # q ← exp(w dt) ⊗ q, renormalised
         ew, ex, ey, ez = _exp(wx * dt, wy * dt, wz * dt)
@@ -292,10 +291,8 @@ class PoseEKF:
         self.Q = self._Q_base
         P = F @ self.P @ F.T + self.Q  # P⁻ = F P Fᵀ + Q
         self.P = 0.5 * (P + P.T)
-        if coast[0] and loss.bound_to_workspace:
-            p, v = self.x[None, 0:3].copy(), self.x[None, 7:10].copy()
-            clamp_to_box(p, v, coast, self.lower[None], self.upper[None])
-            self.x[0:3], self.x[7:10] = p[0], v[0]
+        if coast and loss.bound_to_workspace:
+            clamp_to_box(self.x[None, 0:3], self.x[None, 7:10], _ONE_ROW, self.lower[None], self.upper[None])
         self.time_since_update += dt
         self._t_rej += dt
         self._snapshot_prior()

@@ -33,7 +33,8 @@ and white angular acceleration of density ``q_α`` (rad²/s³), per axis, integr
     Q[p,p] = q_a dt³/3 I   Q[p,v] = q_a dt²/2 I   Q[v,v] = q_a dt I     (same for θ, ω with q_α)
 
 Coasting prior (``[loss] max_speed``, ``excess_speed_tau``, ``bound_to_workspace``; only for filters that
-fused no fresh pose since their last prediction, :func:`coast_prior`), before and after the step above::
+fused no fresh pose since their last prediction; :func:`decay_excess_speed` before the step above,
+:func:`clamp_to_box` after it)::
 
     s = |v|;  if s > v_max:  v ← v (v_max + (s − v_max) e^(−dt/τ)) / s        (a spike is transient)
     p ← clip(p, lower, upper);  v_i ← 0 where p_i sits on a face and v_i points out of the box
