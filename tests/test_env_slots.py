@@ -103,11 +103,13 @@ def test_earl_stage2_batch_over_objects_matches_one_env_per_object():
 
 
 def test_complex_scene_occlusion_and_collisions_per_object_match():
-    """Obstacles: occlusion rays cast per object group on each object's keypoints; wild starts collide
-    (what they touched is classified on each slot's own scene)."""
+    """Obstacles: occlusion rays cast per object group on each object's keypoints; wild starts (cleared of
+    collisions at reset, the same way in both) and random actions collide, and what they touched is classified
+    on each slot's own scene."""
     new, old = _pair("karl", 5, 8, scene="complex", start_noise=1.0)
     try:
-        counts = _run(new, old, 40)
+        assert not new._collides(np.arange(new.n)).any()  # no episode starts in collision
+        counts = _run(new, old, 120)
         assert counts[OUTCOME_COLLISION] > 0
     finally:
         new.close()

@@ -571,12 +571,7 @@ class BatchedEnv:
         self.keys[idx] = keys
         cfg = self.cfg
         u = kr.uniform(keys, 0, STREAM_START, 8)  # (k, 8): 6 joints, motion pick, spare
-        q = np.tile(self.home, (k, 1))
-        if cfg.start == "center":
-            q += 0.03 * kr.normal(keys, 0, kr.Stream.START_NORMAL, 6)
-        elif cfg.start == "random":
-            q += cfg.start_noise * (2.0 * u[:, :6] - 1.0)
-        self.q[idx] = q
+        self.q[idx] = self._start_q(keys, 0)
         self.qvel[idx] = 0.0
         self.phase[idx] = PHASE_OPEN
         self.phase_t[idx] = 0.0
@@ -613,11 +608,13 @@ class BatchedEnv:
         else:
             self.blackout[idx, 0] = np.where(has_bo, start, np.inf)
             self.blackout[idx, 1] = np.where(has_bo, start + dur, np.inf)
-        # kinematics + initial registration (oracle; Algorithm 1 starts with the object registered)
-        frames = self._frames(idx)
-        self.p_tcp_prev[idx] = frames[1][:, :3, 3]
+        # a start clear of collisions, kinematics + initial registration (oracle; Algorithm 1 starts with
+        # the object registered)
         T_world_obj = make_T_batch(self.motion.p_world_obj[idx], self.motion.q_world_obj[idx])
         self.T_world_obj_true[idx] = T_world_obj
+        self._clear_start(idx, keys)
+        frames = self._frames(idx)
+        self.p_tcp_prev[idx] = frames[1][:, :3, 3]
         self.oracle_noise.reset_keyed(idx, keys)
         T_meas, _ = self._observe(idx, T_world_obj, frames[2], None)
         self.reacq.reset(idx)
@@ -625,6 +622,48 @@ class BatchedEnv:
         self.visible[idx] = True
         self.has_pose[idx] = True
         return self._obs
+
+    #: Redraws of an arm start that touches the object or the scene (:meth:`_clear_start`), then home.
+    START_REDRAWS = 8
+
+    def _start_q(self, keys: np.ndarray, attempt: int) -> np.ndarray:
+        """Arm start joints (k, 6), rad, of episodes ``keys``: home plus the start mode's noise, draw
+        ``attempt`` of the episode's start stream (0 = the episode's own start)."""
+        q = np.tile(self.home, (len(keys), 1))
+        if self.cfg.start == "center":
+            q += 0.03 * kr.normal(keys, attempt, kr.Stream.START_NORMAL, 6)
+        elif self.cfg.start == "random":
+            q += self.cfg.start_noise * (2.0 * kr.uniform(keys, attempt, STREAM_START, 6) - 1.0)
+        return q
+
+    def _clear_start(self, idx: np.ndarray, keys: np.ndarray) -> None:
+        """An episode must not start in collision: envs ``idx`` whose start arm touches the object (or the
+        table, an obstacle, itself) redraw the arm's start from the episode's stream (attempt 1, 2, …, at most
+        :data:`START_REDRAWS`), then fall back to the home pose.  The object's start and motion stay the
+        episode's, so every method still meets the same episode.  (The 280 mm cereal box standing on a
+        workspace face met the randomly started arm in 3 of 84 episodes of a speed-table cell.)"""
+        bad = self._collides(idx)
+        for attempt in range(1, self.START_REDRAWS + 2):
+            if not bad.any():
+                return
+            e = idx[bad]
+            self.q[e] = (self._start_q(keys[bad], attempt) if attempt <= self.START_REDRAWS
+                         else np.tile(self.home, (e.size, 1)))
+            bad[bad] = self._collides(e)
+
+    def _collides(self, idx: np.ndarray) -> np.ndarray:
+        """(k,) bool: envs ``idx`` in a disallowed contact in their current kinematic state (in-process)."""
+        out = np.zeros(idx.size, bool)
+        k_of = self.object_id[idx]
+        for k in np.unique(k_of).tolist():
+            g = self._groups[k]
+            rows = idx[k_of == k]
+            qpos = np.empty((rows.size, g.model.nq))
+            self._fill_states(qpos, g.info, rows)
+            col = np.zeros(rows.size, bool)
+            collide_batch(g.model, g.data, qpos, g.is_pad, g.is_obj, col)
+            out[k_of == k] = col
+        return out
 
     def _reset_motion(self, idx: np.ndarray, mid: np.ndarray, keys: np.ndarray) -> None:
         """Start each env's scripted motion from its own episode stream."""
