@@ -200,6 +200,8 @@ def test_commit_and_dirty_flag_are_read_from_the_git_files(tmp_path):
     assert prov.git_dirty(root) is False
     (root / "karl" / "a.py").write_text("x = 2\n")  # same size, other content
     assert prov.git_dirty(root) is True
+    assert prov.git_dirty(root, ignore=[root / "karl"]) is False  # a folder left out (a report's own tables)
+    assert prov.git_dirty(root, ignore=[tmp_path / "elsewhere"]) is True
     (root / "karl" / "a.py").write_text("x = 1\n")
     (root / "README.md").unlink()
     assert prov.git_dirty(root) is True

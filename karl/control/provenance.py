@@ -42,7 +42,7 @@ import subprocess
 import tempfile
 import struct
 import tomllib
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from importlib import metadata
 from pathlib import Path
 from typing import Any
@@ -163,9 +163,17 @@ def _index_entries(index: bytes) -> list[tuple[str, int, int, bytes]]:
     return out
 
 
-def git_dirty(root: Path = _REPO_ROOT) -> bool | None:
+def git_dirty(root: Path = _REPO_ROOT, ignore: Sequence[Path] = ()) -> bool | None:
     """True when a tracked file of the checkout at ``root`` differs from its index entry
-    (missing, other size, other content); None when the index cannot be read."""
+    (missing, other size, other content); None when the index cannot be read.  Tracked files under a
+    folder of ``ignore`` are not looked at (e.g. the report folder a run is writing its tables into)."""
+    skip = []
+    for d in ignore:
+        try:
+            rel = Path(d).resolve().relative_to(Path(root).resolve()).as_posix()
+        except ValueError:
+            continue  # outside the checkout: nothing of it is tracked
+        skip.append("" if rel == "." else rel + "/")
     git = _git_dir(root)
     if git is None or not (git / "index").is_file():
         return None
@@ -175,7 +183,7 @@ def git_dirty(root: Path = _REPO_ROOT) -> bool | None:
         return None
     for path, mode, size, sha in entries:
         kind = mode >> 12
-        if kind == 0o16:  # a submodule (gitlink): its own checkout
+        if kind == 0o16 or any(path.startswith(p) for p in skip):  # a submodule (gitlink): its own checkout
             continue
         f = root / path
         try:

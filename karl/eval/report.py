@@ -86,7 +86,7 @@ def run_all(
     _merge_run(out / "run.json", meta)  # conditions that differ from earlier tables in ``out`` fail now
     for name in tables:
         t0 = time.perf_counter()
-        stamp = measured_stamp()  # the code that runs: its commit when the table starts
+        stamp = measured_stamp(out)  # the code that runs: its commit when the table starts
         res = run_experiment(name, episodes=episodes, seed=seed, n_envs=n_envs, judge=judge, objects=objects,
                              on_progress=on_progress, record_failures=record_failures, max_failures=max_failures)
         res["wall_s"] = time.perf_counter() - t0
@@ -181,15 +181,17 @@ def environment() -> dict[str, str]:
             "machine": f"{platform.machine()}, {_cpu_count()} CPU cores"}
 
 
-def measured_stamp() -> dict[str, Any]:
+def measured_stamp(out: Path | None = None) -> dict[str, Any]:
     """When and from which code a table was measured (a report folder can hold tables of several runs):
-    the time now (``finished``), git commit and whether the tree had uncommitted changes, MuJoCo's version.
-    :func:`run_all` takes it as a table starts and renames the time ``started``."""
+    the time now (``finished``), git commit and whether the tree had uncommitted changes (the report folder
+    ``out`` left out: a run rewrites its own tables there), MuJoCo's version.  :func:`run_all` takes it as a
+    table starts and renames the time ``started``."""
     import mujoco
 
     from karl.control.provenance import git_commit, git_dirty
 
-    return {"finished": time.strftime("%Y-%m-%d %H:%M:%S"), "git_commit": git_commit(), "git_dirty": git_dirty(),
+    return {"finished": time.strftime("%Y-%m-%d %H:%M:%S"), "git_commit": git_commit(),
+            "git_dirty": git_dirty(ignore=[out] if out is not None else ()),
             "mujoco": mujoco.__version__}
 
 
