@@ -183,7 +183,9 @@ def git_dirty(root: Path = _REPO_ROOT, ignore: Sequence[Path] = ()) -> bool | No
         return None
     for path, mode, size, sha in entries:
         kind = mode >> 12
-        if kind == 0o16 or any(path.startswith(p) for p in skip):  # a submodule (gitlink): its own checkout
+        if kind == 0o16:  # a submodule (gitlink): its own checkout
+            continue
+        if any(path.startswith(p) for p in skip):
             continue
         f = root / path
         try:

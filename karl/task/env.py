@@ -570,7 +570,7 @@ class BatchedEnv:
         keys = kr.episode_keys(self._seed, self.slot_row[idx], ep)
         self.keys[idx] = keys
         cfg = self.cfg
-        u = kr.uniform(keys, 0, STREAM_START, 8)  # (k, 8): 6 joints, motion pick, spare
+        u = kr.uniform(keys, 0, STREAM_START, 8)  # (k, 8): 6 joints (drawn by _start_q), motion pick, spare
         self.q[idx] = self._start_q(keys, 0)
         self.qvel[idx] = 0.0
         self.phase[idx] = PHASE_OPEN
@@ -742,7 +742,7 @@ class BatchedEnv:
         g = g or self._single("_write_states group")
         self._fill_states(qpos, g.info, g.rows)
 
-    def _fill_states(self, qpos: np.ndarray, info, rows: slice) -> None:
+    def _fill_states(self, qpos: np.ndarray, info, rows: slice | np.ndarray) -> None:
         """States of slots ``rows`` into ``qpos`` (one row each) in the qpos layout of scene ``info``."""
         qpos[:] = info.home_qpos
         qpos[:, info.arm_qpos_adr] = self.q[rows]
