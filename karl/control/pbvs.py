@@ -16,7 +16,7 @@ import numpy as np
 
 from karl.geometry import mat_to_quat, quat_to_rotvec
 from karl.task.env import BatchedEnv
-from karl.sim.kinematics import dh_fk
+from karl.sim.kinematics import dls_joint_velocities, tcp_jacobian
 
 
 class PBVSController:
@@ -55,22 +55,8 @@ class PBVSController:
         w = self.k_r * e_r
         v *= np.minimum(1.0, self.v_max / (np.linalg.norm(v, axis=1, keepdims=True) + 1e-9))
         w *= np.minimum(1.0, self.w_max / (np.linalg.norm(w, axis=1, keepdims=True) + 1e-9))
-        # numerical TCP Jacobian (N, 6, 6)
-        eps = 1e-5
-        q = sim.q
-        Q = np.repeat(q[:, None, :], 7, axis=1)
-        Q[:, 1:, :] += eps * np.eye(6)[None]
-        T = dh_fk(Q.reshape(-1, 6)).reshape(n, 7, 4, 4) @ sim.T_tool0_tcp
-        J = np.zeros((n, 6, 6))
-        J[:, :3, :] = np.swapaxes((T[:, 1:, :3, 3] - T[:, :1, :3, 3]) / eps, 1, 2)
-        dR = T[:, 1:, :3, :3] @ np.swapaxes(T[:, :1, :3, :3], 2, 3)
-        J[:, 3:, :] = np.swapaxes(
-            0.5 * np.stack([dR[..., 2, 1] - dR[..., 1, 2], dR[..., 0, 2] - dR[..., 2, 0], dR[..., 1, 0] - dR[..., 0, 1]], -1)
-            / eps, 1, 2,
-        )
         twist = np.concatenate([v, w], axis=1)
-        JJt = J @ np.swapaxes(J, 1, 2) + self.damping * np.eye(6)
-        qd = np.einsum("nji,nj->ni", J, np.linalg.solve(JJt, twist[..., None])[..., 0])
+        qd = dls_joint_velocities(tcp_jacobian(sim.q, sim.T_tool0_tcp), twist, self.damping)
         a = np.zeros((n, 7))
         a[:, :6] = np.clip(qd / sim.cmd_scale, -1.0, 1.0)
         angle = np.linalg.norm(e_r, axis=1)

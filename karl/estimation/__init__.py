@@ -4,6 +4,7 @@
 * :class:`BatchedPoseEKF` — N filters in arrays (fixed, or the two-model IMM when adaptive).
 * :class:`AdaptivePoseEKF`, :func:`make_pose_filter` — the IMM for one env; pick by config.
 * :func:`view_target` — where to point the camera to re-acquire a lost object.
+* :func:`look_at_twist` — the TCP twist that turns the wrist camera onto the belief and holds a standoff.
 * :func:`grasp_allowed` — the premature-grasp guard.
 * :func:`load_ekf_config` — ``karl/config/ekf.toml`` into :class:`EKFConfig`.
 
@@ -24,7 +25,14 @@ from karl.estimation.model import (
     STATUS_REINIT,
     STATUS_STALE,
 )
-from karl.estimation.recovery import ViewTarget, ViewTargetError, in_view_mask, view_target
+from karl.estimation.recovery import (
+    LookAtGains,
+    ViewTarget,
+    ViewTargetError,
+    in_view_mask,
+    look_at_twist,
+    view_target,
+)
 
 __all__ = [
     "AdaptivePoseEKF",
@@ -47,4 +55,6 @@ __all__ = [
     "load_ekf_config",
     "make_pose_filter",
     "view_target",
+    "LookAtGains",
+    "look_at_twist",
 ]

@@ -184,3 +184,79 @@ def view_target(
         frac_in_view_current=f_cur,
         rotation_rad=float(a_best),
     )
+
+
+@dataclass(frozen=True)
+class LookAtGains:
+    """Gains and limits of :func:`look_at_twist` (``EnvConfig.look_at``)."""
+
+    standoff_min: float = 0.30
+    """Camera-to-look-point distance with a certain belief, m."""
+    standoff_max: float = 0.50
+    """The largest distance the camera backs off to, m."""
+    standoff_gain: float = 1.0
+    """Extra distance per metre of the belief's 3σ position radius (m / m)."""
+    k_p: float = 1.5
+    """Proportional gain on the distance error, 1/s."""
+    k_r: float = 2.5
+    """Proportional gain on the optical axis' misalignment, 1/s."""
+    v_max: float = 0.25
+    """Camera speed cap, m/s (the motion-limit profile still applies after it)."""
+    w_max: float = 1.0
+    """Angular speed cap, rad/s."""
+
+    def validate(self) -> None:
+        if not 0.0 < self.standoff_min <= self.standoff_max <= 2.0 or self.standoff_gain < 0.0:
+            raise ViewTargetError(
+                "look_at standoff must satisfy 0 < standoff_min ≤ standoff_max ≤ 2 m and standoff_gain ≥ 0 "
+                f"(got {self.standoff_min}, {self.standoff_max}, {self.standoff_gain})")
+        for name in ("k_p", "k_r", "v_max", "w_max"):
+            if not getattr(self, name) > 0.0:
+                raise ViewTargetError(f"look_at {name} must be positive (got {getattr(self, name)})")
+
+
+def look_at_twist(
+    T_world_cam: ArrayLike,
+    p_world_tcp: ArrayLike,
+    p_world_look: ArrayLike,
+    v_world_look: ArrayLike,
+    pos_sigma3: ArrayLike,
+    gains: LookAtGains | None = None,
+) -> FloatArray:
+    """TCP twists (N, 6) ``[v; ω]`` (world frame, m/s and rad/s) that turn each wrist camera towards a
+    point and hold it at a standoff — the scripted re-acquisition of a lost object (``lost_control =
+    "look_at"`` in the env, ``docs/task.md``).
+
+    With the camera at ``c`` with optical axis ``z_c`` (OpenCV: the third column of ``R_world_cam``), the
+    point ``m`` (the EKF mean), ``u = (m − c) / ‖m − c‖`` and the standoff
+    ``d* = clip(standoff_min + standoff_gain · 3σ, standoff_min, standoff_max)``:
+
+        ω     = k_r · (z_c × u)                           (turns z_c onto u; ‖ω‖ ≤ w_max)
+        v_cam = k_p · (‖m − c‖ − d*) · u + v_m            (radial only; ‖v_cam‖ ≤ v_max)
+        v     = v_cam + ω × (p_tcp − c)                   (the rigid hand's TCP velocity)
+
+    The camera moves only along the line of sight, so the open fingers move away from (or straight
+    towards) the believed object rather than across it; a wider belief backs the camera off so that its
+    frustum takes in more of it.  ``v_m`` (the EKF's velocity, NaN → 0) keeps a moving belief at the
+    standoff.
+
+    :param T_world_cam: (N, 4, 4) camera poses, OpenCV axes.
+    :param p_world_tcp: (N, 3) TCP positions, m.
+    :param p_world_look: (N, 3) points to look at, m.
+    :param v_world_look: (N, 3) their velocities, m/s.
+    :param pos_sigma3: (N,) the belief's 3σ position radius, m (NaN or inf → ``standoff_max``).
+    """
+    g = gains or LookAtGains()
+    T = np.asarray(T_world_cam, float)
+    c, z_c = T[:, :3, 3], T[:, :3, 2]
+    to = np.asarray(p_world_look, float) - c
+    dist = np.linalg.norm(to, axis=1)
+    u = to / np.maximum(dist, 1e-9)[:, None]
+    sig = np.nan_to_num(np.asarray(pos_sigma3, float), nan=np.inf, posinf=np.inf)
+    d_star = np.clip(g.standoff_min + g.standoff_gain * np.minimum(sig, 10.0), g.standoff_min, g.standoff_max)
+    v_cam = g.k_p * (dist - d_star)[:, None] * u + np.nan_to_num(np.asarray(v_world_look, float))
+    w = g.k_r * np.cross(z_c, u)
+    v_cam *= np.minimum(1.0, g.v_max / (np.linalg.norm(v_cam, axis=1, keepdims=True) + 1e-12))
+    w *= np.minimum(1.0, g.w_max / (np.linalg.norm(w, axis=1, keepdims=True) + 1e-12))
+    v = v_cam + np.cross(w, np.asarray(p_world_tcp, float) - c)
+    return np.concatenate([v, w], axis=1)

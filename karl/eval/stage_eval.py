@@ -20,7 +20,8 @@ def default_policy_path(curriculum: str) -> Path:
 
 
 #: Env settings that belong to the *method*, not to the task: kept from the policy's training.
-METHOD_KEYS = ("control_hz", "lost_pose_source", "lost_target", "reacquire", "grasp_guard", "max_seeded_attempts")
+METHOD_KEYS = ("control_hz", "lost_pose_source", "lost_target", "reacquire", "grasp_guard", "max_seeded_attempts",
+               "lost_control")
 
 
 def method_settings(cfg, meta: dict[str, Any], obs_layout: int | None = None):

@@ -98,3 +98,32 @@ def solve_ik(
         dq = J.T @ np.linalg.solve(J @ J.T + damping * np.eye(6), e)
         q += dq
     return q, err
+
+
+def tcp_jacobian(q: np.ndarray, T_tool0_tcp: np.ndarray, eps: float = 1e-5) -> np.ndarray:
+    """Geometric TCP Jacobians (N, 6, 6) at joint angles ``q`` (N, 6) rad, base frame.
+
+    Rows 0–2 map joint speeds (rad/s) to the TCP's linear velocity (m/s), rows 3–5 to its angular
+    velocity (rad/s), both in the base frame; ``T_tool0_tcp`` (4, 4) places the TCP on the flange.
+    Forward differences of :func:`dh_fk` with step ``eps`` rad (the rotation part from the skew part of
+    ``ΔR Rᵀ``)."""
+    q = np.atleast_2d(np.asarray(q, float))
+    n = q.shape[0]
+    Q = np.repeat(q[:, None, :], 7, axis=1)
+    Q[:, 1:, :] += eps * np.eye(6)[None]
+    T = dh_fk(Q.reshape(-1, 6)).reshape(n, 7, 4, 4) @ T_tool0_tcp
+    J = np.empty((n, 6, 6))
+    J[:, :3, :] = np.swapaxes((T[:, 1:, :3, 3] - T[:, :1, :3, 3]) / eps, 1, 2)
+    dR = T[:, 1:, :3, :3] @ np.swapaxes(T[:, :1, :3, :3], 2, 3)
+    J[:, 3:, :] = np.swapaxes(
+        0.5 * np.stack([dR[..., 2, 1] - dR[..., 1, 2], dR[..., 0, 2] - dR[..., 2, 0], dR[..., 1, 0] - dR[..., 0, 1]], -1)
+        / eps, 1, 2,
+    )
+    return J
+
+
+def dls_joint_velocities(J: np.ndarray, twist: np.ndarray, damping: float = 1e-3) -> np.ndarray:
+    """Joint speeds (N, 6) rad/s that realise TCP twists (N, 6) ``[v; ω]`` (m/s, rad/s) through Jacobians
+    ``J`` (N, 6, 6): damped least squares ``q̇ = Jᵀ (J Jᵀ + λ I)⁻¹ [v; ω]`` with ``λ = damping``."""
+    JJt = J @ np.swapaxes(J, 1, 2) + damping * np.eye(6)
+    return np.einsum("nji,nj->ni", J, np.linalg.solve(JJt, np.asarray(twist, float)[..., None])[..., 0])

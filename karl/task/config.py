@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from karl.config import builtin_path, check_version, from_dict, read_toml
-from karl.errors import ConfigError, UnknownNameError
+from karl.errors import ConfigError, KarlError, UnknownNameError
 from karl.sim.config import SCENES, load_motions, load_workspaces
 
 START_MODES = ("home", "center", "random")
@@ -22,6 +22,8 @@ JUDGE_WORLDS = ("arm", "hand")
 CLOSE_RULES = ("contact", "keypoints")
 REACQUIRE = ("reregister", "none")
 LOST_TARGETS = ("grasp", "view")
+#: Who moves the arm while the pose is lost beyond the tracker's bridge (``EnvConfig.lost_control``).
+LOST_CONTROLS = ("policy", "look_at")
 BLACKOUT_TRIGGERS = ("time", "approach")
 OBS_LAYOUTS = (1, 2)
 
@@ -79,6 +81,13 @@ class EnvConfig:
     #: ``lost_target = "view"``: the view pose backs off from the selected grasp along its approach axis by
     #: ``view_backoff[0] + view_backoff[1] · 3σ`` m (3σ: the EKF's position radius), at most ``view_backoff[2]``.
     view_backoff: tuple[float, float, float] = (0.08, 2.0, 0.25)
+    #: Who moves the arm while the pose is lost beyond ``tracker_bridge_s`` and the gripper is open:
+    #: ``"policy"`` (the controller's action), or ``"look_at"``, a scripted servo that turns the wrist camera
+    #: onto the EKF mean and holds it at a standoff (:func:`karl.estimation.recovery.look_at_twist`), the
+    #: gripper kept open, until the pose is back (``docs/task.md``, "Looking for a lost object").
+    lost_control: str = "policy"
+    #: ``lost_control = "look_at"``: standoff ``[min m, max m, gain on 3σ]`` (``LookAtGains``).
+    look_at: tuple[float, float, float] = (0.30, 0.50, 1.0)
     reacquire: str = "reregister"
     tracker_bridge_s: float = 0.3
     max_seeded_attempts: int = 3
@@ -87,6 +96,15 @@ class EnvConfig:
     #: A trajectory file (CSV, :mod:`karl.sim.trajectory_file`) every episode's object follows
     #: instead of ``motions``; "" = none.
     trajectory: str = ""
+
+    def look_at_gains(self):
+        """The look-at servo's :class:`~karl.estimation.recovery.LookAtGains` (``look_at``'s standoff)."""
+        from karl.estimation.recovery import LookAtGains
+
+        if len(self.look_at) != 3:
+            raise ConfigError(f"look_at must be [standoff min m, max m, gain on 3σ] (got {list(self.look_at)})")
+        lo, hi, gain = (float(x) for x in self.look_at)
+        return LookAtGains(standoff_min=lo, standoff_max=hi, standoff_gain=gain)
 
     def validate(self) -> None:
         if self.scene not in SCENES:
@@ -128,6 +146,12 @@ class EnvConfig:
                 f"close_min_alignment is a cosine: it must be in [-1, 1] (got {self.close_min_alignment})")
         if self.lost_target not in LOST_TARGETS:
             raise UnknownNameError("lost target", self.lost_target, LOST_TARGETS)
+        if self.lost_control not in LOST_CONTROLS:
+            raise UnknownNameError("lost control", self.lost_control, LOST_CONTROLS)
+        try:
+            self.look_at_gains().validate()
+        except KarlError as e:
+            raise ConfigError(str(e)) from None
         b0, gain, bmax = self.view_backoff
         if not (0 <= b0 <= bmax <= 1.0 and gain >= 0):
             raise ConfigError("view_backoff must be [base m, gain on 3σ, max m] with 0 ≤ base ≤ max ≤ 1 and "

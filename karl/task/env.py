@@ -226,6 +226,9 @@ class BatchedEnv:
         self.qvel_limit = np.asarray(arm.velocity_limit)
         #: rad/s per unit of joint action: the profile's joint speed.
         self.cmd_scale = np.asarray(self.profile.joint_speed, float)
+        self._look_at_gains = self.cfg.look_at_gains()
+        #: (N,) bool: envs the look-at servo moved in the last step (``lost_control = "look_at"``).
+        self.looking = np.zeros(n, bool)
         self.home = np.asarray(arm.home)
         self.base_pos = np.asarray(arm.base_pos)
         g = self.robot_cfg.gripper
@@ -868,6 +871,10 @@ class BatchedEnv:
     def _command_arm(self, a: np.ndarray, dt: float) -> None:
         """Policy (or scripted lift) joint speeds through the motion-limit profile, integrated."""
         qd_cmd = a[:, :6] * self.cmd_scale
+        self.looking = self._looking()
+        if self.looking.any():
+            e = np.flatnonzero(self.looking)
+            qd_cmd[e] = self._look_at_command(e)
         scripted = (self.phase == PHASE_SETTLE) | (self.phase == PHASE_LIFT) | (self.phase == PHASE_HOLD)
         if scripted.any():
             qd_cmd[scripted] = 0.0
@@ -879,6 +886,25 @@ class BatchedEnv:
         at_lim = (q <= self.q_lower) | (q >= self.q_upper)
         self.q = np.clip(q, self.q_lower, self.q_upper)
         self.qvel = np.where(at_lim, 0.0, qvel)
+
+    def _looking(self) -> np.ndarray:
+        """(N,) bool: envs the look-at servo moves this step (``lost_control = "look_at"``): the gripper open
+        and no fresh pose for longer than the tracker's bridge (the state the step starts from)."""
+        if self.cfg.lost_control != "look_at":
+            return np.zeros(self.n, bool)
+        return (self.phase == PHASE_OPEN) & ~self.has_pose & (self.lost_time > self.cfg.tracker_bridge_s)
+
+    def _look_at_command(self, idx: np.ndarray) -> np.ndarray:
+        """Joint speeds (rad/s) of the look-at servo for envs ``idx``: the TCP twist that turns the wrist
+        camera onto the EKF mean at a standoff widening with its 3σ radius
+        (:func:`karl.estimation.recovery.look_at_twist`), by damped least squares on the TCP Jacobian."""
+        from karl.estimation.recovery import look_at_twist
+        from karl.sim.kinematics import dls_joint_velocities, tcp_jacobian
+
+        _, T_world_tcp, T_world_cam, _ = self._frames(idx)
+        twist = look_at_twist(T_world_cam, T_world_tcp[:, :3, 3], self.ekf.p[idx], self.ekf.v[idx],
+                              self.ekf.pos_sigma3[idx], self._look_at_gains)
+        return dls_joint_velocities(tcp_jacobian(self.q[idx], self.T_tool0_tcp), twist)
 
     def _lift_command(self, idx: np.ndarray) -> np.ndarray:
         """Joint speeds (rad/s) that move the TCP straight up towards its lift goal, orientation held:
@@ -899,7 +925,7 @@ class BatchedEnv:
     # -- 2. gripper
     def _command_gripper(self, a: np.ndarray) -> np.ndarray:
         """Closure requests: (N,) bool, closures that start this step (the guard may refuse)."""
-        want = (a[:, 6] > self.cfg.close_threshold) & (self.phase == PHASE_OPEN)
+        want = (a[:, 6] > self.cfg.close_threshold) & (self.phase == PHASE_OPEN) & ~self.looking
         if not want.any():
             return want
         stale = self.lost_time > self.ekf.cfg.grasp_guard.fresh_s
