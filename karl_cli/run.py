@@ -32,6 +32,10 @@ def run_command(
     judge: Annotated[str, typer.Option(help="Grasp judge: physics (default) or kinematic.")] = "physics",
     recovery_view: Annotated[bool, typer.Option(help="While the object is lost, steer towards KARL's recovery view "
                                                      "(the grasp backed off by the EKF's uncertainty).")] = False,
+    lost_control: Annotated[str, typer.Option(help="Who moves the arm while the object is lost: look_at (the default, "
+                                                   "as KARL is evaluated: the wrist camera turned onto the EKF mean "
+                                                   "until the pose is back) or policy (the controller alone).")
+                            ] = "look_at",
     out: Annotated[Path, typer.Option(help="Output folder for rollout.mp4 and summary.json.")] = Path("out/run"),
     video: Annotated[bool, typer.Option(help="Render and write a video.")] = True,
     rerun: Annotated[Path | None, typer.Option(help="Also log the episode to this Rerun recording (.rrd): scene, "
@@ -82,7 +86,7 @@ def run_command(
         summary = run_episode(
             object_name, robot=robot, perception=perception, mask=mask, controller=controller, policy_path=policy, motion=motion, scene=scene,
             workspace=workspace, seed=seed, out=out, video=video, limit_profile=limit_profile, judge=judge,
-            recovery_view=recovery_view, rerun=rerun, registry=registry, trajectory=trajectory, viewer=viewer,
+            recovery_view=recovery_view, lost_control=lost_control, rerun=rerun, registry=registry, trajectory=trajectory, viewer=viewer,
             on_step=lambda k, n: prog.update(task, completed=k, total=n),
         )
     if json_out:

@@ -27,6 +27,14 @@ def test_shipped_policy_runs_the_rendered_pipeline(tmp_path):
     s = run_episode("soda can", seed=2, out=tmp_path, video=False, max_time=4.0)
     assert s["controller"] == "policy" and s["outcome"] in ("success", "timeout", "collision", "tracking_failure")
     assert s["peak_tcp_speed_m_s"] <= 0.25 * 1.02 and s["episode_time_s"] <= 4.0
+    assert s["lost_control"] == "look_at" and 0.0 <= s["look_at_s"] <= s["episode_time_s"]
+
+
+def test_bad_lost_control_is_one_line_before_any_work():
+    from karl.errors import UnknownNameError
+
+    with pytest.raises(UnknownNameError, match="look_at"):
+        run_episode("soda can", lost_control="search", video=False)
 
 
 def test_unknown_request_lists_candidates():

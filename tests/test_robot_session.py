@@ -202,3 +202,36 @@ def test_without_hardware_one_line_says_what_is_not_there(monkeypatch, tmp_path)
     )
     assert r.exit_code == 1 and "no RealSense camera found" in r.output, r.output
     assert len([ln for ln in r.output.splitlines() if ln.strip() and "WARNING" not in ln]) == 1
+
+
+def test_live_agent_looks_for_a_lost_object_instead_of_closing(recorded):
+    """A live session runs the look-at servo as KARL is evaluated: once the pose has been lost for longer
+    than the tracker's bridge, the agent's joint command is the servo's (not the policy's) and a close
+    action starts no closure; with a fresh pose the policy's command passes through."""
+    from karl.estimation.recovery import look_at_joint_velocities
+    from karl.robot.session import build_agent
+
+    path, _ = recorded
+    s = read_session(path)
+    assert s.meta["env"]["lost_control"] == "look_at"
+    agent = build_agent(s.meta)
+    st = s.steps
+    for k, frame in enumerate(s.frames()):
+        agent.step(float(st["t"][k]), st["q"][k], st["qd"][k], float(st["gripper_width"][k]), frame)
+        if k == 3:
+            break
+    assert agent.registered and agent.phase == "open"
+    T_tcp = agent._frames[1][0]
+    a = np.zeros(7)
+    a[:6], a[6] = 0.5, 1.0
+    qd, _ = agent._grasp_event(a, T_tcp, 0.085, 0.05)  # a fresh pose: the policy's speeds, the closure starts
+    np.testing.assert_allclose(qd, a[:6] * agent.cmd_scale)
+    assert agent.phase == "closing" and agent.closures == 1
+    agent._enter("open", 0)
+    agent.lost_time[:] = agent.cfg.tracker_bridge_s + 0.05
+    qd, _ = agent._grasp_event(a, T_tcp, 0.085, 0.05)
+    want = look_at_joint_velocities(agent.q, agent.T_tool0_tcp, agent._frames[2], agent._frames[1][:, :3, 3],
+                                    agent.ekf.p, agent.ekf.v, agent.ekf.pos_sigma3, agent.cfg.look_at_gains())[0]
+    np.testing.assert_allclose(qd, want)
+    assert np.linalg.norm(qd - a[:6] * agent.cmd_scale) > 0.1
+    assert agent.phase == "open" and agent.closures == 1

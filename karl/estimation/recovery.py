@@ -260,3 +260,22 @@ def look_at_twist(
     w *= np.minimum(1.0, g.w_max / (np.linalg.norm(w, axis=1, keepdims=True) + 1e-12))
     v = v_cam + np.cross(w, np.asarray(p_world_tcp, float) - c)
     return np.concatenate([v, w], axis=1)
+
+
+def look_at_joint_velocities(
+    q: ArrayLike,
+    T_tool0_tcp: ArrayLike,
+    T_world_cam: ArrayLike,
+    p_world_tcp: ArrayLike,
+    p_world_look: ArrayLike,
+    v_world_look: ArrayLike,
+    pos_sigma3: ArrayLike,
+    gains: LookAtGains | None = None,
+) -> FloatArray:
+    """Joint speeds (N, 6) rad/s of the look-at servo for arms at ``q`` (N, 6) rad: :func:`look_at_twist`'s
+    TCP twist by damped least squares on the TCP Jacobian
+    (:func:`karl.sim.kinematics.dls_joint_velocities`).  The caller's motion-limit profile bounds them."""
+    from karl.sim.kinematics import dls_joint_velocities, tcp_jacobian
+
+    twist = look_at_twist(T_world_cam, p_world_tcp, p_world_look, v_world_look, pos_sigma3, gains)
+    return dls_joint_velocities(tcp_jacobian(q, np.asarray(T_tool0_tcp, float)), twist)

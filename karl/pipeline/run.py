@@ -31,7 +31,7 @@ import numpy as np
 from karl.errors import KarlError
 from karl.perception.rendered import MASK_SOURCES
 from karl.task.env import OUTCOME_NAMES, BatchedEnv
-from karl.task.config import load_env_config
+from karl.task.config import LOST_CONTROLS, load_env_config
 
 ROBOTS = ("ur5e",)
 CONTROLLERS = ("auto", "policy", "pbvs")
@@ -73,6 +73,7 @@ def run_episode(
     judge: str = "physics",
     limit_profile: str = "cell_safe",
     recovery_view: bool = False,
+    lost_control: str = "look_at",
     on_step: Callable[[int, int], None] | None = None,
     rerun: Path | None = None,
     observers: Sequence[EpisodeObserver] = (),
@@ -93,6 +94,9 @@ def run_episode(
 
     ``trajectory``: a trajectory file (CSV, :mod:`karl.sim.trajectory_file`) the object follows instead
     of ``motion`` (it starts where the file does, not near the camera).
+    ``lost_control``: who moves the arm while the object is lost beyond the tracker's bridge: ``look_at``
+    (default, as KARL is evaluated: the scripted servo that turns the wrist camera onto the EKF mean,
+    ``docs/task.md``) or ``policy`` (the controller alone).
     ``viewer``: show the episode in MuJoCo's passive viewer (:mod:`karl.pipeline.viewer`; needs a display).
     """
     from karl.errors import UnknownNameError
@@ -107,6 +111,8 @@ def run_episode(
         raise UnknownNameError("mask source", mask, MASKS)
     if seed < 0:
         raise KarlError(f"seed must be ≥ 0 (got {seed})")
+    if lost_control not in LOST_CONTROLS:
+        raise UnknownNameError("lost control", lost_control, LOST_CONTROLS)
     if viewer:  # no display: one line now, not after the set-up
         from karl.pipeline.viewer import check_display
 
@@ -135,6 +141,7 @@ def run_episode(
         trajectory="" if trajectory is None else str(trajectory),
         judge=judge, start="home", object_start="near", limit_profile=limit_profile,
     ))
+    cfg = cfg.replace(lost_control=lost_control)
     if recovery_view:
         cfg = cfg.replace(lost_target="view")
     sim = BatchedEnv(1, cfg, seed=seed, obj=target)
@@ -167,7 +174,8 @@ def run_episode(
         a = act(sim, obs)
         r = sim.step(a, perceive)
         obs = r.obs.copy()
-        trace.append({"t": round((k + 1) * cfg.dt, 3), "dist": float(sim.dist[0]), "visible": bool(sim.visible[0])})
+        trace.append({"t": round((k + 1) * cfg.dt, 3), "dist": float(sim.dist[0]), "visible": bool(sim.visible[0]),
+                      "looking": bool(sim.looking[0])})
         if renderer is not None:
             frames.append(renderer.frame(sim.q[0], sim.motion.p_world_obj[0], sim.motion.q_world_obj[0], bool(sim.closed[0])))
         for o in observers:
@@ -183,6 +191,7 @@ def run_episode(
         "time_to_grasp_s": None if np.isnan(sim.time_to_grasp[0]) else float(sim.time_to_grasp[0]),
         "grasp_attempts": int(sim.closures[0]),
         "episode_time_s": len(trace) * cfg.dt, "frames_lost": int(sum(not t["visible"] for t in trace)),
+        "lost_control": cfg.lost_control, "look_at_s": sum(t["looking"] for t in trace) * cfg.dt,
         "final_dist_m": float(sim.dist[0]), "wall_s": time.perf_counter() - t0, "perception": perception,
         "request": request, "control_hz": cfg.control_hz, "judge": cfg.judge, "limit_profile": cfg.limit_profile,
         "peak_tcp_speed_m_s": float(sim.peak_tcp_speed[0]), "closures": int(sim.closures[0]),

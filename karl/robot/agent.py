@@ -366,6 +366,8 @@ class LiveAgent:
         self.phase_t += dt
         cfg, ph = self.cfg, self.phase
         if ph == "open":
+            if cfg.lost_control == "look_at" and self.lost_time[0] > cfg.tracker_bridge_s:
+                return self._look_at_command(), GRIPPER_KEEP  # look for the object; no closure while lost
             if a[6] > cfg.close_threshold:
                 stale = self.lost_time[0] > self.ekf.cfg.grasp_guard.fresh_s
                 allowed = bool(self._grasp_allowed(self.ekf)[0]) or not stale
@@ -408,6 +410,15 @@ class LiveAgent:
     def _enter(self, phase: str, gripper: int) -> int:
         self.phase, self.phase_t = phase, 0.0
         return gripper
+
+    def _look_at_command(self) -> np.ndarray:
+        """Joint speeds (6,) rad/s of the look-at servo (``lost_control = "look_at"``): the wrist camera turned
+        onto the EKF mean at a standoff widening with its 3σ radius, as in the env."""
+        from karl.estimation.recovery import look_at_joint_velocities
+
+        _, T_world_tcp, T_world_cam, _ = self._frames
+        return look_at_joint_velocities(self.q, self.T_tool0_tcp, T_world_cam, T_world_tcp[:, :3, 3], self.ekf.p,
+                                        self.ekf.v, self.ekf.pos_sigma3, self.cfg.look_at_gains())[0]
 
     def _lift_command(self, T_world_tcp: np.ndarray) -> np.ndarray:
         """Joint speeds (rad/s) moving the TCP straight up towards the lift goal, orientation held."""

@@ -310,7 +310,7 @@ def run_live(
             start="home",
             object_start="near",
         )
-    )
+    ).replace(lost_control="look_at")  # look for a lost object as KARL is evaluated (docs/task.md)
     world = None
     cam_opts: dict[str, Any] = {}
     if backend == "sim":

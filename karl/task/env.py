@@ -897,14 +897,13 @@ class BatchedEnv:
     def _look_at_command(self, idx: np.ndarray) -> np.ndarray:
         """Joint speeds (rad/s) of the look-at servo for envs ``idx``: the TCP twist that turns the wrist
         camera onto the EKF mean at a standoff widening with its 3σ radius
-        (:func:`karl.estimation.recovery.look_at_twist`), by damped least squares on the TCP Jacobian."""
-        from karl.estimation.recovery import look_at_twist
-        from karl.sim.kinematics import dls_joint_velocities, tcp_jacobian
+        (:func:`karl.estimation.recovery.look_at_joint_velocities`)."""
+        from karl.estimation.recovery import look_at_joint_velocities
 
         _, T_world_tcp, T_world_cam, _ = self._frames(idx)
-        twist = look_at_twist(T_world_cam, T_world_tcp[:, :3, 3], self.ekf.p[idx], self.ekf.v[idx],
-                              self.ekf.pos_sigma3[idx], self._look_at_gains)
-        return dls_joint_velocities(tcp_jacobian(self.q[idx], self.T_tool0_tcp), twist)
+        return look_at_joint_velocities(self.q[idx], self.T_tool0_tcp, T_world_cam, T_world_tcp[:, :3, 3],
+                                        self.ekf.p[idx], self.ekf.v[idx], self.ekf.pos_sigma3[idx],
+                                        self._look_at_gains)
 
     def _lift_command(self, idx: np.ndarray) -> np.ndarray:
         """Joint speeds (rad/s) that move the TCP straight up towards its lift goal, orientation held:
