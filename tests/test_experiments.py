@@ -96,3 +96,21 @@ def test_earl_loses_the_object_for_good_in_the_tracking_loss_row():
             pooled = sum(cell[(m, r)][key] * k for r, k in n.items()) / sum(n.values())
             assert cell[(m, "overall")][key] == pytest.approx(pooled)
         assert cell[(m, "overall")]["episodes"] == 150
+
+
+def test_methods_with_the_ekf_look_for_a_lost_object_and_the_others_do_not():
+    """KARL, Old Cur., PBVS and EARL + EKF at test time run the look-at servo while lost; EARL and the two
+    no-EKF variants leave the arm to their policy (config/experiments.toml)."""
+    from karl.assets import policy_path
+    from karl.control.policy import KarlPolicy
+    from karl.eval.experiments import PBVS, method_controller
+
+    exp = get_experiment("ablation")
+    pbvs = next(m for m in get_experiment("tracking-loss").methods if m.policy == PBVS)
+    got = {}
+    for m in [*exp.methods, pbvs]:
+        pol = None if m.policy == PBVS else KarlPolicy.load(policy_path(m.policy))
+        _, cfg = method_controller(m, pol, exp.env_config(exp.rows[0], m))
+        got[m.name] = cfg.lost_control
+    assert got == {"earl": "policy", "earl_ekf": "look_at", "karl_no_ekf": "policy", "karl": "look_at",
+                   "earl_with_ekf": "look_at", "karl_without_ekf": "policy", "pbvs": "look_at"}, got
