@@ -57,7 +57,10 @@ def test_report_rebuilds_from_json_alone(report: Path) -> None:
     (report / "success_within_time.png").unlink()
     write_report(report)
     assert (report / "report.md").is_file() and (report / "success_within_time.png").is_file()
-    assert "measured in more than one run" not in (report / "report.md").read_text()
+    md = (report / "report.md").read_text()
+    assert "measured in more than one run" not in md
+    # the methods of the table with their own settings: who looks for a lost object with the servo
+    assert "| `karl` | KARL | `karl` | lost_control = look_at |" in md and "| `earl` | EARL | `earl` | – |" in md
 
 
 def test_readme_block_carries_rows_seed_spread_and_shipped_seeds(report: Path, tmp_path: Path) -> None:

@@ -457,6 +457,7 @@ def write_report(out: Path) -> Path:
             lines.append(f"| `{r['file']}` | {', '.join(r['methods'])} | {seed} | {r['obs_layout']} "
                          f"| {r.get('curriculum')}, {stage} | {steps} | {r.get('recorded_at')} at {commit} |")
         lines.append("")
+    lines += methods_markdown(tables[t].get("experiment", t) for t in order)
     if plots:
         lines += ["## Plots", ""] + [f"![{p.stem}]({p.name})" for p in plots] + [""]
     lines += ["## Tables", ""]
@@ -467,6 +468,28 @@ def write_report(out: Path) -> Path:
     path = out / "report.md"
     path.write_text("\n".join(lines))
     return path
+
+
+def methods_markdown(experiments) -> list[str]:
+    """The methods of ``experiments`` with their own env settings (``config/experiments.toml``): which policy
+    each runs and, e.g., whether it looks for a lost object with the look-at servo."""
+    from karl.eval.experiments import get_experiment, load_experiments
+
+    known = load_experiments()
+    seen: dict[str, Any] = {}
+    for name in experiments:
+        if name in known:
+            for m in get_experiment(name).methods:
+                seen.setdefault(m.name, m)
+    if not seen:
+        return []
+    lines = ["## Methods", "", "Each method's policy and its own env settings (`karl/config/experiments.toml`); "
+             "`lost_control = look_at`: the scripted look-at servo has the arm while the pose is lost (docs/task.md).",
+             "", "| method | label | policy | own settings |", "| --- | --- | --- | --- |"]
+    for m in seen.values():
+        own = ", ".join(f"{k} = {v}" for k, v in m.env.items()) or "–"
+        lines.append(f"| `{m.name}` | {m.label} | `{m.policy}` | {own} |")
+    return lines + [""]
 
 
 # --------------------------------------------------------------------------- README block
