@@ -87,11 +87,16 @@ def report_evaluation(report: Path, cur: str, target: Path) -> dict:
     evaluated = [p for p in run.get("policies", []) if Path(p["file"]).name == target.name]
     if evaluated and evaluated[0].get("weights_sha256") not in (None, sha):
         raise SystemExit(f"{report} evaluated another {target.name} than the one shipped now; rerun karl eval all")
+    from karl.eval.experiments import get_experiment
+
+    own = {m.name: dict(m.env) for m in get_experiment(table.get("experiment", "objects")).methods}
     out = {}
     for cell in table["rows"]:
         if cell["method"] == cur:
-            # the row's own objects (its per-object table), not the whole table's
-            conditions = {**table["conditions"], "objects": list(cell.get("per_object") or table["conditions"]["objects"])}
+            # the row's own objects (its per-object table), not the whole table's; the method's own settings
+            # (config/experiments.toml: e.g. lost_control = "look_at", the servo while lost)
+            conditions = {**table["conditions"], "objects": list(cell.get("per_object") or table["conditions"]["objects"]),
+                          "method_settings": own.get(cur, {})}
             out[cell["row"]] = {**cell, "conditions": conditions, "seed": table["seed"],
                                 "judge": table["judge"], "command": f"karl eval all --out {report} (objects table)",
                                 "episodes_per_row": table["episodes_per_row"]}
