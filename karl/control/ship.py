@@ -93,8 +93,10 @@ def _conditions(e: dict[str, Any]) -> str:
     if not c:
         return "first milestone's task and judge (docs/eval.md)"
     objs = c.get("objects", [])
+    own = c.get("method_settings") or {}
+    servo = ", look-at servo while lost" if own.get("lost_control") == "look_at" else ""
     return (f"{len(objs)} objects, {c.get('limit_profile')}, {e.get('judge', c.get('judge'))} judge, "
-            f"{c.get('perception')}, seed {e.get('seed')}; `{e.get('command', '')}`")
+            f"{c.get('perception')}{servo}, seed {e.get('seed')}; `{e.get('command', '')}`")
 
 
 def write_readme(dest: Path, records: dict[str, dict[str, Any]], extra: str = "") -> Path:
