@@ -11,9 +11,10 @@ are thin views on it.  One control step (``dt = 1 / control_hz``) is the paper's
 1. **arm**: the policy's joint action in [−1, 1] is scaled to the motion-limit profile's joint
    speed and limited (joint speed, TCP speed, joint acceleration; the whole vector is scaled so its
    direction is kept, :func:`karl.sim.limits.limit_joint_velocity`), then integrated.  During the
-   scripted settle / lift / hold after a closure the lift command replaces the policy's.
+   scripted settle / lift / hold after a closure the lift command replaces the policy's, and with
+   ``lost_control = "look_at"`` the look-at servo replaces it while the pose is lost (gripper open).
 2. **gripper**: a gripper action above ``close_threshold`` starts a closure (the premature-grasp
-   guard may refuse it); the grasp is an event of several steps (:mod:`karl.task.grasp_event`).
+   guard may refuse it; none starts while the look-at servo has the arm); the grasp is an event of several steps (:mod:`karl.task.grasp_event`).
 3. **object**: the scripted motion advances (paused while the object is being lifted).
 4. **kinematics**: flange, TCP, camera and gripper keypoints from the UR5e DH chain.
 5. **collisions**: MuJoCo ``mj_collision`` per env (optionally in a worker process).
