@@ -55,11 +55,20 @@ def stage_command(
     object_: Annotated[str | None, typer.Option(
         "--object", help="Object name, or a set: builtin, procedural, train, heldout, all (episodes split evenly, "
                          "reported per object and overall; default: the stage's object).")] = None,
+    lost_control: Annotated[str | None, typer.Option(
+        help="Who moves the arm while the pose is lost: policy, or look_at (the scripted servo the tables run "
+             "KARL with); default: as the policy was trained.")] = None,
     json_out: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
 ) -> None:
     """Success, timeout, collision, tracking-failure rates (95 % intervals), time to grasp and peak TCP
     speed on stage N."""
     _check_counts(episodes, envs, seed, judge)
+    if lost_control is not None:
+        from karl.errors import KarlError
+        from karl.task.config import LOST_CONTROLS
+
+        if lost_control not in LOST_CONTROLS:
+            raise KarlError(f"--lost-control must be one of {', '.join(LOST_CONTROLS)} (got {lost_control!r})")
     if object_ is not None:
         from karl.objects.sets import resolve_objects
 
@@ -68,7 +77,8 @@ def stage_command(
         task = prog.add_task("episodes", total=episodes)
         res = evaluate_stage(
             stage, policy=policy, curriculum=curriculum, episodes=episodes, seed=seed, n_envs=envs,
-            judge=judge, objects=object_, on_progress=lambda done, total: prog.update(task, completed=done),
+            judge=judge, objects=object_, lost_control=lost_control,
+            on_progress=lambda done, total: prog.update(task, completed=done),
         )
     if json_out:
         print_json(res)

@@ -189,6 +189,11 @@ def test_other_counts(tmp_path):
     refused(karl("bench", "sim", "--repeats", "0"), "--repeats must be ≥ 1 (got 0)")
 
 
+def test_an_unknown_lost_control_is_refused_before_any_work():
+    refused(karl("eval", "stage", "5", "--lost-control", "wander"), "--lost-control must be one of policy, look_at",
+            "'wander'")
+
+
 def test_a_reversed_stage_range_says_so():
     refused(karl("train", "--stage", "3..1"), "reversed", "1..3")
     refused(karl("train", "--stage", "4..9"), "outside this curriculum's stages 0..5")

@@ -98,3 +98,17 @@ def test_bad_look_at_settings_are_refused():
         cfg.replace(look_at=(0.6, 0.3, 1.0)).validate()
     with pytest.raises(ConfigError, match="look_at"):
         cfg.replace(look_at=(0.3, 0.5)).validate()
+
+
+def test_eval_stage_runs_the_servo_when_asked():
+    """``karl eval stage --lost-control look_at`` evaluates a policy with the tables' servo; left out, the
+    policy's training setting (``policy`` for the shipped KARL) is kept.  The two differ on the same episodes."""
+    from karl.eval.stage_eval import evaluate_stage
+
+    kw = dict(curriculum="karl", episodes=16, n_envs=16, seed=7, judge="kinematic", objects="soda can")
+    trained = evaluate_stage(5, **kw)
+    servo = evaluate_stage(5, lost_control="look_at", **kw)
+    assert trained["lost_control"] == "policy" and servo["lost_control"] == "look_at"
+    assert trained["ever_lost_pct"] > 0.0  # the stage's blackouts do reach these episodes
+    assert (trained["success_pct"], trained["median_time_to_grasp_s"]) != (servo["success_pct"],
+                                                                           servo["median_time_to_grasp_s"])

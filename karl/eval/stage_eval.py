@@ -49,15 +49,22 @@ def evaluate_stage(
     n_envs: int = 128,
     judge: str = "physics",
     objects: str | None = None,
+    lost_control: str | None = None,
     on_progress=None,
 ) -> dict[str, Any]:
     """Evaluate a policy (default: the curriculum's shipped one) on ``episodes`` episodes of ``stage``'s
-    distribution, judged by ``judge`` (``physics`` by default; ``kinematic`` is the training judge)."""
+    distribution, judged by ``judge`` (``physics`` by default; ``kinematic`` is the training judge).
+
+    ``lost_control`` (``policy`` or ``look_at``, :data:`karl.task.config.LOST_CONTROLS`) sets who moves the
+    arm while the pose is lost; ``None`` keeps the setting the policy was trained with (the tables run
+    KARL with ``look_at``, ``config/experiments.toml``)."""
     cur = load_curriculum(curriculum)
     st = cur.stage(stage)
     path = Path(policy) if policy else default_policy_path(curriculum)
     pol = KarlPolicy.load(path)
     cfg = method_settings(st.env_config(), pol.meta, pol.obs_layout).replace(judge=judge)
+    if lost_control is not None:
+        cfg = cfg.replace(lost_control=lost_control)  # EnvConfig validates the name
     names = resolve_objects(objects or cfg.object)
     split = np.full(len(names), episodes // len(names))
     split[: episodes % len(names)] += 1
@@ -73,7 +80,7 @@ def evaluate_stage(
         done += n
     res = EvalResult.concat(parts)
     out = {"curriculum": curriculum, "stage": stage, "policy": str(path), "seed": seed, "judge": judge,
-           "conditions": {**res.conditions, "objects": names}, **res.as_dict()}
+           "lost_control": cfg.lost_control, "conditions": {**res.conditions, "objects": names}, **res.as_dict()}
     out["conditions"].pop("object", None)
     if len(names) > 1:
         out["per_object"] = {nm: summarise(p) for nm, p in zip(names, parts)}
