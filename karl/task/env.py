@@ -230,6 +230,10 @@ class BatchedEnv:
         self._look_at_gains = self.cfg.look_at_gains()
         #: (N,) bool: envs the look-at servo moved in the last step (``lost_control = "look_at"``).
         self.looking = np.zeros(n, bool)
+        #: (N,) bool: envs the collision guard stopped in the last step; (N,) int: such steps this episode.
+        self.guarded = np.zeros(n, bool)
+        self.guard_steps = np.zeros(n, int)
+        self._clearance: dict[int, object] = {}  # object group → the guard's ClearanceCheck, made on first use
         self.home = np.asarray(arm.home)
         self.base_pos = np.asarray(arm.base_pos)
         g = self.robot_cfg.gripper
@@ -583,6 +587,7 @@ class BatchedEnv:
         self.attempts[idx] = 0
         self.closures[idx] = 0
         self.premature[idx] = 0
+        self.guard_steps[idx] = 0
         self.steps[idx] = 0
         self.lost_time[idx] = 0.0
         self.lost_search_time[idx] = 0.0
@@ -883,10 +888,90 @@ class BatchedEnv:
             if lifting.size:
                 qd_cmd[lifting] = self._lift_command(lifting)
         qvel = self._limiter(self.q, self.qvel, qd_cmd, dt)
+        self.guarded = self._guard(qvel, dt, scripted)
+        if self.guarded.any():  # a contact ahead: stop, braked within the profile
+            e = np.flatnonzero(self.guarded)
+            qvel[e] = self._limiter(self.q[e], self.qvel[e], np.zeros((e.size, 6)), dt)
+            self.guard_steps += self.guarded
         q = self.q + qvel * dt
         at_lim = (q <= self.q_lower) | (q >= self.q_upper)
         self.q = np.clip(q, self.q_lower, self.q_upper)
         self.qvel = np.where(at_lim, 0.0, qvel)
+
+    #: Samples of the braking path the collision guard tests after the step's own end point.
+    GUARD_BRAKE_SAMPLES = 4
+
+    def _guard(self, qvel: np.ndarray, dt: float, scripted: np.ndarray) -> np.ndarray:
+        """(N,) bool: envs that must brake now (``EnvConfig.collision_guard``; all False when it is off).
+
+        Tested: envs not in a scripted phase whose TCP (at the step's start, world frame) is within
+        ``collision_guard_radius`` of the estimated object.  The path tested is one step at the limited
+        command ``q̇``, then a stop braked as the profile brakes it (every joint slowed in proportion, so
+        the direction is kept and the stop takes ``T = max_j |q̇_j| / a_j``):
+        ``q(Δt + s) = q + Δt q̇ + q̇ (s − s² / 2T)`` for ``s = T k / K``, ``k = 0 … K``
+        (:data:`GUARD_BRAKE_SAMPLES`), clipped to the joint range.  The object is at its estimated pose
+        ``T_world_obj_est``, its position carried on by the EKF's velocity (world frame, m/s) for the same
+        time: the estimate, not the true pose, since the guard knows what the controller knows.  If any of
+        those configurations is in a disallowed contact (:meth:`_collides_at`: the object, the table, an
+        obstacle, the arm itself; the pads may touch the object), the env brakes now.  Since every command let
+        through leaves a collision-free stop behind it, braking from it is what the last check found safe
+        (for a static object and an exact estimate)."""
+        out = np.zeros(self.n, bool)
+        if not self.cfg.collision_guard:
+            return out
+        p_obj = self.T_world_obj_est[:, :3, 3]
+        near = ~scripted & (np.linalg.norm(self.p_tcp_prev - p_obj, axis=1) < self.cfg.collision_guard_radius)
+        if not near.any():
+            return out
+        idx = np.flatnonzero(near)
+        qd = qvel[idx]
+        v_obj = np.nan_to_num(self.ekf.v[idx])
+        t_stop = np.max(np.abs(qd) / self._limiter.joint_acceleration, axis=1)  # (k,) s
+        T_obj = self.T_world_obj_est[idx].copy()
+        hit = np.zeros(idx.size, bool)
+        K = self.GUARD_BRAKE_SAMPLES
+        for k in range(K + 1):
+            s = t_stop * (k / K)
+            frac = np.where(t_stop > 0, s - s * s / (2.0 * np.maximum(t_stop, 1e-12)), 0.0)  # s − s²/2T
+            if k > 0 and not (t_stop > 0).any():
+                break
+            q_k = np.clip(self.q[idx] + (dt + frac)[:, None] * qd, self.q_lower, self.q_upper)
+            T_obj[:, :3, 3] = p_obj[idx] + (dt + s)[:, None] * v_obj
+            left = ~hit if k == 0 else ~hit & (t_stop > 0)
+            if left.any():
+                hit[left] = self._collides_at(idx[left], q_k[left], T_obj[left])
+            if hit.all():
+                break
+        out[idx] = hit
+        return out
+
+    def _collides_at(self, idx: np.ndarray, q: np.ndarray, T_world_obj: np.ndarray) -> np.ndarray:
+        """(k,) bool: envs ``idx`` with the arm at joints ``q`` (k, 6) and the object at ``T_world_obj``
+        (k, 4, 4), fingers open, closer than ``collision_guard_margin`` to a disallowed contact
+        (:class:`~karl.sim.collisions.ClearanceCheck` on a copy of each group's kinematic scene; the env's
+        own state is not changed)."""
+        from karl.sim.collisions import ClearanceCheck
+
+        out = np.zeros(idx.size, bool)
+        k_of = self.object_id[idx]
+        for k in np.unique(k_of).tolist():
+            g = self._groups[k]
+            info = g.info
+            check = self._clearance.get(k)
+            if check is None:
+                ref = info.home_qpos.copy()
+                oa = info.object_qpos_adr
+                ref[oa : oa + 3] = (-5.0, 0.0, -5.0)  # the object parked out of reach
+                check = self._clearance[k] = ClearanceCheck(g.model, info.geom_is_robot, g.is_pad, g.is_obj,
+                                                            self.cfg.collision_guard_margin, ref)
+            sel = k_of == k
+            qpos = np.tile(info.home_qpos, (int(sel.sum()), 1))
+            qpos[:, info.arm_qpos_adr] = q[sel]
+            oa = info.object_qpos_adr
+            qpos[:, oa : oa + 3] = T_world_obj[sel, :3, 3]
+            qpos[:, oa + 3 : oa + 7] = mat_to_quat_batch(np.ascontiguousarray(T_world_obj[sel]))
+            out[sel] = check.hits(qpos)
+        return out
 
     def _looking(self) -> np.ndarray:
         """(N,) bool: envs the look-at servo moves this step (``lost_control = "look_at"``): the gripper open
