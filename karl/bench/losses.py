@@ -66,7 +66,6 @@ def episode_records(sim, idx: np.ndarray, obj: str, dt: float) -> list[dict[str,
             "ekf_pos_err_m": float(p_err[k]), "ekf_sigma3_m": float(sigma3[k]),
             "disruptive": bool(sim.motion.spike_cfg[i, 0] > 0), "spikes": int(sim.motion.spike_k[i]),
             "phase_at_end": int(sim.phase[i]), "collision_phase": int(sim.collision_phase[i]),
-            "guard_stops": int(sim.guard_steps[i]),
         })
     return out
 

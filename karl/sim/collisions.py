@@ -81,49 +81,6 @@ def classify_collision(
     return min(kinds) if kinds else 0
 
 
-class ClearanceCheck:
-    """:func:`collide_batch`'s contact test with a clearance: every robot geom carries ``margin`` (m), so
-    pairs closer than it count as well as pairs in contact.  A finger touching the object is allowed, as
-    always, and pairs already that close in ``reference_qpos`` (parts of one joint, such as the base housing
-    around the shoulder) are ignored.  A copy of ``model`` is used: the env's own collision test keeps
-    margin 0."""
-
-    def __init__(self, model: mujoco.MjModel, is_robot: np.ndarray, is_finger: np.ndarray, is_obj: np.ndarray,
-                 margin: float, reference_qpos: np.ndarray) -> None:
-        import copy
-
-        self.model = copy.deepcopy(model)
-        self.model.geom_margin[np.asarray(is_robot, bool)] = float(margin)
-        self.data = mujoco.MjData(self.model)
-        self.margin = float(margin)
-        self._is_finger, self._is_obj = np.asarray(is_finger, bool), np.asarray(is_obj, bool)
-        ng = self.model.ngeom
-        self._ignored = np.zeros((ng, ng), bool)
-        for g1, g2 in self._pairs(np.asarray(reference_qpos, float)):
-            self._ignored[g1, g2] = self._ignored[g2, g1] = True
-
-    def _pairs(self, qpos: np.ndarray) -> list[tuple[int, int]]:
-        d = self.data
-        d.qpos[:] = qpos
-        mujoco.mj_kinematics(self.model, d)
-        mujoco.mj_collision(self.model, d)
-        return [(int(d.contact.geom1[c]), int(d.contact.geom2[c])) for c in range(d.ncon)]
-
-    def hits(self, qpos: np.ndarray) -> np.ndarray:
-        """(N,) bool for states ``qpos`` (N, nq): a disallowed pair within the clearance."""
-        out = np.zeros(len(qpos), bool)
-        fin, obj, ign = self._is_finger, self._is_obj, self._ignored
-        for i in range(len(qpos)):
-            pairs = self._pairs(qpos[i])
-            if not pairs:
-                continue
-            g = np.asarray(pairs)
-            g1, g2 = g[:, 0], g[:, 1]
-            allowed = (fin[g1] & obj[g2]) | (fin[g2] & obj[g1]) | ign[g1, g2]
-            out[i] = not allowed.all()
-        return out
-
-
 #: Envs per work-sharing chunk (≈ 0.2 ms of MuJoCo work with the UR5e scene).
 CHUNK = 32
 

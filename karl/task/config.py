@@ -88,15 +88,6 @@ class EnvConfig:
     lost_control: str = "policy"
     #: ``lost_control = "look_at"``: standoff ``[min m, max m, gain on 3σ]`` (``LookAtGains``).
     look_at: tuple[float, float, float] = (0.30, 0.50, 1.0)
-    #: A collision guard in front of the arm's command (off by default; the curricula train without it), in
-    #: the manner of speed and separation monitoring: a command is let through only if the arm can still
-    #: brake to a stop from it without touching anything, checked against the estimated object carried on
-    #: by the EKF's velocity, for envs whose TCP is within ``collision_guard_radius`` m of that estimate;
-    #: otherwise the arm brakes now (``docs/task.md``, "The collision guard").
-    collision_guard: bool = False
-    collision_guard_radius: float = 0.30
-    #: m: the clearance the guard keeps, robot geoms against everything (the estimate is noisy, by a few mm).
-    collision_guard_margin: float = 0.01
     reacquire: str = "reregister"
     tracker_bridge_s: float = 0.3
     max_seeded_attempts: int = 3
@@ -161,10 +152,6 @@ class EnvConfig:
             self.look_at_gains().validate()
         except KarlError as e:
             raise ConfigError(str(e)) from None
-        if not 0.0 < self.collision_guard_radius <= 1.0:
-            raise ConfigError(f"collision_guard_radius must be in (0, 1] m (got {self.collision_guard_radius})")
-        if not 0.0 <= self.collision_guard_margin <= 0.05:
-            raise ConfigError(f"collision_guard_margin must be in [0, 0.05] m (got {self.collision_guard_margin})")
         b0, gain, bmax = self.view_backoff
         if not (0 <= b0 <= bmax <= 1.0 and gain >= 0):
             raise ConfigError("view_backoff must be [base m, gain on 3σ, max m] with 0 ≤ base ≤ max ≤ 1 and "

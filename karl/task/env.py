@@ -230,10 +230,6 @@ class BatchedEnv:
         self._look_at_gains = self.cfg.look_at_gains()
         #: (N,) bool: envs the look-at servo moved in the last step (``lost_control = "look_at"``).
         self.looking = np.zeros(n, bool)
-        #: (N,) bool: envs the collision guard stopped in the last step; (N,) int: such steps this episode.
-        self.guarded = np.zeros(n, bool)
-        self.guard_steps = np.zeros(n, int)
-        self._clearance: dict[int, object] = {}  # object group → the guard's ClearanceCheck, made on first use
         self.home = np.asarray(arm.home)
         self.base_pos = np.asarray(arm.base_pos)
         g = self.robot_cfg.gripper
@@ -587,7 +583,6 @@ class BatchedEnv:
         self.attempts[idx] = 0
         self.closures[idx] = 0
         self.premature[idx] = 0
-        self.guard_steps[idx] = 0
         self.steps[idx] = 0
         self.lost_time[idx] = 0.0
         self.lost_search_time[idx] = 0.0
@@ -888,102 +883,10 @@ class BatchedEnv:
             if lifting.size:
                 qd_cmd[lifting] = self._lift_command(lifting)
         qvel = self._limiter(self.q, self.qvel, qd_cmd, dt)
-        self.guarded, qd_follow = self._guard(qvel, dt, scripted)
-        if self.guarded.any():  # a contact ahead: brake to the object's motion, within the profile
-            e = np.flatnonzero(self.guarded)
-            qvel[e] = self._limiter(self.q[e], self.qvel[e], qd_follow, dt)
-            self.guard_steps += self.guarded
         q = self.q + qvel * dt
         at_lim = (q <= self.q_lower) | (q >= self.q_upper)
         self.q = np.clip(q, self.q_lower, self.q_upper)
         self.qvel = np.where(at_lim, 0.0, qvel)
-
-    #: Samples of the braking path the collision guard tests after the step's own end point.
-    GUARD_BRAKE_SAMPLES = 4
-
-    def _guard(self, qvel: np.ndarray, dt: float, scripted: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Envs that must brake now (``EnvConfig.collision_guard``): ``(guarded (N,) bool, q̇_follow (k, 6))``,
-        ``q̇_follow`` (rad/s) the joint speeds the ``k`` guarded envs brake towards (all False, (0, 6) when
-        the guard is off).
-
-        Braking means matching the object's estimated motion, not standing still: in front of a moving
-        object a halted hand is run into (PBVS at 9 cm/s collided more behind a guard that stopped the arm
-        than without one).  ``q̇_f = J⁺ [v_obj; 0]`` (damped least squares on the TCP Jacobian, ``v_obj`` the
-        EKF's velocity, world frame, m/s) keeps the TCP's position relative to a translating object.
-
-        Tested: envs not in a scripted phase whose TCP (at the step's start, world frame) is within
-        ``collision_guard_radius`` of the estimated object.  The path tested is one step at the limited
-        command ``q̇``, then the change ``q̇_r = q̇ − q̇_f`` braked as the profile brakes it (in proportion, so
-        it takes ``T = max_j |q̇_r,j| / a_j``): ``q(Δt + s) = q + Δt q̇ + s q̇_f + (s − s² / 2T) q̇_r`` for
-        ``s = T k / K``, ``k = 0 … K`` (:data:`GUARD_BRAKE_SAMPLES`), clipped to the joint range, with the
-        object at its estimated pose ``T_world_obj_est`` carried on by ``v_obj`` for ``Δt + s``: the
-        estimate, not the true pose, since the guard knows what the controller knows.  If any of those
-        configurations comes within ``collision_guard_margin`` of a disallowed contact (:meth:`_collides_at`:
-        the object, the table, an obstacle, the arm itself; the pads may touch the object), the env brakes
-        towards ``q̇_f`` now.  A command let through leaves a collision-free way to brake behind it, so
-        braking is what the last check found safe (for an object moving as estimated)."""
-        from karl.sim.kinematics import dls_joint_velocities, tcp_jacobian
-
-        out = np.zeros(self.n, bool)
-        none = np.zeros((0, 6))
-        if not self.cfg.collision_guard:
-            return out, none
-        p_obj = self.T_world_obj_est[:, :3, 3]
-        near = ~scripted & (np.linalg.norm(self.p_tcp_prev - p_obj, axis=1) < self.cfg.collision_guard_radius)
-        if not near.any():
-            return out, none
-        idx = np.flatnonzero(near)
-        qd = qvel[idx]
-        v_obj = np.nan_to_num(self.ekf.v[idx])
-        twist = np.zeros((idx.size, 6))
-        twist[:, :3] = v_obj
-        qd_f = dls_joint_velocities(tcp_jacobian(self.q[idx], self.T_tool0_tcp), twist)
-        qd_r = qd - qd_f
-        t_stop = np.max(np.abs(qd_r) / self._limiter.joint_acceleration, axis=1)  # (k,) s
-        T_obj = self.T_world_obj_est[idx].copy()
-        hit = np.zeros(idx.size, bool)
-        K = self.GUARD_BRAKE_SAMPLES
-        for k in range(K + 1):
-            s = t_stop * (k / K)
-            frac = s - s * s / (2.0 * np.maximum(t_stop, 1e-12))  # s − s²/2T (0 when T = 0)
-            q_k = np.clip(self.q[idx] + dt * qd + s[:, None] * qd_f + frac[:, None] * qd_r,
-                          self.q_lower, self.q_upper)
-            T_obj[:, :3, 3] = p_obj[idx] + (dt + s)[:, None] * v_obj
-            left = ~hit if k == 0 else ~hit & (t_stop > 0)
-            if left.any():
-                hit[left] = self._collides_at(idx[left], q_k[left], T_obj[left])
-            if hit.all():
-                break
-        out[idx] = hit
-        return out, qd_f[hit]
-
-    def _collides_at(self, idx: np.ndarray, q: np.ndarray, T_world_obj: np.ndarray) -> np.ndarray:
-        """(k,) bool: envs ``idx`` with the arm at joints ``q`` (k, 6) and the object at ``T_world_obj``
-        (k, 4, 4), fingers open, closer than ``collision_guard_margin`` to a disallowed contact
-        (:class:`~karl.sim.collisions.ClearanceCheck` on a copy of each group's kinematic scene; the env's
-        own state is not changed)."""
-        from karl.sim.collisions import ClearanceCheck
-
-        out = np.zeros(idx.size, bool)
-        k_of = self.object_id[idx]
-        for k in np.unique(k_of).tolist():
-            g = self._groups[k]
-            info = g.info
-            check = self._clearance.get(k)
-            if check is None:
-                ref = info.home_qpos.copy()
-                oa = info.object_qpos_adr
-                ref[oa : oa + 3] = (-5.0, 0.0, -5.0)  # the object parked out of reach
-                check = self._clearance[k] = ClearanceCheck(g.model, info.geom_is_robot, g.is_pad, g.is_obj,
-                                                            self.cfg.collision_guard_margin, ref)
-            sel = k_of == k
-            qpos = np.tile(info.home_qpos, (int(sel.sum()), 1))
-            qpos[:, info.arm_qpos_adr] = q[sel]
-            oa = info.object_qpos_adr
-            qpos[:, oa : oa + 3] = T_world_obj[sel, :3, 3]
-            qpos[:, oa + 3 : oa + 7] = mat_to_quat_batch(np.ascontiguousarray(T_world_obj[sel]))
-            out[sel] = check.hits(qpos)
-        return out
 
     def _looking(self) -> np.ndarray:
         """(N,) bool: envs the look-at servo moves this step (``lost_control = "look_at"``): the gripper open
