@@ -111,19 +111,22 @@ def grasp_widths(obj, T_obj_grasp: np.ndarray, pad_half_width: float = 0.011,
     return widths, centres
 
 
-def symmetric_true_pose(T_true: np.ndarray, T_est: np.ndarray, symmetry: int) -> np.ndarray:
-    """The true object pose re-expressed by the object's symmetry to lie closest to the estimate
-    (as :func:`karl.task.kernels.closure_errors`): 1 = about z, 2 = the estimate's orientation."""
+def symmetric_true_pose(T_true: np.ndarray, T_est: np.ndarray, symmetry) -> np.ndarray:
+    """The true object poses (k, 4, 4) re-expressed by each object's symmetry to lie closest to the estimate
+    (as :func:`karl.task.kernels.closure_errors`): ``symmetry`` one code or (k,) codes, one per env
+    (:data:`karl.task.kernels.SYMMETRY_CODES`: 1 = about z, 2 = the estimate's orientation, 0 = none)."""
     T = np.array(T_true, float, copy=True)
-    if symmetry == 2:
-        T[:, :3, :3] = T_est[:, :3, :3]
-    elif symmetry == 1:
-        M = np.transpose(T_true[:, :3, :3], (0, 2, 1)) @ T_est[:, :3, :3]
+    sym = np.broadcast_to(np.asarray(symmetry, np.int64), (len(T),))
+    two, one = sym == 2, sym == 1
+    T[two, :3, :3] = T_est[two, :3, :3]
+    if one.any():
+        R_true = T_true[one, :3, :3]
+        M = np.transpose(R_true, (0, 2, 1)) @ T_est[one, :3, :3]
         phi = np.arctan2(M[:, 1, 0] - M[:, 0, 1], M[:, 0, 0] + M[:, 1, 1])
         c, s = np.cos(phi), np.sin(phi)
-        Rz = np.zeros((len(T), 3, 3))
+        Rz = np.zeros((len(phi), 3, 3))
         Rz[:, 0, 0], Rz[:, 0, 1], Rz[:, 1, 0], Rz[:, 1, 1], Rz[:, 2, 2] = c, -s, s, c, 1.0
-        T[:, :3, :3] = T_true[:, :3, :3] @ Rz
+        T[one, :3, :3] = R_true @ Rz
     return T
 
 
@@ -294,7 +297,7 @@ class _Recorder:
         e = np.flatnonzero(closing)
         if e.size == 0:
             return
-        T_true = symmetric_true_pose(env.T_world_obj_true[e], env.T_world_obj_est[e], env._symmetry)
+        T_true = symmetric_true_pose(env.T_world_obj_true[e], env.T_world_obj_est[e], env._symmetry[e])
         G = T_true @ env.T_obj_target[e]  # target grasp (TCP frame) on the true pose, world
         T_tcp = env.T_world_tcp()[e]
         R = G[:, :3, :3]
