@@ -125,6 +125,12 @@ def test_a_batch_over_objects_has_no_single_object():
         assert [new.names[k] for k in new.object_id] == [e.obj.name for e in old.envs for _ in range(e.n)]
         # object k keys its episodes with row 1000 · row + k
         assert new.slot_row.tolist() == list(range(6))
+        # each slot carries its own object's symmetry (duck none, can z, sphere full, …), read-only
+        codes = {"none": 0, "z": 1, "full": 2}
+        assert new.symmetry.tolist() == [codes[new.objects[k].symmetric] for k in new.object_id]
+        assert set(new.symmetry.tolist()) == {0, 1, 2}
+        with pytest.raises(ValueError):
+            new.symmetry[0] = 1
     finally:
         new.close()
         old.close()

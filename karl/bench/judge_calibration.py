@@ -297,7 +297,7 @@ class _Recorder:
         e = np.flatnonzero(closing)
         if e.size == 0:
             return
-        T_true = symmetric_true_pose(env.T_world_obj_true[e], env.T_world_obj_est[e], env._symmetry[e])
+        T_true = symmetric_true_pose(env.T_world_obj_true[e], env.T_world_obj_est[e], env.symmetry[e])
         G = T_true @ env.T_obj_target[e]  # target grasp (TCP frame) on the true pose, world
         T_tcp = env.T_world_tcp()[e]
         R = G[:, :3, :3]

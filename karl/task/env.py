@@ -468,6 +468,14 @@ class BatchedEnv:
         return self._groups
 
     @property
+    def symmetry(self) -> np.ndarray:
+        """(N,) each slot's object symmetry code (:data:`karl.task.kernels.SYMMETRY_CODES`: 0 none,
+        1 about the object's z axis, 2 any orientation); read-only."""
+        out = self._symmetry.view()
+        out.flags.writeable = False
+        return out
+
+    @property
     def obj(self) -> ObjectSpec:
         """The target object of a one-object batch (a batch over several has none: an error)."""
         return self._single("obj").obj
