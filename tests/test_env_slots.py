@@ -10,6 +10,7 @@ import pytest
 from karl.control.curriculum import load_curriculum
 from karl.errors import KarlError
 from karl.task.env import BatchedEnv
+from karl.task.kernels import SYMMETRY_CODES
 from karl.task.multi import MultiObjectEnv, make_env
 from karl.task.outcomes import OUTCOME_COLLISION, OUTCOME_SUCCESS
 
@@ -126,8 +127,7 @@ def test_a_batch_over_objects_has_no_single_object():
         # object k keys its episodes with row 1000 · row + k
         assert new.slot_row.tolist() == list(range(6))
         # each slot carries its own object's symmetry (duck none, can z, sphere full, …), read-only
-        codes = {"none": 0, "z": 1, "full": 2}
-        assert new.symmetry.tolist() == [codes[new.objects[k].symmetric] for k in new.object_id]
+        assert new.symmetry.tolist() == [SYMMETRY_CODES[new.objects[k].symmetric] for k in new.object_id]
         assert set(new.symmetry.tolist()) == {0, 1, 2}
         with pytest.raises(ValueError):
             new.symmetry[0] = 1
