@@ -115,6 +115,30 @@ def test_config_drift_looks_at_values_not_bytes(tmp_path, monkeypatch, caplog):
     assert prov.config_drift(good) == ["env.toml"]
 
 
+def test_a_key_added_at_its_neutral_value_is_no_drift_for_policies_recorded_before_it(tmp_path, monkeypatch):
+    """``[grasp_judge] finger_stall`` came after the shipped policies: at "push" (the old physics) the
+    recorded values still match, and the shipped records see no drift; at "hold" they do."""
+    from karl.assets import policy_path
+    from karl.config.schema import CONFIG_DIR
+    from karl.control.policy import read_policy_file
+
+    for m in ("karl", "earl"):
+        assert prov.config_drift(read_policy_file(policy_path(m))["meta"]["provenance"]) == []
+    good = prov.collect_provenance("karl", 2)
+    cfg_dir = tmp_path / "config"
+    cfg_dir.mkdir()
+    for f in CONFIG_DIR.glob("*.toml"):
+        (cfg_dir / f.name).write_bytes(f.read_bytes())
+    text = (CONFIG_DIR / "robot.toml").read_text()
+    assert 'finger_stall = "push"' in text
+    without = "\n".join(line for line in text.splitlines() if not line.startswith("finger_stall"))
+    (cfg_dir / "robot.toml").write_text(without)
+    assert prov.config_values_sha256("robot.toml", cfg_dir / "robot.toml") == good["config_values"]["robot.toml"]
+    (cfg_dir / "robot.toml").write_text(text.replace('finger_stall = "push"', 'finger_stall = "hold"'))
+    monkeypatch.setattr("karl.config.schema.CONFIG_DIR", cfg_dir)
+    assert prov.config_drift(good) == ["robot.toml"]
+
+
 def test_recorded_config_values_come_from_the_exact_trained_files():
     good = prov.collect_provenance("karl", 2)
     old = {k: v for k, v in good.items() if k != "config_values"}

@@ -207,10 +207,32 @@ def file_sha256(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
+#: Config keys added after policies were recorded, with the value that keeps the behaviour those policies
+#: were trained and judged with: at that value a key is left out of :func:`config_values_sha256`, so adding
+#: it is no drift (``(file, dotted key)`` → value).
+ADDED_KEYS_NEUTRAL: dict[tuple[str, str], Any] = {
+    ("robot.toml", "grasp_judge.finger_stall"): "push",
+}
+
+
+def _drop_neutral_added_keys(name: str, values: dict) -> dict:
+    for (file, key), neutral in ADDED_KEYS_NEUTRAL.items():
+        if file != name:
+            continue
+        *parents, leaf = key.split(".")
+        table = values
+        for k in parents:
+            table = table.get(k) if isinstance(table, dict) else None
+        if isinstance(table, dict) and leaf in table and table[leaf] == neutral:
+            del table[leaf]
+    return values
+
+
 def config_values_sha256(name: str, path: Path) -> str | None:
     """SHA-256 (hex) of the validated values a config file loads to (``env.toml`` → ``EnvConfig``,
     ``robot.toml`` → ``RobotConfig``, ``curriculum_X.toml`` → ``Curriculum``), defaults filled in, as
-    canonical JSON; None for a file that does not load (or a config this function does not know)."""
+    canonical JSON, without the keys of :data:`ADDED_KEYS_NEUTRAL` at their neutral values; None for a file
+    that does not load (or a config this function does not know)."""
     from karl.errors import KarlError
 
     path = Path(path)
@@ -233,7 +255,8 @@ def config_values_sha256(name: str, path: Path) -> str | None:
         return None
     from karl.jsonio import _default, _strict
 
-    text = json.dumps(_strict(dataclasses.asdict(obj)), sort_keys=True, separators=(",", ":"), default=_default)
+    values = _drop_neutral_added_keys(name, dataclasses.asdict(obj))
+    text = json.dumps(_strict(values), sort_keys=True, separators=(",", ":"), default=_default)
     return hashlib.sha256(text.encode()).hexdigest()
 
 

@@ -57,6 +57,10 @@ class GripperConfig:
             raise ConfigError("gripper.hold_min_opening must be in [0, stroke) m")
 
 
+#: Values of ``[grasp_judge] finger_stall``.
+FINGER_STALL_RULES = ("push", "hold")
+
+
 @dataclass(frozen=True)
 class GraspJudgeConfig:
     """``robot.toml [grasp_judge]``: the in-episode grasp test (reference facts §8 "success test").
@@ -71,12 +75,18 @@ class GraspJudgeConfig:
             means the fingers began inside the object (pads on a side wider than the stroke, a
             large offset along the closing axis), which no real gripper reaches, so whatever
             MuJoCo's penetration recovery does next is no grasp.
+        finger_stall: what a finger servo does while the carried object stops its pad, before both
+            pads touch (:class:`karl.sim.grasp_physics.GraspPhysics`, :data:`FINGER_STALL_RULES`):
+            ``"push"`` keeps ramping its target (the servo winds up to the force limit against the
+            carried object and kicks it when it is released), ``"hold"`` holds the target while its pad
+            touches, so the grip force builds from the moment both pads touch.
     """
 
     lift_height: float
     min_rise: float
     hold_time: float
     max_start_penetration: float
+    finger_stall: str = "push"
 
     def validate(self) -> None:
         if not 0 < self.lift_height <= 0.5:
@@ -87,6 +97,9 @@ class GraspJudgeConfig:
             raise ConfigError("grasp_judge.hold_time must be in [0, 10] s")
         if not 0 < self.max_start_penetration <= 0.05:
             raise ConfigError("grasp_judge.max_start_penetration must be in (0, 0.05] m")
+        if self.finger_stall not in FINGER_STALL_RULES:
+            raise ConfigError(f"grasp_judge.finger_stall must be one of {', '.join(FINGER_STALL_RULES)}, "
+                              f"not {self.finger_stall!r}")
 
 
 @dataclass(frozen=True)

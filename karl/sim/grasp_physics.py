@@ -48,6 +48,17 @@ than the chord model's 85.9 mm (the kinematic scene is unchanged), the judge req
 ``opening ≤ stroke``, and a start with a finger inside the object fails first
 (``fingers_inside_object``).
 
+Finger stall.  Each finger has its own position servo; both follow the same closing ramp.  While the
+object is still carried and only one pad touches it, the object is as immovable as a wall.  With
+``finger_stall = "push"`` (``robot.toml [grasp_judge]``) the touching finger's target keeps ramping,
+so its servo winds up against the object towards the 100 N force limit; when the second pad arrives
+and the object is released, that stored force hits it at once while the other pad barely presses,
+and the kick often throws it out of the pads.  A real 2F-85 drives both fingers through one linkage:
+the first pad to meet an object pushes the object (or the arm gives), it winds up no spring.
+``"hold"`` stops a finger's target while its pad touches the still-carried object, so at release
+both pads press lightly and the grip builds from there at ``kp`` × the slide speed (≈ 300 N/s, full
+force 0.33 s later), as on the real gripper once the object stops both fingers.
+
 Frames and units: world frame, metres, radians, seconds; quaternions wxyz; angular velocities
 in the world frame (converted to MuJoCo's body-frame free-joint velocity here).
 """
@@ -63,7 +74,7 @@ from karl.errors import UnknownNameError
 from karl.geometry import quat_to_mat
 from karl.geometry.jit import mat_to_quat_batch, njit
 from karl.objects.spec import ObjectSpec
-from karl.sim.config import RobotConfig, SceneConfig, load_robot_config
+from karl.sim.config import FINGER_STALL_RULES, RobotConfig, SceneConfig, load_robot_config
 from karl.sim.kinematics import dh_fk
 from karl.sim.robot import ARM_JOINTS, FINGER_JOINTS
 from karl.sim.scene import build_scene
@@ -348,6 +359,9 @@ class GraspPhysics:
         robot_cfg: robot config; the built-in one when None.
         release: when a carried object is released to physics: ``"both_pads"`` (both pads touch
             it) or ``"first_touch"`` (any finger geom touches it).
+        stall: while the object is carried and one pad touches it (the other not yet): ``"push"``
+            keeps ramping that finger's servo target, ``"hold"`` holds it (see the module docstring,
+            "Finger stall"); ``None`` takes ``robot_cfg.grasp_judge.finger_stall``.
         world: what moves the gripper: ``"arm"`` (the full UR5e, its joint servos tracking the
             commanded joints) or ``"hand"`` (the gripper alone, put on the commanded joints' flange pose
             every substep: no arm links, no arm dynamics; see :class:`_HandDrive`).  Fingers, pads,
@@ -362,6 +376,7 @@ class GraspPhysics:
         robot_cfg: RobotConfig | None = None,
         release: str = "both_pads",
         world: str = "arm",
+        stall: str | None = None,
     ) -> None:
         if release not in RELEASE_RULES:
             raise UnknownNameError("release rule", release, RELEASE_RULES)
@@ -370,6 +385,9 @@ class GraspPhysics:
         self.release = release
         self.world = world
         self.cfg = robot_cfg or load_robot_config()
+        self.stall = self.cfg.grasp_judge.finger_stall if stall is None else stall
+        if self.stall not in FINGER_STALL_RULES:
+            raise UnknownNameError("finger stall rule", self.stall, FINGER_STALL_RULES)
         self.obj = obj
         hand = world == "hand"
         self.model, self.info = build_scene(
@@ -450,7 +468,7 @@ class GraspSession:
         d.qpos[:] = info.home_qpos
         ph._drive.start(d, q, np.asarray(qvel, float).reshape(6))
         d.qpos[info.finger_qpos_adr] = ph.slide_open
-        self._slide_cmd = ph.slide_open
+        self._slide_cmd = np.full(2, ph.slide_open)  # per finger servo
         d.ctrl[info.gripper_actuators] = ph.slide_open
         self._q_target = q.copy()
         self._p_obj = np.asarray(p_world_obj, float).reshape(3).copy()
@@ -518,13 +536,15 @@ class GraspSession:
             qk = np.empty(4)
         # what each substep writes first: the robot's motion (the drive's), the finger servos' ramp (n,)
         sign = 1.0 if close else -1.0
-        slide = self._slide_cmd + sign * ph.slide_rate * dt * np.arange(1, n + 1)
+        hold = close and carry and ph.stall == "hold"  # per-substep finger commands, see stall
+        slide = self._slide_cmd[None] + sign * ph.slide_rate * dt * np.arange(1, n + 1)[:, None]
         slide = np.clip(slide, ph.slide_open, ph.slide_closed)
-        self._slide_cmd = float(slide[-1])
+        if not hold:
+            self._slide_cmd = slide[-1].copy()
         # ctrl as whole rows (n, nu), one write per substep; mj_step never changes ctrl, so the entries no
         # drive writes keep their values
         ctrl = np.repeat(d.ctrl[None], n, axis=0)
-        ctrl[:, ph._grip_ctrl] = slide[:, None]
+        ctrl[:, ph.info.gripper_actuators] = slide
         state_writes = []
         for field, sel, vals in ph._drive.writes(d, self._q_target, q_next, n, dt):
             if field == "ctrl":
@@ -537,8 +557,14 @@ class GraspSession:
         if carry:
             vel6 = np.concatenate([v_lin, w_body])
             pos = p0 + (np.arange(n) / n)[:, None] * dp  # substep k starts at fraction k / n of the way
+        cmd, touch, step_f = self._slide_cmd, [False, False], ph.slide_rate * dt
         for k in range(n):
             d_ctrl[:] = ctrl[k]
+            if hold:
+                for f in (0, 1):
+                    if not (carry and touch[f]):
+                        cmd[f] = min(cmd[f] + step_f, ph.slide_closed)
+                d_ctrl[ph.info.gripper_actuators] = cmd
             for arr, sel, vals in state_writes:
                 arr[sel] = vals[k]
             if carry:
@@ -548,6 +574,8 @@ class GraspSession:
                 obj_quat[:] = qk
                 obj_vel[:] = vel6
             mujoco.mj_step(m, d)
+            if hold and carry:
+                touch[0], touch[1] = self._finger_contacts()[:2]  # (False, False) without contacts
             if carry and d.ncon and self._release_now():
                 carry = False
                 self.released = True
