@@ -65,7 +65,14 @@ def test_a_row_runs_the_tables_episodes_and_records_each_one():
             assert 1.0 - 1e-9 <= r["blackout_length_s"] <= 3.0 + 1e-9
             np.testing.assert_allclose(r["blackout_end_s"] - r["blackout_start_s"], r["blackout_length_s"])
         assert r["ekf_pos_err_m"] >= 0.0 and r["registrations"] >= r["recoveries"] >= 0
-    assert sum(v["k"] for v in res["summary"]["outcomes"].values()) == 4
+        assert r["closures"] >= r["failed_grasps"] >= 0 and r["premature_grasps"] >= 0
+        assert (r["collision_kind"] == "none") == (r["outcome"] != "collision")
+        if r["outcome"] == "success":  # the last closure held
+            assert r["closures"] == r["failed_grasps"] + 1 and r["grasp_index"] >= 0
+    s = res["summary"]
+    assert sum(v["k"] for v in s["outcomes"].values()) == 4
+    assert s["closures_per_episode"] == np.mean([r["closures"] for r in recs])
+    assert s["by_object"]["soda can"]["collision"]["n"] == 4
 
 
 def test_cli_rejects_a_bad_row_and_a_missing_policy_in_one_line():

@@ -10,7 +10,11 @@ and records every episode's state at its end:
   attempts and recoveries so far, the tracking-failure clock (``lost_search_s``);
 * the estimate at the end: the EKF mean's distance from the true object position (``ekf_pos_err_m``, world frame)
   and its 3σ radius (``ekf_sigma3_m``);
-* the motion: disruptive or not, spikes so far; the grasp phase at the end and the collision's phase.
+* the motion: disruptive or not, spikes so far; the grasp phase at the end and the collision's phase and kind
+  (what it touched, :data:`karl.sim.collisions.COLLISION_KINDS`);
+* the grasping: closures started (``closures``), closures that failed (``failed_grasps``), closures the
+  premature-grasp guard refused or that began on a stale estimate (``premature_grasps``), and the pool grasp
+  selected at the end (``grasp_index``).
 
 Tracking failures are split by cause (:func:`tracking_failure_cause`):
 
@@ -21,9 +25,11 @@ Tracking failures are split by cause (:func:`tracking_failure_cause`):
 * ``out_of_view_estimate_on``: out of view although the estimate is within ``off_m``: the controller did not
   bring it into view.
 
-Collisions are split by when they came: before the blackout began, during it, or after it ended.  Success and
-tracking failures are given per blackout length (1–1.5, 1.5–2, 2–2.5, 2.5–3 s), for disruptive and regular
-motion, and per object.  Every rate carries its 95 % Wilson interval.
+Collisions are split by when they came: before the blackout began, during it, or after it ended, and by what
+they touched.  Success and tracking failures are given per blackout length (1–1.5, 1.5–2, 2–2.5, 2.5–3 s);
+success, tracking failures, collisions and timeouts for disruptive and regular motion and per object.  Every rate
+carries its 95 % Wilson interval.  The summary also gives closures and failed grasps per episode and the time to
+success (p10 / p50 / p90, s).
 """
 
 from __future__ import annotations
@@ -48,6 +54,7 @@ CAUSES = ("reregistering", "in_view_unregistered", "out_of_view_estimate_off", "
 def episode_records(sim, idx: np.ndarray, obj: str, dt: float) -> list[dict[str, Any]]:
     """One record per env slot in ``idx`` of ``sim`` (a :class:`~karl.task.env.BatchedEnv` whose episodes just
     ended, before their reset); see the module docstring for the fields."""
+    from karl.sim.collisions import COLLISION_KINDS
     from karl.task.outcomes import OUTCOME_NAMES
 
     p_err = np.linalg.norm(sim.ekf.p[idx] - sim.T_world_obj_true[idx, :3, 3], axis=1)
@@ -66,6 +73,9 @@ def episode_records(sim, idx: np.ndarray, obj: str, dt: float) -> list[dict[str,
             "ekf_pos_err_m": float(p_err[k]), "ekf_sigma3_m": float(sigma3[k]),
             "disruptive": bool(sim.motion.spike_cfg[i, 0] > 0), "spikes": int(sim.motion.spike_k[i]),
             "phase_at_end": int(sim.phase[i]), "collision_phase": int(sim.collision_phase[i]),
+            "collision_kind": COLLISION_KINDS[int(sim.collision_kind[i])],
+            "closures": int(sim.closures[i]), "failed_grasps": int(sim.attempts[i]),
+            "premature_grasps": int(sim.premature[i]), "grasp_index": int(sim.grasp_idx[i]),
         })
     return out
 
@@ -105,8 +115,8 @@ def summarise_records(recs: list[dict[str, Any]], off_m: float = OFF_M) -> dict[
 
     def group(sel: Callable[[dict], bool]) -> dict[str, Any]:
         g = [r for r in recs if sel(r)]
-        return {"success": _rate(sum(r["outcome"] == "success" for r in g), len(g)),
-                "tracking_failure": _rate(sum(r["outcome"] == "tracking_failure" for r in g), len(g))}
+        return {o: _rate(sum(r["outcome"] == o for r in g), len(g))
+                for o in ("success", "tracking_failure", "collision", "timeout")}
 
     lengths = {}
     for lo, hi in zip(LENGTH_BINS[:-1], LENGTH_BINS[1:]):
@@ -123,8 +133,16 @@ def summarise_records(recs: list[dict[str, Any]], off_m: float = OFF_M) -> dict[
         "by_blackout_length": lengths,
         "by_motion": {"disruptive": group(lambda r: r["disruptive"]), "regular": group(lambda r: not r["disruptive"])},
         "by_object": {o: group(lambda r, o=o: r["object"] == o) for o in dict.fromkeys(r["object"] for r in recs)},
+        "closures_per_episode": _mean([r["closures"] for r in recs if "closures" in r]),
+        "failed_grasps_per_episode": _mean([r["failed_grasps"] for r in recs if "failed_grasps" in r]),
+        "time_to_success_s": _quantiles([r["t_end_s"] for r in recs if r["outcome"] == "success"]),
+        "collision_kinds": dict(Counter(r["collision_kind"] for r in col if "collision_kind" in r)),
         "off_m": off_m,
     }
+
+
+def _mean(x: list[float]) -> float | None:
+    return float(np.mean(x)) if x else None
 
 
 def _quantiles(x: list[float]) -> dict[str, float] | None:
