@@ -210,31 +210,27 @@ def test_world_comparison_matches_closures_by_object_episode_and_order():
     assert lo < 100 * 2 / 3 < hi
 
 
-def _stalled_finger_force(stall: str) -> tuple[float, float]:
+def _stalled_finger_force(stall: str) -> float:
     """Milk carton, TCP 20 mm off-centre along the closing axis, hand and object still: the largest finger
-    servo force (N) while the object is still carried (one pad on it) and the fastest the object moves
-    (m/s) in the 0.2 s after its release."""
+    servo force (N) while the object is still carried (one pad on it, the other not yet)."""
     obj, T_og, T_wo = first_grasp("milk carton")
     ph = GraspPhysics(obj, "simple", world="hand", stall=stall)
     q = arm_at(T_wo @ T_og @ Tx(0.02))
     p, quat, zero = T_wo[:3, 3], mat_to_quat(T_wo[:3, :3]), np.zeros(3)
     s = ph.begin(q, np.zeros(6), p, quat, zero, zero)
-    od, acts = ph.info.object_dof_adr, ph.info.gripper_actuators
-    carried_force, kick, after = 0.0, 0.0, 0
+    acts = ph.info.gripper_actuators
+    carried_force = 0.0
     for _ in range(12):
         st = s.advance(q, 0.05, True, p, quat, zero, zero)
         if not st.released:
             carried_force = max(carried_force, float(np.abs(s.data.actuator_force[acts]).max()))
-        elif after < 4:
-            kick = max(kick, float(np.linalg.norm(s.data.qvel[od:od + 3])))
-            after += 1
     assert st.released and st.pads_in_contact == 2
-    return carried_force, kick
+    return carried_force
 
 
 def test_finger_stall_hold_does_not_wind_the_servo_up_against_a_carried_object():
-    push_force, _ = _stalled_finger_force("push")
-    hold_force, _ = _stalled_finger_force("hold")
+    push_force = _stalled_finger_force("push")
+    hold_force = _stalled_finger_force("hold")
     assert push_force > 60.0  # the stalled finger presses towards the 100 N limit before the release
     assert hold_force < 25.0  # held: the grip builds only once both pads touch
 

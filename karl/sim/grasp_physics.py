@@ -544,7 +544,7 @@ class GraspSession:
         # ctrl as whole rows (n, nu), one write per substep; mj_step never changes ctrl, so the entries no
         # drive writes keep their values
         ctrl = np.repeat(d.ctrl[None], n, axis=0)
-        ctrl[:, ph.info.gripper_actuators] = slide
+        ctrl[:, ph._grip_ctrl] = slide
         state_writes = []
         for field, sel, vals in ph._drive.writes(d, self._q_target, q_next, n, dt):
             if field == "ctrl":
@@ -564,7 +564,7 @@ class GraspSession:
                 for f in (0, 1):
                     if not (carry and touch[f]):
                         cmd[f] = min(cmd[f] + step_f, ph.slide_closed)
-                d_ctrl[ph.info.gripper_actuators] = cmd
+                d_ctrl[ph._grip_ctrl] = cmd
             for arr, sel, vals in state_writes:
                 arr[sel] = vals[k]
             if carry:
