@@ -152,7 +152,8 @@ def losses_command(
 ) -> None:
     """Why episodes with a forced tracking loss fail: tracking failures by cause (re-registration under way,
     object out of view with the estimate off or on), collisions before / during / after the blackout,
-    success per blackout length, motion and object (--json adds one record per episode)."""
+    success per blackout length, motion and object; with the physics judge, the closures physics held and why
+    the others failed (--json adds one record per episode and one per judged closure)."""
     from pathlib import Path
 
     from karl.bench.losses import bench_losses
@@ -168,4 +169,5 @@ def losses_command(
                            on_progress=lambda obj: status.update(f"running {experiment} / {row} ({method}, {obj})"))
     if not json_out:
         res.pop("records")
+        res.pop("closure_records")
     _show(res, json_out)

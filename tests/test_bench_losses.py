@@ -75,6 +75,31 @@ def test_a_row_runs_the_tables_episodes_and_records_each_one():
     assert s["by_object"]["soda can"]["collision"]["n"] == 4
 
 
+def test_closure_records_account_for_every_judged_closure_of_each_episode():
+    """Six KARL episodes of D's loss row on the milk carton, physics judge: each episode's failed grasps are its
+    closure records physics failed, each success has one held record, every record was judged inside its
+    episode after the fingers' closing time, and the summary counts the same closures."""
+    res = bench_losses(method="karl", objects="milk carton", episodes=6, seed=5000, n_envs=6)
+    recs, closures = res["records"], res["closure_records"]
+    assert closures and any(not c["physics_ok"] for c in closures)
+    for r in recs:
+        mine = [c for c in closures if c["episode"] == r["episode"]]
+        assert sum(not c["physics_ok"] for c in mine) == r["failed_grasps"]
+        assert sum(c["physics_ok"] for c in mine) == (1 if r["outcome"] == "success" else 0)
+        for c in mine:
+            assert 0.0 <= c["t_start_s"] and c["t_start_s"] + 0.5 <= c["t_judged_s"] <= r["t_end_s"] + 1e-9
+            assert c["grasp_index"] >= 0 and c["dist_est_m"] >= 0.0 and c["dist_true_m"] >= 0.0
+            assert math.isfinite(c["rot_err_rad"]) and c["rel_speed_m_s"] >= 0.0
+            assert (c["reason"] == "held") == c["physics_ok"] and c["reason"]
+    s = res["summary"]["closures"]
+    assert s["all"]["closures"] == len(closures) == s["by_object"]["milk carton"]["closures"]
+    assert s["all"]["held"]["k"] == sum(r["outcome"] == "success" for r in recs)
+    assert sum(s["all"]["failure_reasons"].values()) == sum(r["failed_grasps"] for r in recs)
+    # the shipped policy's failed closures begin farther from the grasp than its held ones
+    d = s["all"]["start_dist_est_m"]
+    assert d["failed"]["p50"] > d["held"]["p50"] + 0.01
+
+
 def test_cli_rejects_a_bad_row_and_a_missing_policy_in_one_line():
     runner = CliRunner()
     r = runner.invoke(app, ["bench", "losses", "--row", "nope", "--episodes", "1"])

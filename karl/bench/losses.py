@@ -30,6 +30,13 @@ they touched.  Success and tracking failures are given per blackout length (1–
 success, tracking failures, collisions and timeouts for disruptive and regular motion and per object.  Every rate
 carries its 95 % Wilson interval.  The summary also gives closures and failed grasps per episode and the time to
 success (p10 / p50 / p90, s).
+
+With the physics judge every judged closure gets a record too (``closure_records``, :func:`new_closure_records`):
+both judges' verdicts, the physics judge's reason for a failure (``karl.sim.grasp_physics``: ``closure:no_contact``,
+``closure:fingers_inside_object``, ``not_lifted``, ...) and how the closure began (time, selected grasp, the gripper
+keypoints' distance to it on the estimate and on the true object, rotation error, speed relative to the object,
+fresh pose or not).  ``summary["closures"]`` gives, per object and overall, the share physics held, the failure
+reasons and the start distance of held and failed closures.
 """
 
 from __future__ import annotations
@@ -78,6 +85,34 @@ def episode_records(sim, idx: np.ndarray, obj: str, dt: float) -> list[dict[str,
             "premature_grasps": int(sim.premature[i]), "grasp_index": int(sim.grasp_idx[i]),
         })
     return out
+
+
+def new_closure_records(sim, seen: list[int]) -> list[dict[str, Any]]:
+    """The closures ``sim`` (a :class:`~karl.task.env.BatchedEnv` with the physics judge) judged since
+    ``seen[0]`` of its ``closure_log`` (``seen`` is advanced): object, episode, both verdicts, the physics
+    judge's reason for a failure, and how the closure began (``BatchedEnv.closure_details``)."""
+    log, details = sim.closure_log, sim.closure_details
+    out = [{"object": obj, "episode": ep, "kinematic_ok": kin, "physics_ok": phys, "reason": why, **d}
+           for (obj, ep, kin, phys, why), d in zip(log[seen[0]:], details[seen[0]:])]
+    seen[0] = len(log)
+    return out
+
+
+def summarise_closures(closures: list[dict[str, Any]]) -> dict[str, Any]:
+    """Per object and overall: closures judged, the share physics held (95 % Wilson interval), the physics
+    judge's reasons for the failures, and how far the gripper keypoints were from the selected grasp when
+    the held and the failed closures began (on the estimate, p10 / p50 / p90, m)."""
+    def group(cs: list[dict[str, Any]]) -> dict[str, Any]:
+        held = [c for c in cs if c["physics_ok"]]
+        failed = [c for c in cs if not c["physics_ok"]]
+        return {"closures": len(cs), "held": _rate(len(held), len(cs)),
+                "failure_reasons": dict(Counter(c["reason"] or "unknown" for c in failed).most_common()),
+                "start_dist_est_m": {"held": _quantiles([c["dist_est_m"] for c in held]),
+                                     "failed": _quantiles([c["dist_est_m"] for c in failed])}}
+
+    by_object = {o: group([c for c in closures if c["object"] == o])
+                 for o in dict.fromkeys(c["object"] for c in closures)}
+    return {"all": group(closures), "by_object": by_object}
 
 
 def tracking_failure_cause(rec: dict[str, Any], off_m: float = OFF_M) -> str:
@@ -183,13 +218,26 @@ def bench_losses(
     controller, cfg = method_controller(m, pol, exp.env_config(r, m))
     cfg = cfg.replace(judge=judge)
     recs: list[dict[str, Any]] = []
+    closures: list[dict[str, Any]] = []
     for j, name in enumerate(names):
         if on_progress:
             on_progress(name)
         c = cfg.replace(object=name)
-        run_episodes(controller, c, episodes, n_envs=n_envs, seed=seed, row=100 * r_i + j,
-                     on_finished=lambda sim, idx, name=name, dt=c.dt: recs.extend(episode_records(sim, idx, name, dt)))
+        seen = [0]
+
+        def finished(sim, idx, name=name, dt=c.dt, seen=seen):
+            recs.extend(episode_records(sim, idx, name, dt))
+            closures.extend(new_closure_records(sim, seen))
+
+        run_episodes(controller, c, episodes, n_envs=n_envs, seed=seed, row=100 * r_i + j, on_finished=finished)
     recs.sort(key=lambda x: (names.index(x["object"]), x["episode"]))
+    # a slot whose episode ended keeps stepping until the batch is done: keep only the closures judged
+    # inside their episode
+    t_end = {(r["object"], r["episode"]): r["t_end_s"] for r in recs}
+    closures = [c for c in closures if c["t_judged_s"] <= t_end.get((c["object"], c["episode"]), -1.0) + 1e-9]
+    closures.sort(key=lambda x: (names.index(x["object"]), x["episode"], x["t_start_s"]))
+    summary = summarise_records(recs)
+    summary["closures"] = summarise_closures(closures)
     return {"experiment": experiment, "row": row, "method": method,
             "policy": str(policy) if policy else m.policy, "objects": names, "episodes_per_object": episodes,
-            "seed": seed, "judge": judge, "summary": summarise_records(recs), "records": recs}
+            "seed": seed, "judge": judge, "summary": summary, "records": recs, "closure_records": closures}

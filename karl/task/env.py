@@ -299,7 +299,17 @@ class BatchedEnv:
         #: With the physics judge: one ``(object, episode, kinematic verdict, physics verdict, reason)``
         #: per finished closure, so the two judges can be compared on the same closures.
         self.closure_log: list[tuple[str, int, bool, bool, str]] = []
+        #: With the physics judge, beside each ``closure_log`` entry: how that closure began
+        #: (:meth:`_closure_detail`), so a failure can be traced to where and how the gripper closed.
+        self.closure_details: list[dict[str, float | int | bool]] = []
         self._kin_verdict = np.zeros(n, bool)
+        #: (N, 5) the state at each env's last closure start: its step, the gripper-keypoint error to the
+        #: selected grasp on the estimate and on the true object (m), the rotation error on the estimate
+        #: (rad) and the TCP's speed relative to the object (m/s, world frame); (N,) the grasp selected
+        #: then and whether the pose was fresh.
+        self._close_start = np.zeros((n, 5))
+        self._close_grasp = np.zeros(n, np.int64)
+        self._close_fresh = np.zeros(n, bool)
         #: Physics judge only: envs whose closing fingers hold the object in physics this step (the session
         #: released it to contact forces), and its physics pose (world frame).
         self._phys_released = np.zeros(n, bool)
@@ -1067,6 +1077,7 @@ class BatchedEnv:
             self.closures[s] += 1
             self.kin_judge.begin(s)
             if self.phys_judge is not None:
+                self._note_closure_start(s, frames)
                 for i in s.tolist():
                     m = self.motion
                     self.phys_judge.begin(i, self.q[i] - self.qvel[i] * dt, self.qvel[i], m.p_world_obj[i],
@@ -1159,11 +1170,32 @@ class BatchedEnv:
             p = self._T_world_obj_phys[idx, :3, 3]
             m.p_world_obj[idx] = np.clip(p, m.lower_env[idx], m.upper_env[idx])
 
+    def _note_closure_start(self, s: np.ndarray, frames: tuple) -> None:
+        """Keep how the closures of envs ``s`` begin (``_close_start``; physics judge only)."""
+        P_g = frames[3]
+        err_true = closure_errors(self.T_world_obj_true[s], self.T_world_obj_est[s], self.T_obj_target[s],
+                                  self.kp_tcp, P_g[s], self._symmetry[s])
+        rel = np.linalg.norm(self._v_tcp[s] - self.motion.v_world[s], axis=1)
+        self._close_start[s] = np.stack([self.steps[s], self.dist[s], err_true, self.rot_err[s], rel], axis=1)
+        self._close_grasp[s] = self.grasp_idx[s]
+        self._close_fresh[s] = self.has_pose[s]
+
+    def _closure_detail(self, i: int) -> dict[str, float | int | bool]:
+        """How env ``i``'s closure being judged began: time (s, and the time of this verdict), selected pool
+        grasp, gripper-keypoint error to it on the estimate and on the true object (m), rotation error (rad),
+        speed relative to the object (m/s) and whether the pose was fresh (not coasting on the EKF)."""
+        step, dist, err_true, rot, rel = self._close_start[i].tolist()
+        return {"t_start_s": round(step * self.cfg.dt, 6), "t_judged_s": round(float(self.steps[i]) * self.cfg.dt, 6),
+                "grasp_index": int(self._close_grasp[i]),
+                "dist_est_m": dist, "dist_true_m": err_true, "rot_err_rad": rot, "rel_speed_m_s": rel,
+                "fresh_pose": bool(self._close_fresh[i])}
+
     def _log_closures(self, idx: np.ndarray, physics_ok: bool) -> None:
         for i in idx.tolist():
             self.closure_log.append((self.names[self.object_id[i]], int(self.episode_index[i]),
                                      bool(self._kin_verdict[i]),
                                      physics_ok, self.phys_judge.reasons.get(i, "")))
+            self.closure_details.append(self._closure_detail(i))
 
     def _advance_physics(self, dt: float) -> None:
         """Step the physics sessions of envs in a closure; lifted objects follow physics."""
