@@ -100,6 +100,28 @@ def test_closure_records_account_for_every_judged_closure_of_each_episode():
     assert d["failed"]["p50"] > d["held"]["p50"] + 0.01
 
 
+def test_a_replayed_failure_log_says_where_each_closure_began():
+    """The failure recorder's event log (``karl eval --record-failures``) carries the same closure records: the
+    first milk-carton episode of the test above, re-simulated alone, logs its two failed closures and the held
+    one with when each began, its grasp and the keypoint distance then."""
+    from karl.eval.failures import replay_episode
+
+    exp = get_experiment("tracking-loss")
+    r_i = [r.name for r in exp.rows].index("tracking loss")
+    m = next(m for m in exp.methods if m.name == "karl")
+    ctrl, cfg = method_controller(m, KarlPolicy.load(policy_path("karl")), exp.env_config(exp.rows[r_i], m))
+    log = replay_episode(ctrl, cfg.replace(judge="physics", object="milk carton"), seed=5000, row=100 * r_i,
+                         episode=0, video=None)
+    judged = [e for e in log["events"] if e["event"] == "closure judged"]
+    direct = bench_losses(method="karl", objects="milk carton", episodes=1, seed=5000, n_envs=1)
+    assert len(judged) >= 2 and not judged[0]["physics_ok"]
+    assert [e["physics_ok"] for e in judged] == [c["physics_ok"] for c in direct["closure_records"]]
+    assert log["outcome"] == direct["records"][0]["outcome"]
+    for e, c in zip(judged, direct["closure_records"]):
+        assert e["began_s"] == c["t_start_s"] < e["t"] and e["grasp_index"] == c["grasp_index"]
+        assert e["start_dist_m"] == pytest.approx(c["dist_true_m"], abs=1e-4)
+
+
 def test_cli_rejects_a_bad_row_and_a_missing_policy_in_one_line():
     runner = CliRunner()
     r = runner.invoke(app, ["bench", "losses", "--row", "nope", "--episodes", "1"])

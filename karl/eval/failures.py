@@ -105,9 +105,12 @@ def replay_episode(
                 if held or phase != PHASE_OPEN:
                     events.append({"t": t, "event": "closure judged", "kinematic_ok": phase != PHASE_REOPENING,
                                    "physics_ok": None})
-            for _obj, _ep, kin_ok, phys_ok, reason in sim.closure_log[n_logged:]:
+            judged = zip(sim.closure_log[n_logged:], sim.closure_details[n_logged:])
+            for (_obj, _ep, kin_ok, phys_ok, reason), began in judged:
                 events.append({"t": t, "event": "closure judged", "kinematic_ok": kin_ok, "physics_ok": phys_ok,
-                               **({"reason": reason} if reason else {})})
+                               **({"reason": reason} if reason else {}), "began_s": began["t_start_s"],
+                               "grasp_index": began["grasp_index"],
+                               "start_dist_m": round(began["dist_true_m"], 4)})
             n_logged = len(sim.closure_log)
             if renderer is not None:
                 frames.append(renderer.frame(sim.q[0], sim.motion.p_world_obj[0], sim.motion.q_world_obj[0],
