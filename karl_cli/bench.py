@@ -139,8 +139,9 @@ def losses_command(
     method: Annotated[str, typer.Option(help="Method of the experiment (karl, earl, pbvs, ...).")] = "karl",
     experiment: Annotated[str, typer.Option(help="Experiment (config/experiments.toml).")] = "tracking-loss",
     row: Annotated[str, typer.Option(help="Row of the experiment.")] = "tracking loss",
-    name: Annotated[str, typer.Option("--object", help="Object name or set, split evenly (the row's own "
-                                                      "objects if it names them).")] = "builtin",
+    name: Annotated[str | None, typer.Option("--object", help="Object name or set, split evenly (default "
+                                                             "builtin); for a row that names its own "
+                                                             "objects, a subset of them (default: all).")] = None,
     episodes: Annotated[int, typer.Option(help="Episodes per object.")] = 40,
     seed: Annotated[int, typer.Option(help="Evaluation seed (a tuning seed by default: the tables use "
                                            "9000).")] = 5000,

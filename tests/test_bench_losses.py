@@ -122,6 +122,20 @@ def test_a_replayed_failure_log_says_where_each_closure_began():
         assert e["start_dist_m"] == pytest.approx(c["dist_true_m"], abs=1e-4)
 
 
+def test_an_object_of_a_row_with_its_own_objects_meets_that_rows_episodes():
+    """``--object`` on the per-object table's row picks that object out of the row's own set, keyed as the
+    table keys it (its index in the row's set), and an object outside the set is refused before any work."""
+    kw = dict(experiment="objects", row="built-in objects", episodes=2, n_envs=2, judge="kinematic")
+    res = bench_losses(objects="soda can", **kw)
+    assert res["objects"] == ["soda can"] and {r["object"] for r in res["records"]} == {"soda can"}
+    whole = bench_losses(**kw)
+    assert len(whole["objects"]) == 6 and whole["objects"].index("soda can") > 0
+    assert res["records"] == [r for r in whole["records"] if r["object"] == "soda can"]
+    r = CliRunner().invoke(app, ["bench", "losses", "--experiment", "objects", "--row", "held-out shapes",
+                                 "--object", "soda can", "--episodes", "1"])
+    assert r.exit_code != 0 and "is not among them" in r.output and "soda can" in r.output
+
+
 def test_cli_rejects_a_bad_row_and_a_missing_policy_in_one_line():
     runner = CliRunner()
     r = runner.invoke(app, ["bench", "losses", "--row", "nope", "--episodes", "1"])

@@ -189,11 +189,15 @@ def _quantiles(x: list[float]) -> dict[str, float] | None:
 
 def bench_losses(
     *, method: str = "karl", experiment: str = "tracking-loss", row: str = "tracking loss",
-    objects: str = "builtin", episodes: int = 40, seed: int = 5000, judge: str = "physics",
+    objects: str | None = None, episodes: int = 40, seed: int = 5000, judge: str = "physics",
     policy: Path | None = None, n_envs: int = 64, on_progress: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
     """Run ``episodes`` per object of ``row`` of ``experiment`` for ``method`` (its shipped policy, or
-    ``policy``), judged by ``judge``; returns the summary (:func:`summarise_records`) and the records."""
+    ``policy``), judged by ``judge``; returns the summary (:func:`summarise_records`) and the records.
+
+    ``objects``: for a row without objects of its own, the objects to split it over (default ``"builtin"``);
+    for a row that names its objects, a subset of them (default: all), each keyed as the row's table keys it,
+    so its episodes are the table's."""
     from karl.assets import policy_path
     from karl.control.policy import KarlPolicy
     from karl.eval.episodes import run_episodes
@@ -211,7 +215,14 @@ def bench_losses(
         raise ConfigError(f"experiment {experiment!r} has no method {method!r}: use one of {', '.join(methods)}")
     r_i, r = rows[row]
     m = methods[method]
-    names = resolve_objects(r.objects or objects)
+    names = resolve_objects(r.objects or objects or "builtin")
+    keep = names
+    if r.objects and objects:
+        keep = resolve_objects(objects)
+        extra = [n for n in keep if n not in names]
+        if extra:
+            raise ConfigError(f"row {row!r} of {experiment!r} runs {', '.join(names)}; --object "
+                              f"{', '.join(extra)} is not among them (leave --object out for all)")
     pol = None
     if m.policy != PBVS:
         pol = KarlPolicy.load(policy or (Path(m.policy) if m.policy.endswith(".pt") else policy_path(m.policy)))
@@ -220,6 +231,8 @@ def bench_losses(
     recs: list[dict[str, Any]] = []
     closures: list[dict[str, Any]] = []
     for j, name in enumerate(names):
+        if name not in keep:
+            continue
         if on_progress:
             on_progress(name)
         c = cfg.replace(object=name)
@@ -239,5 +252,5 @@ def bench_losses(
     summary = summarise_records(recs)
     summary["closures"] = summarise_closures(closures)
     return {"experiment": experiment, "row": row, "method": method,
-            "policy": str(policy) if policy else m.policy, "objects": names, "episodes_per_object": episodes,
+            "policy": str(policy) if policy else m.policy, "objects": [n for n in names if n in keep], "episodes_per_object": episodes,
             "seed": seed, "judge": judge, "summary": summary, "records": recs, "closure_records": closures}
