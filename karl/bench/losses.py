@@ -34,8 +34,8 @@ success (p10 / p50 / p90, s).
 With the physics judge every judged closure gets a record too (``closure_records``, :func:`new_closure_records`):
 both judges' verdicts, the physics judge's reason for a failure (``karl.sim.grasp_physics``: ``closure:no_contact``,
 ``closure:fingers_inside_object``, ``not_lifted``, ...) and how the closure began (time, selected grasp, the gripper
-keypoints' distance to it on the estimate and on the true object, rotation error, speed relative to the object,
-fresh pose or not).  ``summary["closures"]`` gives, per object and overall, the share physics held, the failure
+keypoints' mean distance to it on the estimate and their largest on the true object, rotation error, speed
+relative to the object, fresh pose or not).  ``summary["closures"]`` gives, per object and overall, the share physics held, the failure
 reasons and the start distance of held and failed closures.
 """
 
@@ -101,7 +101,7 @@ def new_closure_records(sim, seen: list[int]) -> list[dict[str, Any]]:
 def summarise_closures(closures: list[dict[str, Any]]) -> dict[str, Any]:
     """Per object and overall: closures judged, the share physics held (95 % Wilson interval), the physics
     judge's reasons for the failures, and how far the gripper keypoints were from the selected grasp when
-    the held and the failed closures began (on the estimate, p10 / p50 / p90, m)."""
+    the held and the failed closures began (mean keypoint distance on the estimate, p10 / p50 / p90, m)."""
     def group(cs: list[dict[str, Any]]) -> dict[str, Any]:
         held = [c for c in cs if c["physics_ok"]]
         failed = [c for c in cs if not c["physics_ok"]]
@@ -243,6 +243,7 @@ def bench_losses(
             closures.extend(new_closure_records(sim, seen))
 
         run_episodes(controller, c, episodes, n_envs=n_envs, seed=seed, row=100 * r_i + j, on_finished=finished)
+    ran = [n for n in names if n in keep]
     recs.sort(key=lambda x: (names.index(x["object"]), x["episode"]))
     # a slot whose episode ended keeps stepping until the batch is done: keep only the closures judged
     # inside their episode
@@ -252,5 +253,5 @@ def bench_losses(
     summary = summarise_records(recs)
     summary["closures"] = summarise_closures(closures)
     return {"experiment": experiment, "row": row, "method": method,
-            "policy": str(policy) if policy else m.policy, "objects": [n for n in names if n in keep], "episodes_per_object": episodes,
+            "policy": str(policy) if policy else m.policy, "objects": ran, "episodes_per_object": episodes,
             "seed": seed, "judge": judge, "summary": summary, "records": recs, "closure_records": closures}

@@ -303,10 +303,10 @@ class BatchedEnv:
         #: (:meth:`_closure_detail`), so a failure can be traced to where and how the gripper closed.
         self.closure_details: list[dict[str, float | int | bool]] = []
         self._kin_verdict = np.zeros(n, bool)
-        #: (N, 5) the state at each env's last closure start: its step, the gripper-keypoint error to the
-        #: selected grasp on the estimate and on the true object (m), the rotation error on the estimate
-        #: (rad) and the TCP's speed relative to the object (m/s, world frame); (N,) the grasp selected
-        #: then and whether the pose was fresh.
+        #: (N, 5) the state at each env's last closure start: its step, the mean gripper-keypoint distance to
+        #: the selected grasp on the estimate and the largest on the true object (m), the rotation error on
+        #: the estimate (rad) and the TCP's speed relative to the object (m/s, world frame); (N,) the grasp
+        #: selected then and whether the pose was fresh.
         self._close_start = np.zeros((n, 5))
         self._close_grasp = np.zeros(n, np.int64)
         self._close_fresh = np.zeros(n, bool)
@@ -1171,19 +1171,24 @@ class BatchedEnv:
             m.p_world_obj[idx] = np.clip(p, m.lower_env[idx], m.upper_env[idx])
 
     def _note_closure_start(self, s: np.ndarray, frames: tuple) -> None:
-        """Keep how the closures of envs ``s`` begin (``_close_start``; physics judge only)."""
-        P_g = frames[3]
+        """Keep how the closures of envs ``s`` begin (``_close_start``; physics judge only).  The errors are
+        to the selected grasp itself (``self.dist`` may hold the recovery view's instead)."""
+        _, T_world_tcp, _, P_g = frames
+        _, dist, rot = grasp_errors(self.T_world_obj_est[s], self.T_obj_target[s], self.kp_tcp, P_g[s],
+                                    T_world_tcp[s])
         err_true = closure_errors(self.T_world_obj_true[s], self.T_world_obj_est[s], self.T_obj_target[s],
                                   self.kp_tcp, P_g[s], self._symmetry[s])
         rel = np.linalg.norm(self._v_tcp[s] - self.motion.v_world[s], axis=1)
-        self._close_start[s] = np.stack([self.steps[s], self.dist[s], err_true, self.rot_err[s], rel], axis=1)
+        self._close_start[s] = np.stack([self.steps[s], dist, err_true, rot, rel], axis=1)
         self._close_grasp[s] = self.grasp_idx[s]
         self._close_fresh[s] = self.has_pose[s]
 
     def _closure_detail(self, i: int) -> dict[str, float | int | bool]:
         """How env ``i``'s closure being judged began: time (s, and the time of this verdict), selected pool
-        grasp, gripper-keypoint error to it on the estimate and on the true object (m), rotation error (rad),
-        speed relative to the object (m/s) and whether the pose was fresh (not coasting on the EKF)."""
+        grasp, the mean gripper-keypoint distance to it on the estimate (``dist_est_m``, the observation's
+        distance) and the largest on the true object (``dist_true_m``, the kinematic judge's error), m;
+        rotation error on the estimate (rad), speed relative to the object (m/s) and whether the pose was
+        fresh (not coasting on the EKF)."""
         step, dist, err_true, rot, rel = self._close_start[i].tolist()
         return {"t_start_s": round(step * self.cfg.dt, 6), "t_judged_s": round(float(self.steps[i]) * self.cfg.dt, 6),
                 "grasp_index": int(self._close_grasp[i]),
