@@ -115,28 +115,44 @@ def test_config_drift_looks_at_values_not_bytes(tmp_path, monkeypatch, caplog):
     assert prov.config_drift(good) == ["env.toml"]
 
 
-def test_a_key_added_at_its_neutral_value_is_no_drift_for_policies_recorded_before_it(tmp_path, monkeypatch):
-    """``[grasp_judge] finger_stall`` came after the shipped policies: at "push" (the old physics) the
-    recorded values still match, and the shipped records see no drift; at "hold" they do."""
+def test_a_judge_only_key_is_named_as_judge_drift_not_config_drift(tmp_path, monkeypatch, caplog):
+    """``[grasp_judge] finger_stall`` came after the shipped policies, which were trained (their physics
+    tails) under "push".  At "push" their recorded values still match: no drift of any kind.  At "hold"
+    (the default now) the policy runs as trained, so it is no config drift: :func:`judge_drift` names the
+    key and its two values, and loading logs that at INFO, not as a warning.  Any other change to the
+    same file is still config drift."""
     from karl.assets import policy_path
     from karl.config.schema import CONFIG_DIR
     from karl.control.policy import read_policy_file
 
-    for m in ("karl", "earl"):
-        assert prov.config_drift(read_policy_file(policy_path(m))["meta"]["provenance"]) == []
+    shipped = read_policy_file(policy_path("karl"))["meta"]["provenance"]
     good = prov.collect_provenance("karl", 2)
     cfg_dir = tmp_path / "config"
     cfg_dir.mkdir()
     for f in CONFIG_DIR.glob("*.toml"):
         (cfg_dir / f.name).write_bytes(f.read_bytes())
     text = (CONFIG_DIR / "robot.toml").read_text()
-    assert 'finger_stall = "push"' in text
-    without = "\n".join(line for line in text.splitlines() if not line.startswith("finger_stall"))
-    (cfg_dir / "robot.toml").write_text(without)
-    assert prov.config_values_sha256("robot.toml", cfg_dir / "robot.toml") == good["config_values"]["robot.toml"]
-    (cfg_dir / "robot.toml").write_text(text.replace('finger_stall = "push"', 'finger_stall = "hold"'))
+    assert 'finger_stall = "hold"' in text
     monkeypatch.setattr("karl.config.schema.CONFIG_DIR", cfg_dir)
-    assert prov.config_drift(good) == ["robot.toml"]
+    for m in ("karl", "earl"):
+        rec = read_policy_file(policy_path(m))["meta"]["provenance"]
+        assert prov.config_drift(rec) == []
+        assert prov.judge_drift(rec) == ["robot.toml: grasp_judge.finger_stall = 'push' when trained, 'hold' here"]
+    assert prov.config_drift(good) == [] and prov.judge_drift(good) == []  # recorded under "hold"
+    with caplog.at_level(logging.INFO, logger="karl.control.policy"):
+        KarlPolicy.load(policy_path("karl"))
+    assert [r.levelno for r in caplog.records] == [logging.INFO]
+    assert "finger_stall" in caplog.records[0].getMessage()
+
+    (cfg_dir / "robot.toml").write_text(text.replace('finger_stall = "hold"', 'finger_stall = "push"'))
+    assert prov.config_drift(shipped) == [] and prov.judge_drift(shipped) == []  # the old physics: no drift
+    assert prov.config_drift(good) == []
+    assert prov.judge_drift(good) == ["robot.toml: grasp_judge.finger_stall = 'hold' when trained, 'push' here"]
+    without = "\n".join(line for line in text.splitlines() if not line.startswith("finger_stall"))
+    (cfg_dir / "robot.toml").write_text(without)  # the key left out: its default, "hold"
+    assert prov.judge_drift(shipped) == ["robot.toml: grasp_judge.finger_stall = 'push' when trained, 'hold' here"]
+    (cfg_dir / "robot.toml").write_text(text.replace("hold_time = 1.0", "hold_time = 1.5"))
+    assert prov.config_drift(shipped) == ["robot.toml"] and prov.judge_drift(shipped) == []
 
 
 def test_recorded_config_values_come_from_the_exact_trained_files():

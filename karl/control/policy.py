@@ -34,6 +34,7 @@ from karl.control.provenance import (
     check_provenance,
     collect_provenance,
     config_drift,
+    judge_drift,
     recorded_config_values,
     weights_checksum,
 )
@@ -232,6 +233,10 @@ class KarlPolicy:
         if changed:
             log.warning("%s was trained with other versions of %s; its behaviour here may differ from its "
                         "training", path, ", ".join(changed))
+        judged = judge_drift(prov) if isinstance(prov, Mapping) else []
+        if judged:  # the policy runs as trained; only the physics judge's grasp simulation differs
+            log.info("%s: the physics judge differs from its physics-judged training tail (%s)", path,
+                     "; ".join(judged))
         layout = layout_of(int(data["obs_dim"]))
         net = build_policy_net(tuple(data["net_arch"]), float(data.get("log_std_init", 0.0)), layout)
         try:

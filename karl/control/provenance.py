@@ -24,7 +24,10 @@ A policy file (:mod:`karl.control.policy`) carries two records written here:
 At load, :func:`check_provenance` refuses an observation layout this karl does not read the
 same way and :func:`config_drift` names the config files that changed since training: a file
 whose bytes differ but whose validated values are those recorded (an edited comment, a key
-written out at its default) has not changed what the policy was trained on.
+written out at its default) has not changed what the policy was trained on.  A file that differs
+only in keys of :data:`JUDGE_ONLY_KEYS` (how the physics judge simulates a grasp, which the
+policy neither observes nor controls) is named by :func:`judge_drift` instead: the policy runs as
+trained, only the physics under its grasps differs from its physics-judged training tail.
 
 The git state is read from the ``.git`` folder's files (HEAD, refs, index) without running
 git, so recording it never touches the repository.  ``git_dirty`` compares each tracked
@@ -215,6 +218,27 @@ ADDED_KEYS_NEUTRAL: dict[tuple[str, str], Any] = {
 }
 
 
+#: Keys that only change how the physics judge simulates a closed grasp (``(file, dotted key)`` → the
+#: values they take): not the observation, the action, the kinematic env or the rewards of kinematic
+#: training.  A record that differs from the current file in these alone is :func:`judge_drift`, not
+#: :func:`config_drift`.
+JUDGE_ONLY_KEYS: dict[tuple[str, str], tuple[Any, ...]] = {
+    ("robot.toml", "grasp_judge.finger_stall"): ("push", "hold"),
+}
+
+
+def _set_key(values: dict, key: str, value: Any) -> dict:
+    """``values`` (nested dicts) with dotted ``key`` set to ``value``, copied along the path."""
+    *parents, leaf = key.split(".")
+    out = dict(values)
+    table = out
+    for k in parents:
+        table[k] = dict(table.get(k) or {})
+        table = table[k]
+    table[leaf] = value
+    return out
+
+
 def _drop_neutral_added_keys(name: str, values: dict) -> dict:
     for (file, key), neutral in ADDED_KEYS_NEUTRAL.items():
         if file != name:
@@ -228,11 +252,10 @@ def _drop_neutral_added_keys(name: str, values: dict) -> dict:
     return values
 
 
-def config_values_sha256(name: str, path: Path) -> str | None:
-    """SHA-256 (hex) of the validated values a config file loads to (``env.toml`` → ``EnvConfig``,
-    ``robot.toml`` → ``RobotConfig``, ``curriculum_X.toml`` → ``Curriculum``), defaults filled in, as
-    canonical JSON, without the keys of :data:`ADDED_KEYS_NEUTRAL` at their neutral values; None for a file
-    that does not load (or a config this function does not know)."""
+def _loaded_values(name: str, path: Path) -> dict | None:
+    """The validated values config file ``path`` loads to as nested dicts, defaults filled in (``env.toml``
+    → ``EnvConfig``, ``robot.toml`` → ``RobotConfig``, ``curriculum_X.toml`` → ``Curriculum``); None for a
+    file that does not load (or a config this module does not know)."""
     from karl.errors import KarlError
 
     path = Path(path)
@@ -253,9 +276,22 @@ def config_values_sha256(name: str, path: Path) -> str | None:
             return None
     except (KarlError, OSError, ValueError):
         return None
+    return dataclasses.asdict(obj)
+
+
+def config_values_sha256(name: str, path: Path, set_keys: Mapping[str, Any] | None = None) -> str | None:
+    """SHA-256 (hex) of the validated values a config file loads to (:func:`_loaded_values`), as
+    canonical JSON, without the keys of :data:`ADDED_KEYS_NEUTRAL` at their neutral values; None for a file
+    that does not load (or a config this function does not know).  ``set_keys`` (dotted key → value)
+    replaces loaded values before hashing (what the file would hash to with those values)."""
+    values = _loaded_values(name, path)
+    if values is None:
+        return None
+    for key, value in (set_keys or {}).items():
+        values = _set_key(values, key, value)
+    values = _drop_neutral_added_keys(name, values)
     from karl.jsonio import _default, _strict
 
-    values = _drop_neutral_added_keys(name, dataclasses.asdict(obj))
     text = json.dumps(_strict(values), sort_keys=True, separators=(",", ":"), default=_default)
     return hashlib.sha256(text.encode()).hexdigest()
 
@@ -384,19 +420,53 @@ def check_provenance(prov: Any, obs_layout: int) -> str | None:
     return None
 
 
-def config_drift(prov: Mapping[str, Any]) -> list[str]:
-    """Config files whose SHA-256 differs from the one recorded in ``prov`` and whose validated values
-    are not the recorded ``config_values`` either (unknown hashes and files no longer present are
-    skipped)."""
+def _drift(prov: Mapping[str, Any]) -> tuple[list[str], list[str]]:
+    """(files that changed beyond :data:`JUDGE_ONLY_KEYS`, ``"file: key"`` of judge-only keys whose
+    value alone makes a file differ from the record)."""
+    from itertools import product
+
     from karl.config.schema import CONFIG_DIR
 
     values = prov.get("config_values") or {}
-    changed = []
+    changed: list[str] = []
+    judge: list[str] = []
     for name, sha in (prov.get("configs") or {}).items():
         path = CONFIG_DIR / name
         if sha is None or not path.is_file() or file_sha256(path) == sha:
             continue
-        if values.get(name) is not None and config_values_sha256(name, path) == values[name]:
+        recorded = values.get(name)
+        if recorded is not None and config_values_sha256(name, path) == recorded:
             continue
-        changed.append(name)
-    return changed
+        keys = [(k, choices) for (f, k), choices in JUDGE_ONLY_KEYS.items() if f == name]
+        hit = None
+        if recorded is not None and keys:
+            for combo in product(*(choices for _, choices in keys)):  # the recorded judge keys' values
+                trial = {k: v for (k, _), v in zip(keys, combo)}
+                if config_values_sha256(name, path, trial) == recorded:
+                    hit = trial
+                    break
+        if hit is None:
+            changed.append(name)
+            continue
+        now = _loaded_values(name, path) or {}
+        for key, was in hit.items():
+            cur: Any = now
+            for part in key.split("."):
+                cur = cur.get(part) if isinstance(cur, dict) else None
+            if cur != was:
+                judge.append(f"{name}: {key} = {was!r} when trained, {cur!r} here")
+    return changed, judge
+
+
+def config_drift(prov: Mapping[str, Any]) -> list[str]:
+    """Config files whose SHA-256 differs from the one recorded in ``prov`` and whose validated values
+    are not the recorded ``config_values`` either, not even with other values of
+    :data:`JUDGE_ONLY_KEYS` (unknown hashes and files no longer present are skipped)."""
+    return _drift(prov)[0]
+
+
+def judge_drift(prov: Mapping[str, Any]) -> list[str]:
+    """``"robot.toml: grasp_judge.finger_stall = 'push' when trained, 'hold' here"`` for each :data:`JUDGE_ONLY_KEYS`
+    key whose value alone makes a config file differ from the one ``prov`` records: the policy runs as
+    trained; a physics-judged grasp is simulated with other physics than its physics-judged tail saw."""
+    return _drift(prov)[1]

@@ -194,9 +194,13 @@ def run_episodes(
 
 
 def conditions(cfg: EnvConfig, object_name: str) -> dict[str, Any]:
-    """What a number was measured under: object, arm limits, judge, perception, time limit."""
+    """What a number was measured under: object, arm limits, judge (with the physics judge's finger-stall
+    rule, ``robot.toml [grasp_judge]``), perception, time limit."""
+    from karl.sim.config import load_robot_config
+
     return {
         "object": object_name, "limit_profile": cfg.limit_profile, "judge": cfg.judge,
+        **({"finger_stall": load_robot_config().grasp_judge.finger_stall} if cfg.judge == "physics" else {}),
         "perception": "oracle (calibrated noise) + measured re-registration model"
         if cfg.reacquire == "reregister" else "oracle (calibrated noise), no re-registration",
         "control_hz": cfg.control_hz, "episode_time_s": cfg.episode_time, "workspace": cfg.workspace,

@@ -81,7 +81,11 @@ def run_all(
                 raise KarlError(f"seed policy for {method!r} not found: {p}")
     policies = policy_records(tables, seed_policies)  # also loads (and so checks) every policy now
     out.mkdir(parents=True, exist_ok=True)
-    meta = {"started": time.strftime("%Y-%m-%d %H:%M:%S"), "seed": seed, "judge": judge, "objects": objects,
+    from karl.sim.config import load_robot_config
+
+    stall = load_robot_config().grasp_judge.finger_stall if judge == "physics" else None
+    meta = {"started": time.strftime("%Y-%m-%d %H:%M:%S"), "seed": seed, "judge": judge,
+            **({"finger_stall": stall} if stall else {}), "objects": objects,
             "episodes": episodes, "n_envs": n_envs, **environment(), "policies": policies, "tables": list(tables)}
     _merge_run(out / "run.json", meta)  # conditions that differ from earlier tables in ``out`` fail now
     for name in tables:
@@ -112,7 +116,7 @@ def _merge_run(path: Path, meta: dict[str, Any]) -> dict[str, Any]:
     if not path.is_file():
         return meta
     old = json.loads(path.read_text())
-    for key in ("seed", "judge", "episodes", "objects"):
+    for key in ("seed", "judge", "finger_stall", "episodes", "objects"):
         if old.get(key) != meta.get(key):
             raise KarlError(f"{path.parent} holds tables run with {key} {old.get(key)!r}, not {meta.get(key)!r}: "
                             f"use another --out folder")
@@ -317,7 +321,9 @@ def conditions_line(res: dict[str, Any]) -> str:
     objs_s = ", ".join(objs) if len(objs) <= 6 else f"{len(objs)} objects ({', '.join(objs[:3])}, …)"
     per_row = res.get("episodes_per_row") or {}
     eps = ", ".join(f"{k}: {v}" for k, v in per_row.items()) if per_row else str(res.get("episodes_per_policy", ""))
-    return (f"MuJoCo, {res.get('judge', c.get('judge'))}-judged grasps; perception: {c.get('perception', 'oracle')}; "
+    stall = f" (finger stall: {c['finger_stall']})" if c.get("finger_stall") else ""
+    return (f"MuJoCo, {res.get('judge', c.get('judge'))}-judged grasps{stall}; "
+            f"perception: {c.get('perception', 'oracle')}; "
             f"arm limits: {c.get('limit_profile', 'cell_safe')}; objects: {objs_s}; episodes per cell: {eps}; "
             f"seed {res.get('seed')}{_measured_note(res)}")
 
@@ -432,7 +438,8 @@ def write_report(out: Path) -> Path:
              "published numbers of the KARL paper (Isaac Gym, 1000 envs), shown for comparison, not measured here.",
              ""]
     if run:
-        lines += [f"Run: seed {run.get('seed')}, judge {run.get('judge')}, objects {run.get('objects')}, "
+        stall = f" (finger stall: {run['finger_stall']})" if run.get("finger_stall") else ""
+        lines += [f"Run: seed {run.get('seed')}, judge {run.get('judge')}{stall}, objects {run.get('objects')}, "
                   f"episodes per cell {run.get('episodes') or 'paper counts'}; karl {run.get('karl')}, MuJoCo "
                   f"{run.get('mujoco')}, torch {run.get('torch')}, SB3 {run.get('stable_baselines3')}, Python "
                   f"{run.get('python')}, {run.get('machine')}; started {run.get('started')}, finished "
@@ -502,9 +509,10 @@ def summary_markdown(out: Path, link: str) -> list[str]:
     KARL / EARL beside it, the conditions, and the plots (``link``: the report folder relative to the README)."""
     out = Path(out)
     run = json.loads((out / "run.json").read_text()) if (out / "run.json").is_file() else {}
+    stall = f" (finger stall: {run['finger_stall']})" if run.get("finger_stall") else ""
     lines = [f"From [`{link}/report.md`]({link}/report.md) (`karl eval all --out {link} --episodes "
              f"{run.get('episodes') or 'paper counts'} --seed {run.get('seed')}`): MuJoCo, {run.get('judge')}-judged "
-             f"grasps, cell-safe arm limits, oracle perception with calibrated noise and the measured "
+             f"grasps{stall}, cell-safe arm limits, oracle perception with calibrated noise and the measured "
              f"re-registration model, objects {run.get('objects')} (the per-object table names its own), "
              f"{run.get('episodes') or 'the paper’s'} episodes per cell, every method on the same episodes; "
              f"success % [95 % CI] (paper: KARL / EARL).", "",

@@ -86,7 +86,7 @@ class GraspJudgeConfig:
     min_rise: float
     hold_time: float
     max_start_penetration: float
-    finger_stall: str = "push"
+    finger_stall: str = "hold"
 
     def validate(self) -> None:
         if not 0 < self.lift_height <= 0.5:
