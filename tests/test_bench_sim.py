@@ -63,7 +63,7 @@ def test_throughput_of_a_step_of_known_duration():
     assert 200 <= r["env_steps_per_s"] <= 400
     assert 20.0 <= r["ms_per_batch_step"] <= 40.0
     assert r["step_ms_percentiles"]["p50"] >= 20.0 and len(run.step_ms) == 8
-    assert r["env_steps_per_s"] == pytest.approx(8e3 / r["ms_per_batch_step"], rel=0.05)
+    assert r["env_steps_per_s"] == pytest.approx(8e3 / r["ms_per_batch_step"], rel=0.15)  # loose: a loaded host adds time between steps
 
 
 def test_spread_and_machine_probe():

@@ -207,3 +207,26 @@ def test_run_json_records_each_table_as_it_lands(tmp_path: Path) -> None:
                 seed_policies={"nope": [policy_path("karl")]})
     run = json.loads((out / "run.json").read_text())
     assert run["tables"] == ["time-limit"] and run["seed"] == 0 and "finished" not in run
+
+
+def test_physics_tables_name_their_finger_stall_and_runs_of_two_rules_do_not_merge(tmp_path: Path) -> None:
+    """The physics judge's finger-stall rule (robot.toml [grasp_judge]) is part of a table's conditions
+    and of its report line; a folder holding tables of one rule refuses a run of the other."""
+    from karl.errors import KarlError
+    from karl.eval.episodes import conditions
+    from karl.eval.report import _merge_run, conditions_line
+    from karl.task.config import load_env_config
+
+    cfg = load_env_config()
+    c = conditions(cfg.replace(judge="physics"), "soda can")
+    assert c["finger_stall"] == "hold"
+    assert "finger_stall" not in conditions(cfg.replace(judge="kinematic"), "soda can")
+    assert "physics-judged grasps (finger stall: hold);" in conditions_line({"judge": "physics", "conditions": c})
+    run = tmp_path / "run.json"
+    base = {"started": "2026-12-25 06:00:00", "seed": 0, "judge": "physics", "episodes": 2, "objects": "builtin",
+            "tables": ["speed"], "policies": []}
+    run.write_text(json.dumps({**base, "finger_stall": "push"}))
+    with pytest.raises(KarlError, match="finger_stall 'push', not 'hold'"):
+        _merge_run(run, {**base, "finger_stall": "hold", "tables": ["workspace"]})
+    merged = _merge_run(run, {**base, "finger_stall": "push", "tables": ["workspace"]})
+    assert merged["tables"] == ["speed", "workspace"]

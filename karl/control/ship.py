@@ -95,7 +95,8 @@ def _conditions(e: dict[str, Any]) -> str:
     objs = c.get("objects", [])
     own = c.get("method_settings") or {}
     servo = ", look-at servo while lost" if own.get("lost_control") == "look_at" else ""
-    return (f"{len(objs)} objects, {c.get('limit_profile')}, {e.get('judge', c.get('judge'))} judge, "
+    stall = f" (finger stall {c['finger_stall']})" if c.get("finger_stall") else ""
+    return (f"{len(objs)} objects, {c.get('limit_profile')}, {e.get('judge', c.get('judge'))} judge{stall}, "
             f"{c.get('perception')}{servo}, seed {e.get('seed')}; `{e.get('command', '')}`")
 
 
