@@ -222,6 +222,9 @@ def test_physics_tables_name_their_finger_stall_and_runs_of_two_rules_do_not_mer
     assert c["finger_stall"] == "hold"
     assert "finger_stall" not in conditions(cfg.replace(judge="kinematic"), "soda can")
     assert "physics-judged grasps (finger stall: hold);" in conditions_line({"judge": "physics", "conditions": c})
+    old = {k: v for k, v in c.items() if k != "finger_stall"}  # a table from before the rule was recorded
+    assert "physics-judged grasps (finger stall: push);" in conditions_line({"judge": "physics", "conditions": old})
+    assert "finger stall" not in conditions_line({"judge": "kinematic", "conditions": old})
     run = tmp_path / "run.json"
     base = {"started": "2026-12-25 06:00:00", "seed": 0, "judge": "physics", "episodes": 2, "objects": "builtin",
             "tables": ["speed"], "policies": []}

@@ -314,6 +314,15 @@ def _paper(cell: dict[str, Any], key: str) -> str:
     return "–" if v is None else f"{v:.2f}"
 
 
+def _stall_note(judge: str | None, record: dict[str, Any]) -> str:
+    """`` (finger stall: RULE)`` for a physics-judged table or run: the rule it records, or ``push`` for one
+    that records none (tables began to record it when its default became ``hold``; before, every physics
+    judge pushed); "" for the kinematic judge."""
+    if judge != "physics":
+        return ""
+    return f" (finger stall: {record.get('finger_stall') or 'push'})"
+
+
 def conditions_line(res: dict[str, Any]) -> str:
     """The conditions a table was measured under, in one sentence."""
     c = res.get("conditions", {})
@@ -321,7 +330,7 @@ def conditions_line(res: dict[str, Any]) -> str:
     objs_s = ", ".join(objs) if len(objs) <= 6 else f"{len(objs)} objects ({', '.join(objs[:3])}, …)"
     per_row = res.get("episodes_per_row") or {}
     eps = ", ".join(f"{k}: {v}" for k, v in per_row.items()) if per_row else str(res.get("episodes_per_policy", ""))
-    stall = f" (finger stall: {c['finger_stall']})" if c.get("finger_stall") else ""
+    stall = _stall_note(res.get("judge", c.get("judge")), c)
     return (f"MuJoCo, {res.get('judge', c.get('judge'))}-judged grasps{stall}; "
             f"perception: {c.get('perception', 'oracle')}; "
             f"arm limits: {c.get('limit_profile', 'cell_safe')}; objects: {objs_s}; episodes per cell: {eps}; "
@@ -438,7 +447,7 @@ def write_report(out: Path) -> Path:
              "published numbers of the KARL paper (Isaac Gym, 1000 envs), shown for comparison, not measured here.",
              ""]
     if run:
-        stall = f" (finger stall: {run['finger_stall']})" if run.get("finger_stall") else ""
+        stall = _stall_note(run.get("judge"), run)
         lines += [f"Run: seed {run.get('seed')}, judge {run.get('judge')}{stall}, objects {run.get('objects')}, "
                   f"episodes per cell {run.get('episodes') or 'paper counts'}; karl {run.get('karl')}, MuJoCo "
                   f"{run.get('mujoco')}, torch {run.get('torch')}, SB3 {run.get('stable_baselines3')}, Python "
@@ -509,7 +518,7 @@ def summary_markdown(out: Path, link: str) -> list[str]:
     KARL / EARL beside it, the conditions, and the plots (``link``: the report folder relative to the README)."""
     out = Path(out)
     run = json.loads((out / "run.json").read_text()) if (out / "run.json").is_file() else {}
-    stall = f" (finger stall: {run['finger_stall']})" if run.get("finger_stall") else ""
+    stall = _stall_note(run.get("judge"), run)
     lines = [f"From [`{link}/report.md`]({link}/report.md) (`karl eval all --out {link} --episodes "
              f"{run.get('episodes') or 'paper counts'} --seed {run.get('seed')}`): MuJoCo, {run.get('judge')}-judged "
              f"grasps{stall}, cell-safe arm limits, oracle perception with calibrated noise and the measured "
