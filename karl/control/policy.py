@@ -33,8 +33,7 @@ from torch import nn
 from karl.control.provenance import (
     check_provenance,
     collect_provenance,
-    config_drift,
-    judge_drift,
+    drift_report,
     recorded_config_values,
     weights_checksum,
 )
@@ -229,11 +228,10 @@ class KarlPolicy:
         """
         data = read_policy_file(Path(path))
         prov = data["meta"].get("provenance")
-        changed = config_drift(prov) if isinstance(prov, Mapping) else []
+        changed, judged = drift_report(prov) if isinstance(prov, Mapping) else ([], [])
         if changed:
             log.warning("%s was trained with other versions of %s; its behaviour here may differ from its "
                         "training", path, ", ".join(changed))
-        judged = judge_drift(prov) if isinstance(prov, Mapping) else []
         if judged:  # the policy runs as trained; only the physics judge's grasp simulation differs
             log.info("%s: the physics judge differs from its physics-judged training tail (%s)", path,
                      "; ".join(judged))

@@ -420,9 +420,8 @@ def check_provenance(prov: Any, obs_layout: int) -> str | None:
     return None
 
 
-def _drift(prov: Mapping[str, Any]) -> tuple[list[str], list[str]]:
-    """(files that changed beyond :data:`JUDGE_ONLY_KEYS`, ``"file: key"`` of judge-only keys whose
-    value alone makes a file differ from the record)."""
+def drift_report(prov: Mapping[str, Any]) -> tuple[list[str], list[str]]:
+    """(:func:`config_drift`, :func:`judge_drift`) of ``prov``, each config file loaded once."""
     from itertools import product
 
     from karl.config.schema import CONFIG_DIR
@@ -462,11 +461,11 @@ def config_drift(prov: Mapping[str, Any]) -> list[str]:
     """Config files whose SHA-256 differs from the one recorded in ``prov`` and whose validated values
     are not the recorded ``config_values`` either, not even with other values of
     :data:`JUDGE_ONLY_KEYS` (unknown hashes and files no longer present are skipped)."""
-    return _drift(prov)[0]
+    return drift_report(prov)[0]
 
 
 def judge_drift(prov: Mapping[str, Any]) -> list[str]:
     """``"robot.toml: grasp_judge.finger_stall = 'push' when trained, 'hold' here"`` for each :data:`JUDGE_ONLY_KEYS`
     key whose value alone makes a config file differ from the one ``prov`` records: the policy runs as
     trained; a physics-judged grasp is simulated with other physics than its physics-judged tail saw."""
-    return _drift(prov)[1]
+    return drift_report(prov)[1]

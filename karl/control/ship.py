@@ -9,6 +9,7 @@ from typing import Any
 from karl.control.policy import CHECKSUM_KEY, read_policy_file, resave_policy_file
 from karl.control.train import SUMMARY_FILE, final_policy, stage_dir
 from karl.errors import KarlError
+from karl.sim.config import recorded_finger_stall
 
 
 def stage_summaries(run_dir: Path) -> list[dict[str, Any]]:
@@ -95,8 +96,10 @@ def _conditions(e: dict[str, Any]) -> str:
     objs = c.get("objects", [])
     own = c.get("method_settings") or {}
     servo = ", look-at servo while lost" if own.get("lost_control") == "look_at" else ""
-    stall = f" (finger stall {c['finger_stall']})" if c.get("finger_stall") else ""
-    return (f"{len(objs)} objects, {c.get('limit_profile')}, {e.get('judge', c.get('judge'))} judge{stall}, "
+    judge = e.get("judge", c.get("judge"))
+    rule = recorded_finger_stall(judge, c)
+    stall = f" (finger stall {rule})" if rule else ""
+    return (f"{len(objs)} objects, {c.get('limit_profile')}, {judge} judge{stall}, "
             f"{c.get('perception')}{servo}, seed {e.get('seed')}; `{e.get('command', '')}`")
 
 

@@ -315,12 +315,12 @@ def _paper(cell: dict[str, Any], key: str) -> str:
 
 
 def _stall_note(judge: str | None, record: dict[str, Any]) -> str:
-    """`` (finger stall: RULE)`` for a physics-judged table or run: the rule it records, or ``push`` for one
-    that records none (tables began to record it when its default became ``hold``; before, every physics
-    judge pushed); "" for the kinematic judge."""
-    if judge != "physics":
-        return ""
-    return f" (finger stall: {record.get('finger_stall') or 'push'})"
+    """`` (finger stall: RULE)`` for a physics-judged table or run (:func:`karl.sim.config.recorded_finger_stall`);
+    "" for the kinematic judge."""
+    from karl.sim.config import recorded_finger_stall
+
+    rule = recorded_finger_stall(judge, record)
+    return f" (finger stall: {rule})" if rule else ""
 
 
 def conditions_line(res: dict[str, Any]) -> str:

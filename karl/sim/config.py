@@ -5,9 +5,11 @@ Units: metres, radians (degrees only where a field name says ``_deg``), seconds.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -59,6 +61,15 @@ class GripperConfig:
 
 #: Values of ``[grasp_judge] finger_stall``.
 FINGER_STALL_RULES = ("push", "hold")
+
+
+def recorded_finger_stall(judge: str | None, record: Mapping[str, Any]) -> str | None:
+    """The finger-stall rule a result was measured with: the ``finger_stall`` its record (a table's
+    ``conditions``, a ``run.json``) gives, else ``"push"`` for the physics judge (results began to record the
+    rule when its default became ``"hold"``; before, every physics judge pushed); None for another judge."""
+    if judge != "physics":
+        return None
+    return record.get("finger_stall") or "push"
 
 
 @dataclass(frozen=True)
