@@ -241,6 +241,35 @@ def all_command(
     console.print(f"wrote {path}")
 
 
+@app.command("targets")
+@handle_errors
+def targets_command(
+    folder: Annotated[Path, typer.Argument(help="Report folder written by `karl eval all --out` (its table JSON).")],
+    targets: Annotated[Path | None, typer.Option(
+        help="Targets file (default: karl/config/targets.toml, the paper's numbers as floors).")] = None,
+    json_out: Annotated[bool, typer.Option("--json", help="Print every target's result as JSON.")] = False,
+) -> None:
+    """Check a report's tables against the targets: met, short inside the 95 % interval, or missed, with each
+    miss's cause counted from the run's episodes (no simulation)."""
+    from rich.table import Table
+
+    from karl.eval.targets import STATUS_TEXT, check_targets, load_targets, tally
+
+    results = check_targets(folder, load_targets(targets))
+    if json_out:
+        print_json({"folder": str(folder), "counts": tally(results), "targets": results})
+        return
+    table = Table(title=f"targets: {folder}", title_justify="left")
+    for col in ("target", "measured", "status", "cause"):
+        table.add_column(col, overflow="fold")
+    for r in results:
+        table.add_row(r["id"], r["measured"], STATUS_TEXT[r["status"]].strip("*"), r["cause"] or "–")
+    console.print(table)
+    n = tally(results)
+    console.print(f"{n['met']} met, {n['inside']} short inside the 95 % interval, {n['missed']} missed, "
+                  f"{n['absent']} not run, of {len(results)}")
+
+
 @app.command("trajectories")
 @handle_errors
 def trajectories_command(

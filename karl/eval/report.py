@@ -458,6 +458,7 @@ def write_report(out: Path) -> Path:
             lines += ["The tables were measured in more than one run: "
                       + ", ".join(f"{t} {_measured_when(tables[t])}" for t in restamped)
                       + f"; the others in the run that started {run.get('started')}.", ""]
+    lines += _targets_section(out)
     if run.get("policies"):
         from karl.control.ship import part_label
 
@@ -484,6 +485,15 @@ def write_report(out: Path) -> Path:
     path = out / "report.md"
     path.write_text("\n".join(lines))
     return path
+
+
+def _targets_section(out: Path) -> list[str]:
+    """The "Targets" section (``config/targets.toml`` checked against this folder's tables), or nothing when no
+    target reads a table the folder holds."""
+    from karl.eval.targets import check_targets, targets_markdown
+
+    results = check_targets(out)
+    return targets_markdown(results) if any(r["status"] != "absent" for r in results) else []
 
 
 def methods_markdown(experiments) -> list[str]:
@@ -551,6 +561,14 @@ def summary_markdown(out: Path, link: str) -> list[str]:
 
         lines.append(f"| seed spread | final-stage distribution, built-in objects: mean ± std over training seeds "
                      f"| {ms('karl')} | {ms('earl')} | – | – |")
+    from karl.eval.targets import check_targets, tally
+
+    results = check_targets(out)
+    if any(r["status"] != "absent" for r in results):
+        n = tally(results)
+        lines += ["", f"Targets (`karl/config/targets.toml`: the paper's numbers as floors, and the project's own): "
+                      f"{n['met']} met, {n['inside']} short but inside the 95 % interval, {n['missed']} missed of "
+                      f"{len(results) - n['absent']}; [the report]({link}/report.md#targets) gives each with its cause."]
     shipped = [f"`{Path(p['file']).name}` training seed {p['training_seed']}" for p in run.get("policies", [])
                if p.get("training_seed") is not None
                and any(not m.endswith("(seed spread)") for m in p.get("methods", []))]
