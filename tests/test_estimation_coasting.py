@@ -26,6 +26,7 @@ def test_builtin_config_has_the_prior_on():
     assert CFG.loss.max_speed == pytest.approx(0.15)
     assert CFG.loss.excess_speed_tau == pytest.approx(0.5)
     assert CFG.loss.bound_to_workspace
+    assert CFG.loss.wall_turn_back == pytest.approx(0.5)
 
 
 def test_a_spike_velocity_decays_to_the_sustained_speed_while_coasting():
@@ -49,8 +50,12 @@ def test_a_spike_velocity_decays_to_the_sustained_speed_while_coasting():
     np.testing.assert_allclose(on.P, off.P, rtol=1e-12)
 
 
+def _turn_back(r: float, cfg: EKFConfig = CFG) -> EKFConfig:
+    return dataclasses.replace(cfg, loss=dataclasses.replace(cfg.loss, wall_turn_back=r))
+
+
 def test_the_coasting_mean_stays_in_the_box_and_stops_at_its_face():
-    f = BatchedPoseEKF(2, CFG)
+    f = BatchedPoseEKF(2, _turn_back(0.0))
     f.reset(None, p_world_obj=[[0.70, 0.0, 0.05], [0.50, -0.30, 0.05]], q_world_obj=random_quat(np.random.default_rng(1), 2),
             v_world=[[0.10, 0.02, 0.0], [0.0, -0.12, 0.0]])
     f.set_bounds(None, [0.35, -0.35, 0.05], [0.75, 0.35, 0.45])
@@ -61,6 +66,39 @@ def test_the_coasting_mean_stays_in_the_box_and_stops_at_its_face():
     assert f.v[0, 1] == pytest.approx(0.02) and f.p[0, 1] == pytest.approx(0.02 * 2.0)  # along the face: free
     assert f.p[1, 1] == pytest.approx(-0.35) and f.v[1, 1] == 0.0
     assert (f.p >= f.lower - 1e-12).all() and (f.p <= f.upper + 1e-12).all()
+
+
+def _coast_to_wall(r: float, seconds: float = 2.0) -> BatchedPoseEKF:
+    """An object tracked for 2 s from x = 0.50 m at +0.10 m/s (exact poses), then lost at 0.70 m; the box's face
+    at x = 0.75 m: it reaches it 0.5 s into the loss."""
+    f = BatchedPoseEKF(1, _turn_back(r))
+    q = [[1.0, 0.0, 0.0, 0.0]]
+    f.reset(None, p_world_obj=[[0.50, 0.0, 0.05]], q_world_obj=q, v_world=[[0.10, 0.0, 0.0]])
+    f.set_bounds(None, [0.35, -0.35, 0.05], [0.75, 0.35, 0.45])
+    for k in range(20):
+        f.predict(DT)
+        assert f.update([[0.50 + 0.10 * DT * (k + 1), 0.0, 0.05]], q).all()
+    for _ in range(int(round(seconds / DT))):
+        f.predict(DT)
+        f.update(None, None)
+    return f
+
+
+def test_at_a_wall_the_belief_mixes_stopped_and_turned_back():
+    """Stopped (r = 0): the mean waits on the face. Turned back (r = 1): the mirror image, 0.75 − 0.10 × 1.5 = 0.60 m
+    after 2 s, as certain as the stopped belief. Both (r = 0.5): their mean, 0.675 m at −0.05 m/s, with the two
+    hypotheses' spread: a velocity variance r (1 − r) (0.10 m/s)² at the face, so 1.5 s later the position variance
+    is larger by about 0.25 × 0.01 × 1.5² m² on every axis."""
+    stop, back, mix = _coast_to_wall(0.0), _coast_to_wall(1.0), _coast_to_wall(0.5)
+    assert stop.p[0, 0] == pytest.approx(0.75) and stop.v[0, 0] == 0.0
+    assert back.p[0, 0] == pytest.approx(0.60, abs=2e-3) and back.v[0, 0] == pytest.approx(-0.10, abs=2e-3)
+    assert mix.p[0, 0] == pytest.approx(0.675, abs=2e-3) and mix.v[0, 0] == pytest.approx(-0.05, abs=1e-3)
+    assert back.pos_sigma3[0] == pytest.approx(stop.pos_sigma3[0])
+    added = (mix.pos_sigma3[0] / 3) ** 2 - (stop.pos_sigma3[0] / 3) ** 2
+    assert added == pytest.approx(0.25 * 0.10**2 * 1.5**2, rel=0.1)
+    assert mix.pos_sigma3[0] > 0.075  # both hypotheses (0.75 and 0.60 m) inside its 3σ
+    for f in (stop, back, mix):  # along the face and in z nothing changes
+        assert abs(f.p[0, 1]) < 1e-3 and f.p[0, 2] == pytest.approx(0.05, abs=1e-3)
 
 
 def test_a_tracked_object_is_not_touched_by_the_prior():
@@ -84,8 +122,9 @@ def test_a_tracked_object_is_not_touched_by_the_prior():
 def test_single_filter_equals_batched_with_the_prior_and_a_box():
     rng = np.random.default_rng(7)
     n = 6
-    b = BatchedPoseEKF(n, CFG, adaptive=False)
-    singles = [PoseEKF(CFG) for _ in range(n)]
+    cfg = _turn_back(0.5)
+    b = BatchedPoseEKF(n, cfg, adaptive=False)
+    singles = [PoseEKF(cfg) for _ in range(n)]
     p, q = rng.normal(0.5, 0.1, (n, 3)), random_quat(rng, n)
     v = rng.normal(0.0, 0.25, (n, 3))
     lo, hi = np.array([0.35, -0.35, 0.0]), np.array([0.75, 0.35, 0.4])
@@ -106,6 +145,8 @@ def test_single_filter_equals_batched_with_the_prior_and_a_box():
     for i, s in enumerate(singles):
         np.testing.assert_allclose(b.p[i], s.x[0:3], atol=1e-12)
         np.testing.assert_allclose(b.v[i], s.x[7:10], atol=1e-12)
+        assert b.pos_sigma3[i] == pytest.approx(s.pos_sigma3, rel=1e-9)
+    assert (b.p <= hi + 1e-12).all() and (b.p >= lo - 1e-12).all()
 
 
 def test_bad_prior_settings_and_boxes_are_refused(tmp_path):
@@ -115,6 +156,10 @@ def test_bad_prior_settings_and_boxes_are_refused(tmp_path):
     bad = tmp_path / "ekf.toml"
     bad.write_text(text.replace("max_speed = 0.15", "max_speed = 0.0"))
     with pytest.raises(ConfigError, match="max_speed"):
+        load_ekf_config(bad)
+    bad.write_text(text.replace("max_speed = 0.15", "max_speed = 0.15\nwall_turn_back = 1.5")
+                   .replace("\nwall_turn_back = 0.5", ""))
+    with pytest.raises(ConfigError, match="wall_turn_back"):
         load_ekf_config(bad)
     f = BatchedPoseEKF(1, CFG)
     with pytest.raises(Exception, match="lower <= upper"):

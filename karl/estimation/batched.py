@@ -305,7 +305,9 @@ class BatchedPoseEKF:
         if self._bounded:
             M = self.M
             lo, hi = (self.lower, self.upper) if M == 1 else (np.tile(self.lower, (M, 1)), np.tile(self.upper, (M, 1)))
-            clamp_to_box(self._p, self._v, coast, lo, hi)
+            spread = clamp_to_box(self._p, self._v, coast, lo, hi, self.cfg.loss.wall_turn_back)
+            if spread is not None:
+                self._C += spread
         self.time_since_update = np.where(self.initialized, self.time_since_update + dt, np.inf)
         self._t_rej += dt
         self._combined = None

@@ -105,6 +105,11 @@ class LossConfig:
     bound_to_workspace: bool = False
     """While coasting, keep the predicted position inside the box the caller sets with ``set_bounds``
     (the object's motion box in the workspace) and drop the velocity component pointing out of it."""
+    wall_turn_back: float = 0.0
+    """Weight in [0, 1] of the hypothesis that a coasting object which reached a wall of that box turned back
+    rather than stopped there: the belief is the moment-matched mixture of the two (mean pulled back, covariance
+    widened by their spread; :func:`karl.estimation.model.clamp_to_box`).  0 = stopped (the mean stays on the
+    wall, as certain as before)."""
 
     def validate(self) -> None:
         _positive("stale_r_scale", self.stale_r_scale)
@@ -112,6 +117,8 @@ class LossConfig:
         if not self.max_speed > 0.0:
             raise ValueError(f"max_speed must be positive or inf (got {self.max_speed!r})")
         _positive("excess_speed_tau", self.excess_speed_tau)
+        if not 0.0 <= self.wall_turn_back <= 1.0:
+            raise ValueError(f"wall_turn_back must be in [0, 1] (got {self.wall_turn_back!r})")
 
 
 @dataclass(frozen=True)

@@ -292,7 +292,15 @@ class PoseEKF:
         P = F @ self.P @ F.T + self.Q  # P⁻ = F P Fᵀ + Q
         self.P = 0.5 * (P + P.T)
         if coast and loss.bound_to_workspace:
-            clamp_to_box(self.x[None, 0:3], self.x[None, 7:10], _ONE_ROW, self.lower[None], self.upper[None])
+            spread = clamp_to_box(self.x[None, 0:3], self.x[None, 7:10], _ONE_ROW, self.lower[None],
+                                  self.upper[None], loss.wall_turn_back)
+            if spread is not None:  # the stopped / turned-back spread, on every axis as the batched filter adds it
+                dpp, dpv, dvv = spread[0]
+                eye = np.eye(3)
+                self.P[0:3, 0:3] += dpp * eye
+                self.P[0:3, 6:9] += dpv * eye
+                self.P[6:9, 0:3] += dpv * eye
+                self.P[6:9, 6:9] += dvv * eye
         self.time_since_update += dt
         self._t_rej += dt
         self._snapshot_prior()

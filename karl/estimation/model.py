@@ -42,6 +42,17 @@ fused no fresh pose since their last prediction; :func:`decay_excess_speed` befo
 a projection of the mean onto what the task allows (the covariance is left as predicted, so the
 belief stays at least as uncertain as the unconstrained one).
 
+What the object did at the wall is not known while it is out of sight: it may have stopped there or turned
+back.  With ``[loss] wall_turn_back = r`` (0 = stopped, as above) the belief on the axis ``i`` of a face the
+mean crossed, by ``e`` m this step with velocity ``v_i`` pointing out, is the moment-matched mixture of the two
+hypotheses, *stopped* (weight ``1 − r``: ``p_i = b``, ``v_i = 0``) and *turned back* (weight ``r``: mirrored,
+``p_i = b ∓ e``, ``v_i = −v_i``)::
+
+    p_i ← b ∓ r e;   v_i ← −r v_i;   C ← C + r (1 − r) [[e², e |v_i|], [e |v_i|, v_i²]]
+
+with the spread between the two added to the translational covariance of every axis (the filters keep one
+isotropic block ``C ⊗ I₃``), so the belief widens as fast as the two hypotheses part.
+
 Measurement: pose ``z = (p_meas, q_meas)`` (``T_world_obj`` from perception); residual
 ``y = [p_meas − p, log(q_meas ⊗ q⁻¹)]`` (6,), Jacobian ``H = [I₆ 0]`` (6×12), noise
 ``R = diag(σ_p² I₃, σ_θ² I₃)`` (m², rad²).
@@ -194,17 +205,34 @@ def decay_excess_speed(v: NDArray[np.float64], rows: NDArray[np.bool_], max_spee
 
 
 def clamp_to_box(p: NDArray[np.float64], v: NDArray[np.float64], rows: NDArray[np.bool_],
-                 lower: NDArray[np.float64], upper: NDArray[np.float64]) -> None:
+                 lower: NDArray[np.float64], upper: NDArray[np.float64],
+                 turn_back: float = 0.0) -> NDArray[np.float64] | None:
     """In place on ``p`` (K, 3) m and ``v`` (K, 3) m/s, world frame, for the rows ``rows`` (K,) bool:
     the position clipped into ``[lower, upper]`` (K, 3) m and, on a face it was clipped to, the velocity
-    component pointing out of the box set to zero."""
+    component pointing out of the box set to zero (``turn_back`` = 0), or, with ``turn_back = r`` in (0, 1],
+    the mean of the mixture of "stopped at the wall" and "turned back" (module docstring).
+
+    Returns the covariance spread (K, 3) ``[Δvar_p m², Δcov_pv m²/s, Δvar_v m²/s²]`` to add to each row's
+    translational block (summed over the faces crossed; zero for the other rows), or None when no row crossed a
+    face with its velocity pointing out (or ``r`` is 0)."""
     if not rows.any():
-        return
+        return None
     below = rows[:, None] & (p < lower)
     above = rows[:, None] & (p > upper)
     if not (below.any() or above.any()):
-        return
+        return None
+    out_below, out_above = below & (v < 0.0), above & (v > 0.0)
+    e = np.where(below, lower - p, 0.0) + np.where(above, p - upper, 0.0)  # overshoot beyond the face, m
+    speed = np.abs(v)
     p[below] = lower[below]
     p[above] = upper[above]
-    v[below & (v < 0.0)] = 0.0
-    v[above & (v > 0.0)] = 0.0
+    crossed = out_below | out_above
+    r = float(turn_back)
+    if r <= 0.0 or not crossed.any():
+        v[crossed] = 0.0
+        return None
+    p[out_below] += r * e[out_below]
+    p[out_above] -= r * e[out_above]
+    v[crossed] *= -r
+    w = r * (1.0 - r) * crossed
+    return np.stack([(w * e * e).sum(1), (w * e * speed).sum(1), (w * speed * speed).sum(1)], axis=1)
