@@ -133,12 +133,12 @@ def test_shipped_report_targets_regression() -> None:
     """The committed tables at the paper's counts: which targets they meet (a change to the tables or the rules shows
     here)."""
     results = by_id(check_targets(PAPER_COUNTS))
-    assert tally(list(results.values())) == {"met": 7, "inside": 7, "missed": 5, "absent": 0}
+    assert tally(list(results.values())) == {"met": 8, "inside": 5, "missed": 6, "absent": 0}
     missed = sorted(k for k, v in results.items() if v["status"] == "missed")
-    assert missed == ["A.6cm", "A.9cm", "A.tracking", "ahead.pbvs", "objects.collision"]
-    assert results["objects.collision"]["cause"].startswith("33 collisions of 1000 (approach 14, closing 11, reopening 8)")
+    assert missed == ["A.3cm", "A.6cm", "A.9cm", "A.tracking", "ahead.pbvs", "objects.collision"]
+    assert results["objects.collision"]["cause"].startswith("33 collisions of 1000 (approach 13, closing 12, reopening 8)")
     md = (PAPER_COUNTS / "report.md").read_text()
-    assert "## Targets" in md and "**7 met**, 7 short but inside the 95 % interval, 5 missed of 19" in md
+    assert "## Targets" in md and "**8 met**, 5 short but inside the 95 % interval, 6 missed of 19" in md
 
 
 def test_report_and_readme_block_carry_the_targets(tmp_path: Path) -> None:
@@ -158,7 +158,7 @@ def test_cli_targets_json_and_bad_folder(tmp_path: Path) -> None:
     res = runner.invoke(app, ["eval", "targets", str(PAPER_COUNTS), "--json"])
     assert res.exit_code == 0, res.output
     data = json.loads(res.stdout)
-    assert data["counts"]["met"] == 7 and len(data["targets"]) == 19
+    assert data["counts"]["met"] == 8 and len(data["targets"]) == 19
     res = runner.invoke(app, ["eval", "targets", str(tmp_path / "nowhere")])
     assert res.exit_code == 1 and "is not a report folder" in res.output
     bad = tmp_path / "t.toml"
