@@ -434,8 +434,10 @@ def write_report(out: Path) -> Path:
     from karl.eval.plots import write_plots
 
     out = Path(out)
-    tables = {p.stem: json.loads(p.read_text()) for p in sorted(out.glob("*.json"))
-              if p.stem not in ("run", "seeds")}
+    from karl.eval.targets import read_tables
+
+    everything = read_tables(out)  # the tables and seeds.json
+    tables = {k: v for k, v in everything.items() if k != "seeds"}
     if not tables:
         raise KarlError(f"{out} holds no table JSON (run `karl eval all --out {out}` first)")
     run = json.loads((out / "run.json").read_text()) if (out / "run.json").is_file() else {}
@@ -458,7 +460,7 @@ def write_report(out: Path) -> Path:
             lines += ["The tables were measured in more than one run: "
                       + ", ".join(f"{t} {_measured_when(tables[t])}" for t in restamped)
                       + f"; the others in the run that started {run.get('started')}.", ""]
-    lines += _targets_section(out)
+    lines += _targets_section(out, everything)
     if run.get("policies"):
         from karl.control.ship import part_label
 
@@ -480,19 +482,19 @@ def write_report(out: Path) -> Path:
     lines += ["## Tables", ""]
     for name in order:
         lines += table_markdown(tables[name])
-    if (out / "seeds.json").is_file():
-        lines += ["## Seed spread", ""] + seeds_markdown(json.loads((out / "seeds.json").read_text()))
+    if "seeds" in everything:
+        lines += ["## Seed spread", ""] + seeds_markdown(everything["seeds"])
     path = out / "report.md"
     path.write_text("\n".join(lines))
     return path
 
 
-def _targets_section(out: Path) -> list[str]:
-    """The "Targets" section (``config/targets.toml`` checked against this folder's tables), or nothing when no
-    target reads a table the folder holds."""
+def _targets_section(out: Path, tables: dict[str, dict[str, Any]]) -> list[str]:
+    """The "Targets" section (``config/targets.toml`` checked against this folder's ``tables``, seeds.json
+    included), or nothing when no target reads a table the folder holds."""
     from karl.eval.targets import check_targets, targets_markdown
 
-    results = check_targets(out)
+    results = check_targets(out, tables=tables)
     return targets_markdown(results) if any(r["status"] != "absent" for r in results) else []
 
 

@@ -290,11 +290,14 @@ def _check_spread(t: Target, tables: dict[str, dict[str, Any]]) -> dict[str, Any
     return _result(t, status, want, measured, f"std {s['std']:.1f} over {s['n']} seeds")
 
 
-def check_targets(out: str | Path, targets: TargetsConfig | None = None) -> list[dict[str, Any]]:
-    """Every target against the tables in report folder ``out``: one JSON-ready dict per target, in file order
-    (``id``, ``kind``, ``status``, ``target``, ``measured``, ``cause``, ``source``, ``analysis``, ``cells``)."""
+def check_targets(out: str | Path, targets: TargetsConfig | None = None,
+                  tables: dict[str, dict[str, Any]] | None = None) -> list[dict[str, Any]]:
+    """Every target against the tables in report folder ``out`` (or ``tables``, as :func:`read_tables` gives
+    them, when the caller has read them already): one JSON-ready dict per target, in file order (``id``, ``kind``,
+    ``status``, ``target``, ``measured``, ``cause``, ``source``, ``analysis``, ``cells``)."""
     cfg = targets or load_targets()
-    tables = read_tables(Path(out))
+    if tables is None:
+        tables = read_tables(Path(out))
     check = {"cell": _check_cell, "ahead": _check_ahead, "order": _check_order, "spread": _check_spread}
     return [check[t.kind](t, tables) for t in cfg.targets]
 
